@@ -1,0 +1,169 @@
+"""Closed-loop inference latency of VIOLA, batch 1: cached per-frame tokens vs re-encoding the window.
+
+One closed-loop step = proposals on the new agentview frame (the shipped sim RPN) + encoding + transformer +
+sampling the GMM. "cached" is ``VIOLA.predict`` (the new frame's CNNs only, the last ``history`` token sets
+kept); "re-encode" runs the full actor over the last ``history`` frames every step (their proposals kept),
+as a policy without a cache would. Both run in the same process on the same frames, alternating per step.
+
+    python benchmarks/inference_latency.py                  # paper (128 px, K 20, T 10) and cpu presets
+    python benchmarks/inference_latency.py --steps 100 --threads 2
+
+Writes ``results/inference_latency.json`` and ``results/inference_latency.md``. Weights are random (latency
+does not depend on them). The machine's load average is recorded: other processes inflate the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from viola_rl.agents.presets import get_preset
+from viola_rl.agents.viola import VIOLA
+
+TARGET_MS = 25.0
+OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
+
+
+def sim_frames(image_size: int, n: int) -> list[dict[str, np.ndarray]]:
+    """``n`` consecutive Sorting observations (random-action rollout), CHW uint8 images."""
+    import viola_envs
+
+    env = viola_envs.make_task("sorting", image_size=image_size)
+    obs = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    frames = []
+    for _ in range(n):
+        frames.append(
+            {k: (obs[k].transpose(2, 0, 1).copy() if obs[k].ndim == 3 else obs[k]) for k in OBS_KEYS}
+        )
+        obs, *_ = env.step(rng.uniform(-0.3, 0.3, env.action_dim))
+    env.close()
+    return frames
+
+
+def proposal_module(k: int, image_size: int):
+    """The agent's default proposal stage: the shipped RPN (frames upsampled to its training size)."""
+    from viola_rl.proposals.base import ProposalModule
+    from viola_rl.proposals.rpn import RPN_IMAGE_SIZE, pretrained_proposals
+
+    source = "shipped sim RPN"
+    if image_size < RPN_IMAGE_SIZE:
+        source += f", frames upsampled to {RPN_IMAGE_SIZE} px"
+    return ProposalModule(pretrained_proposals(image_size, k)), source
+
+
+def measure(preset: str, steps: int, warmup: int) -> dict:
+    cfg = get_preset(preset, device="cpu")
+    torch.manual_seed(0)
+    agent = VIOLA("sorting", None, cfg, logger=None, action_dim=4)
+    agent.proposal_module, source = proposal_module(cfg.num_proposals, cfg.image_size)
+    frames = sim_frames(cfg.image_size, min(steps + warmup, 60))
+    t = cfg.history
+    cached, full = [], []
+    window: list[TensorDict] = []
+    with torch.no_grad():
+        for i in range(steps + warmup):
+            obs = frames[i % len(frames)]
+            # cached path: VIOLA.predict (proposals + new frame's encoder + transformer + sample)
+            t0 = time.perf_counter()
+            agent.predict(obs, episode_start=i == 0)
+            dt_cached = time.perf_counter() - t0
+            # re-encode path: proposals on the new frame, then the full actor over the last T frames
+            t0 = time.perf_counter()
+            td = agent.prepare_observation(obs)  # runs the proposal module
+            window = (window + [td])[-t:]
+            pad = [window[0]] * (t - len(window))
+            batch = torch.stack(pad + window, dim=1)  # (1, T)
+            batch["mask"] = torch.arange(t)[None] >= len(pad)
+            agent.action_distribution(batch).sample()[:, -1]
+            dt_full = time.perf_counter() - t0
+            if i >= warmup:
+                cached.append(dt_cached * 1e3)
+                full.append(dt_full * 1e3)
+    stats = {}
+    for name, xs in (("cached", cached), ("reencode", full)):
+        stats[name] = {
+            "median_ms": statistics.median(xs),
+            "p90_ms": float(np.percentile(xs, 90)),
+            "mean_ms": statistics.fmean(xs),
+        }
+    return {
+        "preset": preset,
+        "image_size": cfg.image_size,
+        "num_proposals": cfg.num_proposals,
+        "history": cfg.history,
+        "steps": steps,
+        "proposals": source,
+        **stats,
+        "speedup_median": stats["reencode"]["median_ms"] / stats["cached"]["median_ms"],
+        "meets_target": stats["cached"]["median_ms"] <= TARGET_MS,
+    }
+
+
+def write_markdown(result: dict, path: Path) -> None:
+    lines = [
+        "# Closed-loop inference latency (batch 1, CPU)",
+        "",
+        f"One step = proposals on the new frame + encoding + transformer + GMM sample. Target: median <= "
+        f"{TARGET_MS:.0f} ms. Torch threads: {result['threads']}; load average at start: "
+        f"{result['load_average']}. Command: `{result['command']}`.",
+        "",
+        "| preset | image | K | T | cached median (p90) ms | re-encode median (p90) ms | speed-up | <= target |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["runs"]:
+        lines.append(
+            f"| {r['preset']} | {r['image_size']} | {r['num_proposals']} | {r['history']} | "
+            f"{r['cached']['median_ms']:.1f} ({r['cached']['p90_ms']:.1f}) | "
+            f"{r['reencode']['median_ms']:.1f} ({r['reencode']['p90_ms']:.1f}) | {r['speedup_median']:.1f}x | "
+            f"{'yes' if r['meets_target'] else 'no'} |"
+        )
+    lines += [""] + [f"Proposals ({r['preset']}): {r['proposals']}." for r in result["runs"]] + [""]
+    path.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", nargs="+", default=["paper", "cpu"])
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default="results")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    result = {
+        "command": " ".join(
+            ["python benchmarks/inference_latency.py", *(sys.argv[1:] if argv is None else argv)]
+        ),
+        "threads": args.threads,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "target_ms": TARGET_MS,
+        "runs": [measure(name, args.steps, args.warmup) for name in args.presets],
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "inference_latency.json").write_text(json.dumps(result, indent=2))
+    write_markdown(result, out / "inference_latency.md")
+    for r in result["runs"]:
+        print(
+            f"{r['preset']}: cached {r['cached']['median_ms']:.1f} ms, re-encode {r['reencode']['median_ms']:.1f} ms "
+            f"(median; {r['speedup_median']:.1f}x)"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""VIOLA on Sorting, end to end: demos -> proposals -> behavioural cloning -> evaluation on fixed scenes.
+
+    python examples/bc_sorting.py            # CPU budget: <= 60 min on 2 cores from an empty cache
+    python examples/bc_sorting.py --quick    # the whole pipeline in a few minutes (success rate meaningless)
+    python examples/bc_sorting.py --help
+
+Everything goes to ``--out-dir``; re-running reuses what exists (demos, proposals, the trained model and
+the evaluation) and redoes only what is missing. Outputs: ``results.json``, ``learning_curve.png``,
+``rollout.mp4``, ``model.pt``, training logs in ``runs/``.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+import viola_envs
+from viola_envs import initial_states
+from viola_rl.agents.presets import get_preset
+from viola_rl.agents.viola import VIOLA
+from viola_rl.data.collect import collect_demos
+from viola_rl.evaluation.rollout import evaluate_policy
+from viola_rl.proposals.base import ProposalModule
+from viola_rl.proposals.dataset import propose_dataset
+from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, pretrained_proposals
+
+
+@dataclass
+class Args:
+    out_dir: str = "outputs/bc_sorting"
+    """where demos, model, logs and results go (reused on re-runs)"""
+    quick: bool = False
+    """smoke run: tiny demos/model/steps/episodes; the success rate is NOT meaningful"""
+    preset: str = "cpu"
+    """training preset: cpu | paper | quick (--quick forces quick)"""
+    variant: str = "canonical"
+    """task variant to evaluate on"""
+    demos: int | None = None
+    """demonstrations to collect (default: the preset's num_demos)"""
+    total_steps: int | None = None
+    """training steps (default: the preset's)"""
+    eval_episodes: int | None = None
+    """evaluation episodes on the fixed initial states (default: the preset's, 50 for cpu)"""
+    eval_horizon: int | None = None
+    """policy steps per evaluation episode (default: the preset's; None in the paper preset = task horizon)"""
+    deterministic: bool = False
+    """act with the most probable mixture mode instead of sampling (the paper sampled)"""
+    workers: int = 2
+    """processes collecting demonstrations"""
+    threads: int = 2
+    """torch threads for proposals, training and evaluation"""
+    seed: int = 7
+    """training seed (the paper's)"""
+    rpn_weights: str | None = None
+    """sim-RPN state dict to propose with (default: the shipped weights)"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """argparse from the dataclass: field docstrings become --help (CleanRL uses tyro for this)."""
+    import argparse
+
+    source = inspect.getsource(Args)
+    body = ast.parse(source).body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+        ):
+            docs[node.target.id] = str(nxt.value.value)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", help=docs.get(f.name))
+        else:
+            kind = {"str": str, "str | None": str, "int | None": int, "int": int}.get(str(f.type), str)
+            doc = docs.get(f.name, "")
+            doc = doc if "default" in doc else f"{doc} (default: {f.default})"
+            parser.add_argument(flag, type=kind, default=f.default, help=doc)
+    return Args(**vars(parser.parse_args(argv)))
+
+
+def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title: str) -> None:
+    """A small loss-vs-step plot drawn with cv2 (matplotlib is not a dependency)."""
+    w, h, m = 640, 400, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    ys = np.asarray(list(losses) + list(ckpt_losses), float)
+    lo, hi = (float(ys.min()), float(ys.max())) if ys.size else (0.0, 1.0)
+    hi = hi if hi > lo else lo + 1.0
+    x_max = max(max(steps, default=1), 1)
+
+    def px(s, v):
+        return int(m + (w - 2 * m) * s / x_max), int(h - m - (h - 2 * m) * (v - lo) / (hi - lo))
+
+    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    # a running mean makes the noisy per-batch loss readable
+    win = max(1, min(25, len(losses) // 5))
+    smooth = np.convolve(losses, np.ones(win) / win, mode="valid")
+    pts = np.array([px(s, v) for s, v in zip(steps[len(steps) - len(smooth) :], smooth)], np.int32)
+    cv2.polylines(img, [pts], False, (200, 100, 0), 2)
+    for s, v in zip(ckpt_steps, ckpt_losses):
+        cv2.circle(img, px(s, v), 4, (0, 0, 220), -1)
+    cv2.putText(img, title, (m, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+    for v in (lo, hi):
+        cv2.putText(img, f"{v:.2f}", (2, px(0, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.putText(
+        img, f"step {x_max:.0f}", (w - m - 60, h - m + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
+    )
+    cv2.putText(img, "blue: train NLL (smoothed)  red: eval-mode selection loss", (m, h - 10),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("bc_sorting")
+    torch.set_num_threads(args.threads)
+    out = Path(args.out_dir) / ("quick" if args.quick else args.preset)
+    out.mkdir(parents=True, exist_ok=True)
+    overrides = {
+        k: v for k, v in {"total_steps": args.total_steps, "eval_horizon": args.eval_horizon}.items() if v
+    }
+    cfg = get_preset("quick" if args.quick else args.preset, task="sorting", seed=args.seed, **overrides)
+    n_demos = args.demos or cfg.num_demos or 100
+    n_eval = args.eval_episodes or cfg.eval_episodes
+    times: dict[str, float] = {}
+
+    # ---- 1. demonstrations (scripted expert; resumable)
+    t0 = time.perf_counter()
+    data = out / f"sorting_{cfg.image_size}px_{n_demos}demos.hdf5"
+    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=cfg.image_size, seed=0)
+    times["collect_s"] = time.perf_counter() - t0
+
+    # ---- 2. proposals from the shipped sim-pretrained RPN (skips demos that already have them)
+    t0 = time.perf_counter()
+    weights = Path(args.rpn_weights) if args.rpn_weights else DEFAULT_WEIGHTS
+    k = cfg.num_proposals
+    proposer = pretrained_proposals(cfg.image_size, k, path=weights)  # upsamples frames below 128 px
+    propose_dataset(data, proposer, source="sim_rpn", k=k, progress=True)
+    times["propose_s"] = time.perf_counter() - t0
+
+    # ---- 3. train VIOLA (or load the model a previous run saved)
+    t0 = time.perf_counter()
+    model_path = out / "model.pt"
+    if model_path.exists():
+        model = VIOLA.load(model_path)
+        log.info("reusing %s", model_path)
+    else:
+        model = VIOLA("sorting", data, cfg, log_dir=out / "runs", exp_name="viola")
+        model.learn(resume=True)  # continues an interrupted run from runs/viola/checkpoints/last.pt
+        model.save(model_path)
+    model.proposal_module = ProposalModule(proposer.configure(k=k))
+    times["train_s"] = time.perf_counter() - t0
+    last = torch.load(out / "runs/viola/checkpoints/last.pt", weights_only=True)
+    curve = last["curve"]
+    learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
+                       out / "learning_curve.png", f"VIOLA Sorting ({'quick' if args.quick else args.preset})")  # fmt: skip
+
+    # ---- 4. evaluate on the fixed Canonical initial states (5 zero-motion steps, then the policy)
+    t0 = time.perf_counter()
+    eval_path = out / "eval.json"
+    key = {"model_mtime": os.path.getmtime(model_path), "episodes": n_eval, "horizon": cfg.eval_horizon,
+           "deterministic": args.deterministic, "variant": args.variant}  # fmt: skip
+    cached = json.loads(eval_path.read_text()) if eval_path.exists() else {}
+    if cached.get("key") == key:
+        result = cached["result"]
+        log.info("reusing %s", eval_path)
+    else:
+        env = viola_envs.make_task("sorting", variant=args.variant, image_size=cfg.image_size)
+        scenes = initial_states.load("sorting", args.variant).run(0)
+        res = evaluate_policy(model, env, n_eval, deterministic=args.deterministic, initial_states=scenes,
+                              horizon=cfg.eval_horizon, video_path=out / "rollout.mp4", progress_bar=True)  # fmt: skip
+        result = res.to_dict()
+        eval_path.write_text(json.dumps({"key": key, "result": result}, indent=2))
+    times["eval_s"] = time.perf_counter() - t0
+
+    # ---- 5. report
+    summary = {
+        "task": "sorting",
+        "variant": args.variant,
+        "quick": args.quick,
+        "note": "quick smoke run: the success rate is not meaningful" if args.quick else "",
+        "success_rate": result["success_rate"],
+        "n_episodes": result["n_episodes"],
+        "mean_episode_length": result["mean_episode_length"],
+        "eval_horizon": cfg.eval_horizon,
+        "best_selection_loss": float(last["best_loss"]),
+        "best_step": int(last["best_step"]),
+        "train_config": cfg.to_dict(),
+        "n_demos": n_demos,
+        "times_s": times,
+        "torch_threads": args.threads,
+    }
+    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    tag = " (quick smoke run: not meaningful)" if args.quick else ""
+    print(
+        f"Sorting/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes{tag}"
+    )
+    print(
+        f"results: {out / 'results.json'}  curve: {out / 'learning_curve.png'}  video: {out / 'rollout.mp4'}"
+    )
+    print("stage times (s): " + ", ".join(f"{k}={v:.0f}" for k, v in times.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

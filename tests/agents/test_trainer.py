@@ -1,0 +1,140 @@
+"""Trainer machinery: exact resume, RNG state round trip, atomic checkpoints, presets, schedules."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from viola_rl.agents.presets import PRESETS, TrainConfig, get_preset
+from viola_rl.agents.trainer import Trainer, atomic_save, get_rng_state, seeded, set_rng_state
+from viola_rl.agents.viola import VIOLA
+
+from .test_viola import make_dataset
+
+
+def test_rng_state_round_trip_through_weights_only(tmp_path):
+    gen = torch.Generator().manual_seed(3)
+    torch.rand(1), np.random.rand(), random.random(), torch.rand(1, generator=gen)
+    atomic_save(get_rng_state([gen]), tmp_path / "rng.pt")
+    expected = (
+        torch.rand(3),
+        np.random.rand(3),
+        [random.random() for _ in range(3)],
+        torch.rand(2, generator=gen),
+    )
+    set_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True), [gen])
+    got = (
+        torch.rand(3),
+        np.random.rand(3),
+        [random.random() for _ in range(3)],
+        torch.rand(2, generator=gen),
+    )
+    assert torch.equal(expected[0], got[0]) and np.array_equal(expected[1], got[1])
+    assert expected[2] == got[2] and torch.equal(expected[3], got[3])
+    assert not list(tmp_path.glob(".*tmp*"))  # the temporary file was renamed away
+
+
+def test_seeded_restores_the_outer_streams():
+    torch.manual_seed(0)
+    ref = torch.rand(2)
+    torch.manual_seed(0)
+    with seeded(5):
+        a = torch.rand(4)
+    with seeded(5):
+        b = torch.rand(4)
+    assert torch.equal(a, b) and torch.equal(torch.rand(2), ref)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    torch.set_num_threads(1)
+    data = make_dataset(tmp_path / "syn.hdf5")
+    kw = dict(total_steps=4, checkpoint_every=2, history=2, logger=None)
+    full = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="full", **kw)
+    full.learn(progress_bar=False)
+    # same run, interrupted after step 2 (last.pt was written at the step-2 checkpoint) ...
+    part = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
+    part.learn(progress_bar=False, callback=lambda trainer, m: trainer.step < 2)
+    assert part.trainer.step == 2
+    # ... then a fresh process-like start resumes it
+    resumed = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
+    resumed.learn(progress_bar=False, resume=True)
+    assert resumed.trainer.step == 4
+    assert resumed.trainer.curve["loss"] == full.trainer.curve["loss"]
+    for (k, a), b in zip(
+        full.trainer.policy.state_dict().items(), resumed.trainer.policy.state_dict().values()
+    ):
+        assert torch.equal(a, b), k
+    last_full = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=True)
+    last_res = torch.load(tmp_path / "part/checkpoints/last.pt", weights_only=True)
+    assert last_full["scheduler"]["last_epoch"] == last_res["scheduler"]["last_epoch"] == 4
+    assert last_full["config"] == last_res["config"]
+
+
+def test_trainer_schedule_and_clip():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 1)
+
+    class Loss(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = net
+
+        def forward(self, td):
+            from tensordict import TensorDict
+
+            return TensorDict({"loss_mse": ((self.net(td["x"]) - td["y"]) ** 2).mean() * 1e3}, [])
+
+    def sample():
+        from tensordict import TensorDict
+
+        x = torch.randn(4, 3)
+        return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [4])
+
+    cfg = TrainConfig(
+        total_steps=10, lr=1e-2, lr_min=1e-4, grad_clip=0.5, checkpoint_every=5, channels_last=False
+    )
+    trainer = Trainer(net, Loss(), sample, cfg, steps_per_epoch=5)
+    lrs = []
+    trainer.fit(progress_bar=False, callback=lambda t, m: lrs.append(m["train/lr"]) or None)
+    assert lrs[0] == pytest.approx(1e-2) and lrs[-1] < lrs[0] and min(lrs) >= 1e-4
+    assert trainer.curve["ckpt_step"] == [5.0, 10.0]
+    restarts = Trainer(net, Loss(), sample, cfg.replace(lr_schedule="cosine_restarts"), steps_per_epoch=5)
+    lrs.clear()
+    restarts.fit(progress_bar=False, callback=lambda t, m: lrs.append(m["train/lr"]) or None)
+    assert lrs[5] == pytest.approx(1e-2)  # restarted after one epoch
+
+
+def test_presets():
+    assert set(PRESETS) == {"paper", "cpu", "quick"}
+    paper = get_preset("paper")
+    assert (paper.image_size, paper.num_proposals, paper.history, paper.batch_size) == (128, 20, 10, 16)
+    assert (paper.lr, paper.weight_decay, paper.grad_clip, paper.seed) == (1e-4, 1e-4, 10.0, 7)
+    assert get_preset("paper", task="kitchen").grad_clip == 0.1
+    assert get_preset("paper", task="kitchen", grad_clip=1.0).grad_clip == 1.0
+    assert TrainConfig.from_dict(paper.to_dict()) == paper
+    with pytest.raises(TypeError, match="lerning_rate"):
+        get_preset("cpu", lerning_rate=1)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        get_preset("cpu", lr_schedule="linear")
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_preset("gpu")
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("precision", ["auto", "fp16"])
+def test_cuda_amp_training(tmp_path, precision):
+    """bf16 autocast (auto) and fp16 + grad scaler on CUDA: finite, decreasing loss; resume state round trip."""
+    if not torch.cuda.is_available():
+        pytest.fail("the gpu marker needs a CUDA device")
+    data = make_dataset(tmp_path / "syn.hdf5")
+    agent = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="gpu", logger=None, device="cuda",
+                  precision=precision, total_steps=12, checkpoint_every=6, lr=3e-3)  # fmt: skip
+    agent.learn(progress_bar=False)
+    losses = agent.trainer.curve["loss"]
+    assert all(np.isfinite(losses)) and np.mean(losses[-3:]) < np.mean(losses[:3])
+    assert agent.trainer.scaler.is_enabled() == (precision == "fp16")
+    state = torch.load(tmp_path / "gpu/checkpoints/last.pt", weights_only=True)
+    assert "cuda" in state["rng"]

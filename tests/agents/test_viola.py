@@ -1,0 +1,149 @@
+"""The VIOLA agent: learning on a tiny synthetic dataset, predict's cached history, save/load, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from viola_rl.agents.viola import VIOLA
+from viola_rl.data.hdf5 import load_demos, write_synthetic
+
+SIZE, K, T = 32, 4, 3
+TARGET = np.array([0.5, -0.3, 0.2, 1.0], np.float32)
+
+
+def make_dataset(path: Path) -> Path:
+    """Random images, constant expert action: a policy can only lower its NLL by learning it."""
+    write_synthetic(path, [14, 16], image_size=SIZE, num_proposals=K, action_dim=4, seed=0)
+    with h5py.File(path, "a") as f:
+        for name in f["data"]:
+            act = f["data"][name]["actions"]
+            noise = np.random.default_rng(0).normal(0, 0.02, act.shape).astype(np.float32)
+            act[...] = np.clip(TARGET + noise, -1, 1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("data") / "syn.hdf5")
+
+
+@pytest.fixture(scope="module")
+def agent(dataset, tmp_path_factory) -> VIOLA:
+    """An untrained agent (acting tests do not need trained weights)."""
+    return make_agent(dataset, tmp_path_factory.mktemp("runs"))
+
+
+def make_agent(dataset: Path, tmp: Path, **kw) -> VIOLA:
+    torch.set_num_threads(1)
+    kw.setdefault("total_steps", 4)
+    return VIOLA(None, dataset, "quick", log_dir=tmp, exp_name="run", logger="csv", history=T, **kw)
+
+
+def frame(demos: TensorDict, i: int) -> dict[str, torch.Tensor]:
+    keys = [
+        "agentview_image",
+        "robot0_eye_in_hand_image",
+        "robot0_joint_pos",
+        "robot0_gripper_qpos",
+        "proposals",
+    ]
+    return {k: demos[k][i] for k in keys}
+
+
+def test_learn_lowers_the_loss(dataset, tmp_path):
+    agent = make_agent(dataset, tmp_path, total_steps=12, checkpoint_every=4, lr=3e-3)
+    agent.learn(progress_bar=False)
+    losses = agent.trainer.curve["loss"]
+    assert len(losses) == 12
+    assert np.mean(losses[-3:]) < np.mean(losses[:3]) - 1.0
+    # the checkpoint kept is the lowest selection loss, and it is what the policy now holds
+    assert agent.trainer.best_loss == min(agent.trainer.curve["ckpt_loss"])
+    best = torch.load(tmp_path / "run/checkpoints/best.pt", weights_only=True)
+    for k, v in agent.policy.state_dict().items():
+        assert torch.equal(v.cpu(), best["policy"][k])
+    scalars = tmp_path / "run/scalars"
+    assert (scalars / "train/loss_bc.csv").exists() and (scalars / "train/lr.csv").exists()
+    assert (scalars / "charts/predictions_per_s.csv").exists()
+
+
+def test_predict_cache_matches_batched_forward(dataset, agent):
+    demos = load_demos(dataset)[:6]
+    for start in (True, False):  # fresh internal state, then an explicit episode_start
+        if start:
+            agent.reset()
+        actions = [
+            agent.predict(frame(demos, i), episode_start=(i == 0), deterministic=True)[0] for i in range(6)
+        ]
+        for i in (1, 5):  # a partial window (left-padded, masked) and a full one after the cache rolled
+            idx = [max(0, j) for j in range(i - T + 1, i + 1)]
+            window = demos[idx].unsqueeze(0)
+            window["mask"] = torch.tensor([[j >= 0 for j in range(i - T + 1, i + 1)]])
+            expected = agent.action_distribution(window).deterministic_sample[0, -1].numpy()
+            np.testing.assert_allclose(actions[i], expected, atol=1e-5)
+
+
+def test_predict_batched_over_envs_and_layouts(dataset, agent):
+    demos = load_demos(dataset)
+    one = {k: v.numpy() for k, v in frame(demos, 0).items()}
+    hwc = dict(one, agentview_image=one["agentview_image"].transpose(1, 2, 0))
+    a_chw, _ = agent.predict(one, state=None, episode_start=True, deterministic=True)
+    a_hwc, _ = agent.predict(hwc, episode_start=True, deterministic=True)
+    np.testing.assert_allclose(a_chw, a_hwc, atol=1e-6)
+    batch = TensorDict({k: torch.as_tensor(np.stack([v, v])) for k, v in one.items()}, batch_size=[2])
+    actions, state = agent.predict(batch, deterministic=True)
+    assert actions.shape == (2, 4) and state.n_envs == 2
+    np.testing.assert_allclose(actions[0], a_chw, atol=1e-5)
+
+
+def test_save_load_same_actions(dataset, agent, tmp_path):
+    obs = frame(load_demos(dataset), 3)
+    path = agent.save(tmp_path / "model.pt")
+    loaded = VIOLA.load(path)
+    torch.manual_seed(123)
+    a1 = [agent.predict(obs, episode_start=i == 0)[0] for i in range(3)]
+    torch.manual_seed(123)
+    a2 = [loaded.predict(obs, episode_start=i == 0)[0] for i in range(3)]
+    np.testing.assert_array_equal(np.stack(a1), np.stack(a2))
+    assert loaded.policy_config == agent.policy_config
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda o: o.pop("robot0_joint_pos"), "robot0_joint_pos"),
+        (
+            lambda o: o.update(agentview_image=np.zeros((3, 16, 16), np.uint8)),
+            r"agentview_image.*\(3, 32, 32\)",
+        ),
+        (lambda o: o.update(robot0_eye_in_hand_image=np.zeros((3, 32, 32), np.float32)), "uint8"),
+        (lambda o: o.update(proposals=np.zeros((K + 1, 4), np.float32)), r"proposals.*\(4, 4\)"),
+        (lambda o: o.update(robot0_gripper_qpos=np.zeros(3)), r"robot0_gripper_qpos.*\(2,\)"),
+    ],
+)
+def test_predict_bad_input(dataset, agent, change, match):
+    obs = {k: v.numpy() for k, v in frame(load_demos(dataset), 0).items()}
+    change(obs)
+    with pytest.raises((KeyError, ValueError, TypeError), match=match):
+        agent.predict(obs)
+
+
+def test_unknown_hyperparameter_is_named(dataset, tmp_path):
+    with pytest.raises(TypeError, match="learning_rate"):
+        make_agent(dataset, tmp_path, learning_rate=1e-3)
+
+
+def test_train_main_cli(dataset, tmp_path, capsys):
+    from viola_rl.agents.viola import train_main
+
+    argv = ["--dataset", str(dataset), "--preset", "quick", "--total-steps", "2", "--log-dir", str(tmp_path)]
+    argv += ["--exp-name", "cli", "--logger", "none", "--no-progress", "--set", "history=2", "lr=0.001"]
+    assert train_main(argv) == 0
+    loaded = VIOLA.load(tmp_path / "cli/model.pt")
+    assert loaded.config.history == 2 and loaded.config.lr == 1e-3 and loaded.config.total_steps == 2
+    assert "saved" in capsys.readouterr().out

@@ -1,0 +1,133 @@
+"""Parallel resumable evaluation: results file, resume after an interruption (in-process and a real kill)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viola_rl.evaluation import parallel
+from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, method_label, model_record, summarize
+
+from ._helpers import make_agent
+
+HORIZON = 3
+
+
+def _episode(variant: str, run: int, episode: int, success: bool) -> dict:
+    return {"variant": variant, "run": run, "episode": episode, "success": success, "length": 5}
+
+
+def test_results_file_cuts_torn_line_and_refuses_other_models(tmp_path):
+    path = tmp_path / "r.jsonl"
+    rf = ResultsFile(path)
+    rf.start({"task": "sorting", "model_sha256": "abc"})
+    rf.add(_episode("canonical", 0, 0, True))
+    with open(path, "a") as f:
+        f.write('{"type": "episode", "variant": "canonical", "ru')  # killed mid-write
+    again = ResultsFile(path)
+    assert again.done() == {("canonical", 0, 0)}
+    assert path.read_text().endswith("\n") and len(path.read_text().splitlines()) == 2
+    again.start({"task": "sorting", "model_sha256": "abc"})  # same model: fine
+    with pytest.raises(ValueError, match="model_sha256"):
+        ResultsFile(path).start({"task": "sorting", "model_sha256": "other"})
+
+
+def test_summary_is_mean_and_std_over_runs():
+    eps = [_episode("canonical", 0, e, e < 3) for e in range(4)] + [
+        _episode("canonical", 1, e, e < 1) for e in range(4)
+    ]
+    eps += [_episode("placement", 0, 0, True)]
+    s = summarize(eps)["variants"]
+    assert s["canonical"]["runs"] == {"0": 0.75, "1": 0.25}
+    assert s["canonical"]["success_mean"] == pytest.approx(0.5)
+    assert s["canonical"]["success_std"] == pytest.approx(0.25)
+    assert s["placement"]["success_mean"] == 1.0 and s["placement"]["success_std"] == 0.0
+
+
+def test_method_labels_and_record(tmp_path):
+    assert method_label("bc_rnn", {}) == "BC-RNN"
+    assert method_label("viola", {"temporal_code": False, "random_erasing": False}) == (
+        "VIOLA -temporal_code -random_erasing"
+    )
+    rec = model_record(make_agent(None, tmp_path, "bc"))
+    assert (
+        rec["method"] == "BC" and rec["ablation"]["random_erasing"] is False
+    )  # BC is trained without erasing
+    rec = model_record(make_agent(None, tmp_path, "viola", region_position=False))
+    assert rec["ablation"] == {"temporal_window": True, "temporal_code": True, "region_visual": True,
+                               "region_position": False, "random_erasing": True}  # fmt: skip
+    assert rec["method"] == "VIOLA -region_position"
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_interrupted_evaluation_resumes_without_loss_or_duplicates(tmp_path, monkeypatch):
+    agent = make_agent(None, tmp_path)
+    path = tmp_path / "res.jsonl"
+    original_add = ResultsFile.add
+    calls = {"n": 0}
+
+    def add_then_die(self, record):
+        original_add(self, record)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise _Interrupt
+
+    monkeypatch.setattr(ResultsFile, "add", add_then_die)
+    with pytest.raises(_Interrupt):
+        evaluate_parallel(
+            agent, "sorting", ["canonical"], [0, 1], 2, results_path=path, num_workers=1, horizon=HORIZON
+        )
+    monkeypatch.setattr(ResultsFile, "add", original_add)
+    assert len(ResultsFile(path).episodes) == 2
+    summary = evaluate_parallel(
+        agent, "sorting", ["canonical"], [0, 1], 2, results_path=path, num_workers=1, horizon=HORIZON
+    )
+    rf = ResultsFile(path)
+    keys = [(r["run"], r["episode"]) for r in rf.episodes]
+    assert sorted(keys) == [(0, 0), (0, 1), (1, 0), (1, 1)]  # every episode exactly once
+    # the second call played only the two missing episodes: warm-up + horizon steps each (no success)
+    assert summary["timing"]["canonical"]["env_steps"] == 2 * (parallel.WARMUP_STEPS + HORIZON)
+    assert all(r["length"] == HORIZON and r["horizon"] == HORIZON for r in rf.episodes)
+    assert summary["variants"]["canonical"]["episodes_per_run"] == {"0": 2, "1": 2}
+    assert json.loads(path.with_suffix(".summary.json").read_text())["method"] == "VIOLA"
+    # nothing left: a third call plays nothing
+    again = evaluate_parallel(agent, "sorting", ["canonical"], [0, 1], 2, results_path=path, num_workers=1)
+    assert again["timing"] == {} and len(ResultsFile(path).episodes) == 4
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_with_two_workers(tmp_path):
+    """A real kill of `viola-rl eval` with 2 worker processes, then the same command again."""
+    agent = make_agent(None, tmp_path)
+    model = agent.save(tmp_path / "model.pt")
+    res = tmp_path / "res.jsonl"
+    cmd = [sys.executable, "-m", "viola_rl.evaluation.parallel", str(model), "--task", "sorting", "--runs", "0",
+           "--episodes", "6", "--workers", "2", "--horizon", "4", "--results", str(res), "--no-progress"]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    deadline = time.time() + 240
+    while time.time() < deadline and (not res.exists() or len(res.read_text().splitlines()) < 3):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the evaluator and its env workers
+    proc.wait()
+    n_before = len(ResultsFile(res).episodes)
+    assert 1 <= n_before < 6, "kill came too late or too early to test resuming"
+    subprocess.run(
+        cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300
+    )
+    episodes = [r["episode"] for r in ResultsFile(res).episodes]
+    assert sorted(episodes) == list(range(6))
+    assert np.all([r["length"] == 4 for r in ResultsFile(res).episodes])

@@ -1,0 +1,46 @@
+"""Table 1 from results files: methods as columns, task x variant rows, mean +- std over runs; bar chart."""
+
+from __future__ import annotations
+
+import cv2
+
+from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl.evaluation.tables import collect, markdown_table, tables_main
+
+
+def _write(path, method, task, outcomes):
+    rf = ResultsFile(path)
+    rf.start({"task": task, "method": method, "model_sha256": method})
+    for (variant, run), successes in outcomes.items():
+        for e, s in enumerate(successes):
+            rf.add(
+                {
+                    "variant": variant,
+                    "run": run,
+                    "episode": e,
+                    "success": s,
+                    "length": 3,
+                    "model_sha256": method,
+                }
+            )
+
+
+def test_table_and_chart(tmp_path):
+    _write(tmp_path / "viola_run0.jsonl", "VIOLA", "sorting", {("canonical", 0): [1, 1, 1, 0]})
+    _write(tmp_path / "viola_run1.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 1, 0, 0]})  # merged
+    _write(
+        tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 0): [0, 0, 0, 1], ("placement", 0): [0] * 4}
+    )
+    cells, methods = collect([tmp_path])
+    assert methods == ["BC", "VIOLA"]  # paper order
+    assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"0": 0.75, "1": 0.5}
+    table = markdown_table(cells, methods)
+    lines = table.splitlines()
+    assert lines[0] == "| Task | Variant | BC | VIOLA |"
+    assert lines[2] == "| Sorting | Canonical | 25.0 ± 0.0 | **62.5 ± 12.5** |"
+    assert lines[3] == "| Sorting | Placement | 0.0 ± 0.0 | - |"
+    md, png = tmp_path / "t.md", tmp_path / "t.png"
+    assert tables_main([str(tmp_path), "--md", str(md), "--png", str(png)]) == 0
+    assert md.read_text() == table
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 300 and img.shape[2] == 3

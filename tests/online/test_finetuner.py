@@ -1,0 +1,80 @@
+"""OnlineFinetuner on the real Sorting env (32 px, horizon 10, one in-process collector worker)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from viola_rl.agents.online import OnlineFinetuner
+from viola_rl.agents.viola import VIOLA
+from viola_rl.data.hdf5 import write_synthetic
+from viola_rl.modules.encoder import ObjectCentricEncoder
+from viola_rl.modules.policies import find_module
+
+TINY = dict(policy="patch", image_size=32, history=3, embed_dim=16, num_layers=1, num_heads=2, head_dim=8,
+            ff_dim=32, mlp_dims=(32,), patch_grid=2)  # fmt: skip
+ONLINE = dict(num_workers=1, frames_per_batch=8, batch_size=16, hidden=(32, 32), horizon=10, utd=0.5)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("d") / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
+
+
+def _bc() -> VIOLA:
+    torch.manual_seed(0)
+    return VIOLA("sorting", None, preset="quick", logger=None, **TINY)
+
+
+def test_encoder_is_shared_with_the_bc_actor(demos):
+    bc = _bc()
+    ft = OnlineFinetuner(bc, dataset=demos, finetune_encoder=True, **ONLINE)
+    enc = find_module(bc.policy, ObjectCentricEncoder)
+    assert ft.encoder is enc and ft.make_policy().encoder is enc
+    assert ft.loss.feature_network.encoder is enc
+    assert ft.bc_proposal.module.head is bc.head
+    bc_ids = {id(p) for p in bc.policy.parameters()}
+    assert {id(p) for p in ft.encoder.parameters()} <= bc_ids
+    enc_opt = {id(p) for g in ft.optimizers["encoder"].param_groups for p in g["params"]}
+    assert (
+        enc_opt
+        and enc_opt <= bc_ids
+        and ft.optimizers["encoder"].param_groups[0]["lr"] == ft.config.encoder_lr
+    )
+    frozen = OnlineFinetuner(bc, dataset=demos, **ONLINE)
+    assert (
+        not any(p.requires_grad for p in frozen.encoder.parameters()) and "encoder" not in frozen.optimizers
+    )
+
+
+@pytest.mark.slow  # ~90 s: real env steps, two agent builds
+def test_learn_updates_critic_then_kill_and_resume_restores_buffer(demos, tmp_path):
+    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    assert ft.load_demos() == 21 and len(ft.demo_buffer) == 21
+    critic0 = ft.loss.qvalue_network_params.clone()
+
+    class Killed(Exception):
+        pass
+
+    def kill(agent, metrics):
+        if agent.frames >= 16:
+            raise Killed
+
+    with pytest.raises(Killed):
+        ft.learn(40, progress_bar=False, callback=kill, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
+    assert ft.frames == 16 and ft.updates == 8 and ft.episodes >= 1
+    moved = (ft.loss.qvalue_network_params - critic0).abs().sum().values(True, True)
+    assert sum(float(d.detach()) for d in moved) > 0
+    online = ft.replay.online_buffer
+    saved = online[: len(online)].clone()
+
+    ft2 = OnlineFinetuner.load(tmp_path / "ck")
+    assert ft2.frames == 16 and ft2.updates == 8
+    assert len(ft2.demo_buffer) == 21 and len(ft2.replay.online_buffer) == len(online)
+    restored = ft2.replay.online_buffer[: len(online)]
+    torch.testing.assert_close(restored["viola", "embedding"], saved["viola", "embedding"])
+    torch.testing.assert_close(ft2.loss.qvalue_network_params["module", "out", "weight"],
+                               ft.loss.qvalue_network_params["module", "out", "weight"])  # fmt: skip
+    ft2.learn(24, progress_bar=False)
+    assert ft2.frames == 24 and ft2.updates == 12
+    assert len(ft2.replay.online_buffer) >= len(online)

@@ -1,0 +1,41 @@
+from __future__ import annotations
+
+import math
+
+import torch
+
+from viola_rl.proposals.recall import admissible, recall_at_k, recall_counts
+
+
+def test_recall_hand_made_case():
+    # image 0: GT A=[0,0,10,10], B=[20,20,40,40]; image 1: GT C=[50,50,60,70] (+ one invalid slot)
+    gt = torch.tensor(
+        [
+            [[0, 0, 10, 10], [20, 20, 40, 40], [0, 0, 0, 0]],
+            [[50, 50, 60, 70], [0, 0, 0, 0], [1, 1, 5, 5]],
+        ],
+        dtype=torch.float32,
+    )
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    props = torch.tensor(
+        [
+            # rank 1 hits B (IoU 1), rank 2 overlaps A with IoU 0.25 (miss), rank 3 hits A with IoU 0.81
+            [[20, 20, 40, 40], [0, 0, 5, 5], [0, 0, 9, 9]],
+            # rank 1 misses, rank 2 hits C with IoU exactly 0.5 (counts), rank 3 duplicate
+            [[100, 100, 110, 110], [50, 50, 60, 60], [50, 50, 60, 60]],
+        ],
+        dtype=torch.float32,
+    )
+    hits, total = recall_counts(props, gt, valid, ks=(1, 2, 3))
+    assert total == 3
+    assert hits.tolist() == [1, 2, 3]
+    r = recall_at_k(props, gt, valid, ks=(1, 2, 3))
+    assert r == {1: 1 / 3, 2: 2 / 3, 3: 1.0}
+
+
+def test_recall_without_ground_truth_is_nan_and_admissible_filter():
+    r = recall_at_k(torch.zeros(1, 2, 4), torch.zeros(1, 1, 4), torch.zeros(1, 1, dtype=torch.bool), ks=(1,))
+    assert math.isnan(r[1])
+    gt = torch.tensor([[[0, 0, 4, 4], [0, 0, 10, 10], [0, 0, 64, 64]]], dtype=torch.float32)
+    ok = admissible(gt, torch.ones(1, 3, dtype=torch.bool), (128, 128))
+    assert ok.tolist() == [[False, True, False]]

@@ -1,0 +1,57 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, SimRPN, load_pretrained_rpn
+
+
+def test_sim_rpn_shapes_and_training_losses():
+    torch.manual_seed(0)
+    model = SimRPN().configure(k=10)
+    model.eval()
+    boxes, scores = model(torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8))
+    assert boxes.shape == (2, 10, 4) and scores.shape == (2, 10)
+    assert (boxes >= 0).all() and (boxes <= 64).all()
+    assert (scores[:, :-1] >= scores[:, 1:]).all()  # sorted by score
+    model.train()
+    targets = [
+        {"boxes": torch.tensor([[5.0, 5.0, 25.0, 30.0]])},
+        {"boxes": torch.tensor([[30.0, 30.0, 60.0, 50.0]])},
+    ]
+    losses = model.losses(torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8), targets)
+    assert set(losses) == {"loss_objectness", "loss_rpn_box_reg"}
+    total = sum(losses.values())
+    total.backward()
+    assert torch.isfinite(total)
+    assert model.backbone.body[0][0].weight.grad.abs().sum() > 0
+
+
+def test_checkpoint_round_trip_with_card(tmp_path):
+    torch.manual_seed(1)
+    model = SimRPN(width=16, channels=32, anchor_sizes=(8, 16), aspect_ratios=(1.0,)).eval()
+    path = tmp_path / "rpn.pt"
+    torch.save(model.state_dict(), path)
+    (tmp_path / "rpn.json").write_text(json.dumps({"model_config": model.config}))
+    loaded = load_pretrained_rpn(path)
+    assert not loaded.training
+    x = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
+    b0, s0 = model(x)
+    b1, s1 = loaded(x)
+    assert torch.equal(b0, b1) and torch.equal(s0, s1)
+
+
+def test_missing_weights_error_says_what_to_do(tmp_path):
+    with pytest.raises(FileNotFoundError, match="rpn pretrain"):
+        load_pretrained_rpn(tmp_path / "nope.pt")
+
+
+def test_shipped_weights_load_and_propose():
+    assert DEFAULT_WEIGHTS.exists(), "shipped weights missing: run `viola-rl rpn pretrain`"
+    card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert "command" in card and "seed" in card and "training_data" in card
+    model = load_pretrained_rpn()
+    boxes, scores = model(torch.randint(0, 256, (1, 3, 128, 128), dtype=torch.uint8))
+    assert boxes.shape == (1, 20, 4) and scores.shape == (1, 20)

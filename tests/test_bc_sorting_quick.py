@@ -1,0 +1,41 @@
+"""The example script end to end in --quick mode (collect, propose, train, evaluate, outputs, re-run reuse)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "bc_sorting.py"
+
+
+def _load_example():
+    spec = importlib.util.spec_from_file_location("bc_sorting", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_bc_sorting_quick(tmp_path):
+    example = _load_example()
+    argv = ["--quick", "--out-dir", str(tmp_path), "--workers", "1", "--threads", "1"]
+    assert example.main(argv) == 0
+    out = tmp_path / "quick"
+    results = json.loads((out / "results.json").read_text())
+    assert results["quick"] and "not meaningful" in results["note"]
+    assert results["n_episodes"] == 2 and 0.0 <= results["success_rate"] <= 1.0
+    assert set(results["times_s"]) == {"collect_s", "propose_s", "train_s", "eval_s"}
+    for name in ("learning_curve.png", "rollout.mp4", "model.pt"):
+        assert (out / name).stat().st_size > 0, name
+    # a re-run reuses the demos, the model and the evaluation
+    mtime = (out / "model.pt").stat().st_mtime
+    assert example.main(argv) == 0
+    assert (out / "model.pt").stat().st_mtime == mtime
+    again = json.loads((out / "results.json").read_text())
+    assert again["success_rate"] == results["success_rate"]
+    assert again["times_s"]["train_s"] < results["times_s"]["train_s"]

@@ -1,0 +1,38 @@
+"""viola_rl: object-centric visuomotor imitation learning (VIOLA) on TorchRL, with online fine-tuning.
+
+Public names are imported lazily so that ``import viola_rl`` stays cheap:
+
+- :class:`viola_rl.VIOLA` -- the stable-baselines-style agent (``learn``, ``predict``, ``save``, ``load``).
+- :func:`viola_rl.evaluate_policy` -- closed-loop success rate on fixed initial states.
+- :class:`viola_rl.OnlineFinetuner` -- IBRL online fine-tuning of a trained VIOLA policy (or filtered BC).
+- :func:`viola_rl.make_env` -- a robosuite task as a TorchRL ``EnvBase``.
+
+The robosuite tasks themselves live in the ``viola_envs`` package (the repository's ``envs/`` folder).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "VIOLA": "viola_rl.agents.viola",
+    "OnlineFinetuner": "viola_rl.agents.online",
+    "evaluate_policy": "viola_rl.evaluation.rollout",
+    "make_env": "viola_rl.envs",
+    "ViolaEnv": "viola_rl.envs",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'viola_rl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,3 @@
+from viola_rl.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,691 @@
+"""Online fine-tuning of a trained VIOLA policy: IBRL (RL on top of the frozen BC policy) and filtered BC.
+
+::
+
+    bc = VIOLA.load("runs/bc_sorting/viola.pt")
+    ft = OnlineFinetuner(bc, "sorting", dataset="demos.hdf5", method="ibrl")
+    ft.learn(total_frames=20_000)
+    ft.save("runs/ft")                        # weights, optimisers, counters AND the replay buffers
+    ft = OnlineFinetuner.load("runs/ft")      # ... and ft.learn(...) continues
+
+The RL actor and twin critics read the BC policy's own encoder (the same module object): with the default
+frozen encoder every step's embedding is computed once, while acting or when the demos are loaded, and the
+replay buffer stores embeddings, so an update is a few small MLPs. ``finetune_encoder=True`` stores each
+transition's window of per-frame tokens instead and trains the encoder's temporal transformer with the critic
+loss (its own learning rate); the CNN trunks stay frozen (their outputs are what is cached).
+
+Data: TorchRL collectors (``Collector``, or ``MultiSyncCollector`` with ``num_workers > 1``) over
+``viola_rl.envs.make_env`` + ``InitTracker``; complete episodes are turned into n-step transitions (own code,
+see :func:`episode_transitions`) and written to an ``OfflineToOnlineReplayBuffer`` whose offline part holds
+the demonstrations. The filtered-BC baseline clones demos + successful online episodes with the same
+acting budget and update-to-data ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
+from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import SoftUpdate
+
+from viola_rl.agents.trainer import atomic_save, get_rng_state, set_rng_state
+from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
+from viola_rl.modules.gmm import GMM, GMMHead
+from viola_rl.modules.online import (
+    FRAME_TOKENS_KEY,
+    IBRLPolicy,
+    IBRLSelector,
+    make_bc_proposal,
+    make_critic,
+    make_rl_actor,
+)
+from viola_rl.objectives.bc import ViolaBCLoss
+from viola_rl.objectives.ibrl import IBRLLoss
+
+__all__ = ["OnlineConfig", "OnlineFinetuner", "episode_transitions", "finetune_main", "make_collector_env"]
+
+log = logging.getLogger(__name__)
+FORMAT = "viola_rl.online/1"
+WINDOW_KEY, WINDOW_MASK_KEY = ("viola", "window"), ("viola", "window_mask")
+
+
+@dataclass
+class OnlineConfig:
+    """Settings of online fine-tuning; the defaults are IBRL's published ones (see /work/shared/ONLINE.md)."""
+
+    method: Literal["ibrl", "filtered_bc"] = "ibrl"
+    variant: str = "canonical"
+    horizon: int | None = None
+    """Episode length while collecting (None: the task's evaluation horizon)."""
+    num_workers: int = 2
+    """Collector processes (1: in-process ``Collector``)."""
+    frames_per_batch: int = 100
+    """Env steps per collector batch (over all workers); updates run after each batch."""
+    utd: float = 0.5
+    """Gradient updates per env step (IBRL pixel: 0.5)."""
+    learning_starts: int = 0
+    """Env steps before the first update (the demos are in the buffer from the start)."""
+    batch_size: int = 256
+    n_step: int = 3
+    gamma: float = 0.99
+    tau: float = 0.01
+    sigma: float = 0.1
+    """Exploration std on the RL proposal, and the target/actor smoothing std."""
+    noise_clip: float = 0.3
+    actor_dropout: float = 0.5
+    hidden: tuple[int, ...] = (1024, 1024)
+    lr: float = 1e-4
+    """Adam learning rate of the actor, the critics and (filtered BC) the BC head."""
+    finetune_encoder: bool = False
+    encoder_lr: float = 1e-4
+    bootstrap: Literal["ibrl", "ibrl_soft"] = "ibrl"
+    soft_beta: float = 10.0
+    offline_fraction: float = 0.5
+    """Share of each batch drawn from the demonstrations."""
+    online_capacity: int = 200_000
+    num_demos: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in ("ibrl", "filtered_bc"):
+            raise ValueError(f"method must be 'ibrl' or 'filtered_bc', got {self.method!r}")
+        if self.bootstrap not in ("ibrl", "ibrl_soft"):
+            raise ValueError(f"bootstrap must be 'ibrl' or 'ibrl_soft', got {self.bootstrap!r}")
+        for name in ("num_workers", "frames_per_batch", "batch_size", "n_step", "online_capacity"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"OnlineConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.utd < 0 or not 0 < self.offline_fraction < 1 or not 0 < self.gamma <= 1:
+            raise ValueError(
+                f"need utd >= 0, 0 < offline_fraction < 1, 0 < gamma <= 1; got {self.utd}, "
+                f"{self.offline_fraction}, {self.gamma}"
+            )
+        self.hidden = tuple(int(h) for h in self.hidden)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+def make_collector_env(
+    task: str, variant: str, image_size: int, horizon: int | None, seed: int, proprio_keys: Sequence[str]
+):
+    """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history).
+    Module-level so ``functools.partial`` of it pickles into collector workers."""
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from viola_rl.envs import make_env
+
+    kwargs = {} if horizon is None else {"horizon": horizon}
+    env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed, **kwargs)
+    return TransformedEnv(env, InitTracker())
+
+
+# ------------------------------------------------------------------------------------------ transitions
+def _windows(tokens: torch.Tensor, history: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L, T, N, D) windows ending at each frame and their (L, T) masks (False before the first frame)."""
+    idx = torch.arange(tokens.shape[0])[:, None] - (history - 1) + torch.arange(history)[None]
+    mask = idx >= 0
+    return tokens[idx.clamp_min(0)] * mask[..., None, None], mask
+
+
+@torch.no_grad()
+def _embed(encoder: ObjectCentricEncoder, windows: torch.Tensor, mask: torch.Tensor, chunk: int = 256):
+    return torch.cat(
+        [
+            encoder.aggregate(windows[i : i + chunk], mask[i : i + chunk])
+            for i in range(0, len(windows), chunk)
+        ]
+    )
+
+
+def episode_transitions(
+    tokens: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    terminated: bool,
+    *,
+    encoder: ObjectCentricEncoder,
+    history: int,
+    n_step: int = 3,
+    gamma: float = 0.99,
+    store: Literal["embedding", "tokens"] = "embedding",
+) -> TensorDict:
+    """n-step transitions (L,) of one complete episode.
+
+    Args:
+        tokens: (L + 1, N_tok, D) per-frame tokens of the L observations and the final next observation.
+        actions: (L, A); rewards: (L,) (sparse 1 on success).
+        terminated: the episode ended in success (no bootstrap past its end); else it was cut by the
+            horizon and the last transitions bootstrap from the final next observation.
+
+    Step t gets ``("next", "reward")`` = sum_{j<k} gamma^j r_{t+j} with k = min(n, L - t), the features of
+    observation t + k under ``"next"``, ``steps_to_next_obs`` = k (the loss discounts by gamma^k) and
+    ``("next", "terminated")`` = terminated and t + k == L. (Own code rather than ``MultiStepTransform``:
+    the episode is complete here, and its features need the whole episode anyway.)
+    """
+    length = actions.shape[0]
+    if tokens.shape[0] != length + 1 or rewards.reshape(-1).shape[0] != length:
+        raise ValueError(
+            f"need tokens (L+1, ...), actions (L, A), rewards (L,); got {tokens.shape[0]}, {length}"
+        )
+    t = torch.arange(length)
+    k = (length - t).clamp_max(n_step)
+    r = torch.cat([rewards.reshape(-1).float(), torch.zeros(n_step)])
+    ret = sum(gamma**j * r[t + j] * (j < k) for j in range(n_step))
+    nxt = t + k
+    end = nxt == length
+    windows, mask = _windows(tokens, history)
+    if store == "embedding":
+        emb = _embed(encoder, windows, mask)
+        obs, next_obs = {EMBEDDING_KEY: emb[:length]}, {EMBEDDING_KEY: emb[nxt]}
+    else:
+        w = windows.to(torch.bfloat16)
+        obs = {WINDOW_KEY: w[:length], WINDOW_MASK_KEY: mask[:length]}
+        next_obs = {WINDOW_KEY: w[nxt], WINDOW_MASK_KEY: mask[nxt]}
+    td = TensorDict({**obs, "action": actions.float(), "steps_to_next_obs": k[:, None]}, [length])
+    td["next"] = TensorDict(
+        {
+            **next_obs,
+            "reward": ret[:, None].float(),
+            "done": end[:, None],
+            "terminated": (end & bool(terminated))[:, None],
+        },
+        [length],
+    )
+    return td
+
+
+class _WindowEmbedding(TensorDictModuleBase):
+    """The encoder's temporal transformer over stored token windows -> ``("viola", "embedding")``."""
+
+    def __init__(self, encoder: ObjectCentricEncoder) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.in_keys, self.out_keys = [WINDOW_KEY, WINDOW_MASK_KEY], [EMBEDDING_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        window = tensordict.get(WINDOW_KEY).float()
+        tensordict.set(EMBEDDING_KEY, self.encoder.aggregate(window, tensordict.get(WINDOW_MASK_KEY)))
+        return tensordict
+
+
+# ------------------------------------------------------------------------------------------ agent
+class OnlineFinetuner:
+    """IBRL fine-tuning (or the filtered-BC baseline) of a trained :class:`viola_rl.VIOLA` agent.
+
+    Args:
+        bc_agent: the trained VIOLA agent (``policy="viola"`` or ``"patch"``); its encoder is shared, not
+            copied, and its GMM head is the IL proposal.
+        task: the task to collect on (default: the agent's).
+        dataset: robomimic HDF5 with the demonstrations (and ``obs/proposals``) for the offline buffer.
+        config: an :class:`OnlineConfig`, or pass its fields as keyword arguments.
+    """
+
+    def __init__(
+        self,
+        bc_agent: Any,
+        task: str | None = None,
+        dataset: str | os.PathLike | None = None,
+        config: OnlineConfig | None = None,
+        **overrides: Any,
+    ) -> None:
+        self.config = dataclasses.replace(config or OnlineConfig(), **overrides)
+        cfg = self.config
+        self.bc = bc_agent
+        self.task = task or bc_agent.task
+        self.dataset = None if dataset is None else Path(dataset)
+        if bc_agent.encoder is None:
+            raise ValueError(
+                "OnlineFinetuner needs a VIOLA/patch agent (it reads the object-centric encoder)"
+            )
+        self.encoder: ObjectCentricEncoder = bc_agent.encoder
+        self.bc_head: GMMHead = bc_agent.head
+        pc = bc_agent.policy_config
+        self.history, self.store = pc.history, ("tokens" if cfg.finetune_encoder else "embedding")
+        torch.manual_seed(cfg.seed)
+        self.actor = make_rl_actor(pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout)
+        critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
+        self.bc_proposal = make_bc_proposal(bc_agent.policy)
+        feature = _WindowEmbedding(self.encoder) if cfg.finetune_encoder else None
+        self.loss = IBRLLoss(
+            self.actor, critic, self.bc_proposal, bounds=(-1.0, 1.0), policy_noise=cfg.sigma,
+            noise_clip=cfg.noise_clip, bootstrap=cfg.bootstrap, soft_beta=cfg.soft_beta, feature_network=feature,
+        )  # fmt: skip
+        self.loss.make_value_estimator(gamma=cfg.gamma)
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        beta = None if cfg.bootstrap == "ibrl" else cfg.soft_beta
+        self.selector = IBRLSelector(
+            [critic.module.__class__(pc.embed_dim, pc.action_dim, cfg.hidden) for _ in range(2)], beta
+        )
+        self._sync_selector()
+        self.bc_loss = ViolaBCLoss(_head_actor(self.bc_head, pc.action_dim, feature))
+        self.bc_loss.set_keys(mask=None)
+        self.optimizers = self._make_optimizers()
+        self.encoder.requires_grad_(cfg.finetune_encoder)
+        self.encoder.eval()
+        self.frames, self.updates, self.episodes = 0, 0, 0
+        self._update_debt = 0.0
+        self.curve: dict[str, list[float]] = {"frames": [], "success": [], "episode_length": []}
+        self._make_buffers()
+        self._demos_loaded = False
+        self._proposal_module = None
+        self._eval_policy: IBRLPolicy | None = None
+
+    # -------------------------------------------------------------- construction
+    def _make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        cfg = self.config
+        opts: dict[str, torch.optim.Optimizer] = {}
+        if cfg.method == "ibrl":
+            opts["actor"] = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
+            opts["critic"] = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=cfg.lr)
+        else:
+            opts["bc"] = torch.optim.Adam(self.bc_head.parameters(), lr=cfg.lr)
+        if cfg.finetune_encoder:
+            params = (
+                [*self.encoder.net.transformer.parameters(), *self.encoder.net.temporal.parameters()]
+                if (self.encoder.net.temporal is not None)
+                else list(self.encoder.net.transformer.parameters())
+            )
+            opts["encoder"] = torch.optim.Adam(params, lr=cfg.encoder_lr)
+        return opts
+
+    def _make_buffers(self, demo_capacity: int = 1) -> None:
+        """The demo buffer (sized to the demos) and two mixes of it with online data: all episodes (IBRL)
+        and successful episodes only (filtered BC)."""
+        cfg = self.config
+        self._demo_capacity = int(demo_capacity)
+        self.demo_buffer = ReplayBuffer(
+            storage=LazyTensorStorage(self._demo_capacity), batch_size=cfg.batch_size
+        )
+        self.replay, self.success_replay = (
+            OfflineToOnlineReplayBuffer(
+                self.demo_buffer,
+                online_storage=LazyTensorStorage(cfg.online_capacity),
+                offline_fraction=cfg.offline_fraction,
+                batch_size=cfg.batch_size,
+            )  # fmt: skip
+            for _ in range(2)
+        )
+
+    def _sync_selector(self) -> None:
+        """Copy the TARGET critic's weights into the acting selector (IBRL scores proposals with it)."""
+        target = self.loss.target_qvalue_network_params
+        for i, head in enumerate(self.selector.critics):
+            TensorDict.from_module(head).data.update_(target[i]["module"].data)
+
+    @property
+    def proposal_module(self) -> nn.Module | None:
+        if not self.encoder.uses_proposals:
+            return None
+        if self._proposal_module is None:
+            if self.bc.proposal_module is None:
+                from viola_rl.proposals.base import ProposalModule
+                from viola_rl.proposals.rpn import load_pretrained_rpn
+
+                k = self.bc.policy_config.num_proposals
+                self.bc.proposal_module = ProposalModule(load_pretrained_rpn().configure(k=k))
+            self._proposal_module = self.bc.proposal_module
+        return self._proposal_module
+
+    def make_policy(self, explore: bool = True) -> IBRLPolicy:
+        """The acting policy (shares every module with this agent)."""
+        mode = "ibrl" if self.config.method == "ibrl" else "bc"
+        return IBRLPolicy(
+            self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
+            sigma=self.config.sigma, mode=mode, explore=explore, proposal_module=self.proposal_module,
+        )  # fmt: skip
+
+    # -------------------------------------------------------------- data
+    @torch.no_grad()
+    def _frame_tokens(self, obs: TensorDictBase) -> torch.Tensor:
+        if self.encoder.uses_proposals and "proposals" not in obs.keys():
+            obs = obs.clone(False)
+            obs.set("proposals", self.proposal_module(obs.select("agentview_image")).get("proposals"))
+        return torch.cat([self.encoder.encode_frames(obs[i : i + 64]) for i in range(0, obs.shape[0], 64)])
+
+    def load_demos(self, dataset: str | os.PathLike | None = None) -> int:
+        """Encode the demonstrations once and fill the offline buffer; returns the transitions added."""
+        from viola_rl.data.hdf5 import iter_demos
+
+        path = Path(dataset) if dataset is not None else self.dataset
+        if path is None:
+            raise ValueError(
+                "no demonstrations: OnlineFinetuner(..., dataset='demos.hdf5') or load_demos(path)"
+            )
+        k = self.bc.policy_config.num_proposals
+        keys = ["agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos"]
+        keys += ["proposals"] if self.encoder.uses_proposals else []
+        if len(self.replay.online_buffer) or len(self.success_replay.online_buffer):
+            raise RuntimeError(
+                "load_demos() must run before online data is collected (it rebuilds the buffers)"
+            )
+        parts = []
+        for i, (_, demo) in enumerate(iter_demos(path, keys)):
+            if self.config.num_demos is not None and i >= self.config.num_demos:
+                break
+            if "proposals" in demo.keys():
+                demo.set("proposals", demo.get("proposals")[:, :k].contiguous())
+            tokens = self._frame_tokens(demo)
+            reward = torch.zeros(demo.shape[0])
+            reward[-1] = 1.0  # demos end in success; sparse reward as online
+            tokens = torch.cat([tokens, tokens[-1:]])  # the demo ends in success: its next obs is never used
+            parts.append(self._transitions(tokens, demo.get("action"), reward, True))
+        demos = torch.cat(parts)
+        added = demos.shape[0]
+        self._make_buffers(added)
+        self.demo_buffer.extend(demos)
+        self._demos_loaded = True
+        log.info("loaded %d demo transitions from %s", added, path)
+        return added
+
+    def _transitions(self, tokens, actions, rewards, terminated: bool) -> TensorDict:  # noqa: ANN001
+        cfg = self.config
+        return episode_transitions(
+            tokens, actions, rewards, terminated, encoder=self.encoder, history=self.history,
+            n_step=cfg.n_step, gamma=cfg.gamma, store=self.store,
+        )  # fmt: skip
+
+    def _finish_episode(self, steps: TensorDictBase) -> None:
+        """Add one complete collected episode (its rows in time order) to the buffers."""
+        last = steps[-1]
+        terminated = bool(last.get(("next", "terminated")).any())
+        final = steps[-1:].get("next").select(*self.encoder.in_keys, strict=False)
+        final_tokens = self._frame_tokens(final) if not terminated else steps[-1:].get(FRAME_TOKENS_KEY)
+        tokens = torch.cat([steps.get(FRAME_TOKENS_KEY), final_tokens])
+        td = self._transitions(
+            tokens, steps.get("action"), steps.get(("next", "reward")).reshape(-1), terminated
+        )
+        self.replay.extend(td)
+        if terminated:
+            self.success_replay.extend(td)
+        self.episodes += 1
+        self.curve["frames"].append(float(self.frames))
+        self.curve["success"].append(float(terminated))
+        self.curve["episode_length"].append(float(steps.shape[0]))
+
+    def _ingest(self, batch: TensorDictBase, pending: dict[int, list[TensorDictBase]]) -> int:
+        """Split a collector batch into per-trajectory pieces; finished episodes go to the buffers."""
+        keep = ["action", FRAME_TOKENS_KEY, ("collector", "traj_ids"), ("next", "reward"), ("next", "done"),
+                ("next", "terminated"), *[("next", k) for k in self.encoder.in_keys if k != "proposals"]]  # fmt: skip
+        rows = batch.select(*keep, strict=False).reshape(-1)
+        ids = rows.get(("collector", "traj_ids")).reshape(-1)
+        done = rows.get(("next", "done")).reshape(-1)
+        start = 0
+        for i in range(len(rows)):
+            if i + 1 == len(rows) or ids[i + 1] != ids[i] or done[i]:
+                tid = int(ids[i])
+                pending.setdefault(tid, []).append(rows[start : i + 1])
+                if done[i]:
+                    self._finish_episode(torch.cat(pending.pop(tid)))
+                start = i + 1
+        return len(rows)
+
+    # -------------------------------------------------------------- updates
+    def update(self) -> dict[str, float]:
+        """One gradient update (IBRL: critic + actor + Polyak; filtered BC: one BC step)."""
+        if self.config.method == "ibrl":
+            batch = self.replay.sample()
+            out = self.loss(batch)
+            total = out["loss_qvalue"] + out["loss_actor"]
+            metrics = {
+                k: float(out[k].detach().mean()) for k in ("loss_qvalue", "loss_actor", "bc_chosen_frac")
+            }
+        else:
+            batch = self.success_replay.sample()
+            out = self.bc_loss(batch)
+            total = out["loss_bc"]
+            metrics = {"loss_bc": float(total.detach())}
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.optimizers.values():
+            opt.step()
+        if self.config.method == "ibrl":
+            self.target_updater.step()
+            self._sync_selector()
+        self.updates += 1
+        return metrics
+
+    def _make_collector(self, policy: IBRLPolicy, total_frames: int):
+        from torchrl.collectors import Collector, MultiSyncCollector
+
+        cfg, pc = self.config, self.bc.policy_config
+        fns = [
+            functools.partial(make_collector_env, self.task, cfg.variant, pc.image_size, cfg.horizon,
+                              cfg.seed + 1000 * self.episodes + w, ("robot0_joint_pos", "robot0_gripper_qpos"))
+            for w in range(cfg.num_workers)
+        ]  # fmt: skip
+        if cfg.num_workers == 1:
+            return Collector(fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames)
+        return MultiSyncCollector(
+            fns, policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, num_threads=1
+        )
+
+    def learn(
+        self,
+        total_frames: int,
+        callback: Callable[[OnlineFinetuner, dict[str, float]], bool | None] | None = None,
+        progress_bar: bool = True,
+        *,
+        checkpoint_dir: str | os.PathLike | None = None,
+        checkpoint_every: int | None = None,
+    ) -> OnlineFinetuner:
+        """Collect and update until ``self.frames`` reaches ``total_frames`` (counted over resumes).
+
+        ``callback(self, metrics)`` runs after each collector batch; returning False stops. With
+        ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames.
+        """
+        from tqdm.auto import tqdm
+
+        if not self._demos_loaded and self.dataset is not None:
+            self.load_demos()
+        remaining = total_frames - self.frames
+        if remaining <= 0:
+            return self
+        policy = self.make_policy(explore=True)
+        collector = self._make_collector(policy, remaining)
+        bar = tqdm(
+            total=total_frames, initial=self.frames, disable=not progress_bar, desc="finetune", unit="frame"
+        )
+        pending: dict[int, list[TensorDictBase]] = {}
+        last_ckpt, metrics = self.frames, {}
+        try:
+            for batch in collector:
+                n = self._ingest(batch, pending)
+                self.frames += n
+                bar.update(n)
+                if self.frames >= self.config.learning_starts:
+                    self._update_debt += self.config.utd * n
+                    while self._update_debt >= 1:
+                        metrics = self.update()
+                        self._update_debt -= 1
+                    collector.update_policy_weights_()
+                metrics = {**metrics, "frames": float(self.frames), "episodes": float(self.episodes)}
+                if self.curve["success"]:
+                    metrics["success_last20"] = float(np.mean(self.curve["success"][-20:]))
+                bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items() if k != "frames"})
+                if checkpoint_dir is not None and self.frames - last_ckpt >= (checkpoint_every or 1):
+                    self.save(checkpoint_dir)
+                    last_ckpt = self.frames
+                if callback is not None and callback(self, metrics) is False:
+                    break
+        finally:
+            bar.close()
+            collector.shutdown()
+        return self
+
+    # -------------------------------------------------------------- acting
+    @torch.no_grad()
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, None]:
+        """Actions for one or N envs (numpy obs as :meth:`viola_rl.VIOLA.predict` takes them).
+
+        IBRL: the greedy choice between the BC proposal and the RL actor's mean (``deterministic``: no
+        exploration noise). Filtered BC: the BC policy (sampled unless ``deterministic``). The token history
+        is kept internally and restarted where ``episode_start`` is True.
+        """
+        if self._eval_policy is None:
+            self._eval_policy = self.make_policy(explore=False)
+        pol = self._eval_policy
+        pol.explore = not deterministic if self.config.method == "filtered_bc" else False
+        td = self.bc.prepare_observation(observation)
+        n = td.shape[0]
+        starts = torch.ones(n, dtype=torch.bool) if episode_start is None else torch.as_tensor(
+            np.asarray(episode_start, dtype=bool).reshape(-1)
+        ).expand(n)  # fmt: skip
+        td.set("is_init", starts.clone())
+        self.actor.eval()
+        try:
+            action = pol(td).get("action").cpu().numpy()
+        finally:
+            self.actor.train()
+        single = np.ndim(np.asarray(observation["agentview_image"])) == 3
+        return (action[0] if single else action), None
+
+    # -------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "config": self.config.to_dict(),
+            "task": self.task,
+            "dataset": None if self.dataset is None else str(self.dataset),
+            "loss": self.loss.state_dict(),
+            "bc_head": self.bc_head.state_dict(),
+            "encoder": self.encoder.state_dict(),
+            "optimizers": {k: v.state_dict() for k, v in self.optimizers.items()},
+            "counters": {
+                "frames": self.frames,
+                "updates": self.updates,
+                "episodes": self.episodes,
+                "update_debt": self._update_debt,
+                "demos_loaded": self._demos_loaded,
+                "demo_capacity": self._demo_capacity,
+            },  # fmt: skip
+            "curve": {k: list(v) for k, v in self.curve.items()},
+            "rng": get_rng_state(),
+        }
+
+    def save(self, path: str | os.PathLike, include_buffer: bool = True) -> Path:
+        """Write ``path/`` = ``bc.pt`` (the BC agent), ``online.pt`` (everything else) and ``buffers/``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.bc.save(path / "bc.pt")
+        if include_buffer:
+            tmp = Path(tempfile.mkdtemp(prefix=".buffers.", dir=path))
+            for name, rb in (("demos", self.demo_buffer), ("online", self.replay.online_buffer),
+                             ("success", self.success_replay.online_buffer)):  # fmt: skip
+                if len(rb):
+                    rb.dumps(tmp / name)
+            old = path / "buffers"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(tmp, old)
+        atomic_save(self.state_dict(), path / "online.pt")
+        (path / "config.json").write_text(json.dumps(self.config.to_dict(), indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, bc_agent: Any = None, **overrides: Any) -> OnlineFinetuner:
+        """Rebuild from :meth:`save` (buffers included); ``learn`` then continues from the saved frame count."""
+        from viola_rl.agents.viola import VIOLA
+
+        path = Path(path)
+        state = torch.load(path / "online.pt", map_location="cpu", weights_only=True)
+        if state.get("format") != FORMAT:
+            raise ValueError(f"{path}/online.pt is not an OnlineFinetuner checkpoint ({FORMAT!r})")
+        bc = bc_agent if bc_agent is not None else VIOLA.load(path / "bc.pt")
+        cfg = OnlineConfig(**{**state["config"], **overrides})
+        ft = cls(bc, state["task"], state["dataset"], cfg)
+        ft.load_state_dict(state)
+        ft._make_buffers(int(state["counters"]["demo_capacity"]))
+        for name, rb in (("demos", ft.demo_buffer), ("online", ft.replay.online_buffer),
+                         ("success", ft.success_replay.online_buffer)):  # fmt: skip
+            if (path / "buffers" / name).exists():
+                rb.loads(path / "buffers" / name)
+        return ft
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.bc_head.load_state_dict(state["bc_head"])
+        self.encoder.load_state_dict(state["encoder"])
+        for k, opt in self.optimizers.items():
+            opt.load_state_dict(state["optimizers"][k])
+        c = state["counters"]
+        self.frames, self.updates, self.episodes = int(c["frames"]), int(c["updates"]), int(c["episodes"])
+        self._update_debt, self._demos_loaded = float(c["update_debt"]), bool(c["demos_loaded"])
+        self.curve = {k: list(v) for k, v in state["curve"].items()}
+        set_rng_state(state["rng"])
+        self._sync_selector()
+
+
+def _head_actor(head: GMMHead, action_dim: int, feature: TensorDictModuleBase | None) -> ProbabilisticActor:
+    """The BC head as a ProbabilisticActor on stored features (for the filtered-BC loss)."""
+    from tensordict.nn import InteractionType, TensorDictSequential
+    from torchrl.data import Bounded
+
+    mods: list[TensorDictModuleBase] = [] if feature is None else [feature]
+    mods.append(TensorDictModule(head, in_keys=[EMBEDDING_KEY], out_keys=["loc", "scale", "logits"]))
+    return ProbabilisticActor(
+        TensorDictSequential(*mods), in_keys=["loc", "scale", "logits"], out_keys=["action"],
+        spec=Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,)),
+        distribution_class=GMM, default_interaction_type=InteractionType.RANDOM,
+    )  # fmt: skip
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="viola-rl finetune", description="Online fine-tuning (IBRL / filtered BC)"
+    )
+    p.add_argument("checkpoint", help="a VIOLA.save() file (bc.pt) or an OnlineFinetuner.save() directory")
+    p.add_argument("--dataset", help="robomimic HDF5 demos (with obs/proposals) for the offline buffer")
+    p.add_argument("--frames", type=int, required=True, help="total env steps (counted over resumes)")
+    p.add_argument("--out", default="runs/finetune", help="checkpoint directory (saved with the buffers)")
+    p.add_argument("--checkpoint-every", type=int, default=5000)
+    for f in dataclasses.fields(OnlineConfig):
+        if f.name not in ("hidden",):
+            kind = (lambda v: v.lower() in ("1", "true", "yes")) if f.type in ("bool",) else None
+            p.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None)
+    return p
+
+
+def finetune_main(argv: Sequence[str] | None = None) -> int:
+    """CLI: ``viola-rl finetune CHECKPOINT --dataset demos.hdf5 --frames 20000 [--method filtered_bc]``."""
+    from viola_rl.agents.viola import VIOLA
+
+    args = _parser().parse_args(argv)
+    types = {f.name: f.type for f in dataclasses.fields(OnlineConfig)}
+    overrides = {}
+    for name, value in vars(args).items():
+        if name in types and value is not None:
+            t = types[name]
+            overrides[name] = (
+                int(value) if t in ("int", "int | None") else float(value) if t == "float" else value
+            )
+    src = Path(args.checkpoint)
+    if src.is_dir():
+        ft = OnlineFinetuner.load(src, **overrides)
+    else:
+        ft = OnlineFinetuner(VIOLA.load(src), dataset=args.dataset, **overrides)
+    ft.learn(args.frames, checkpoint_dir=args.out, checkpoint_every=args.checkpoint_every)
+    ft.save(args.out)
+    logging.getLogger(__name__).info("saved %s after %d frames", args.out, ft.frames)
+    return 0

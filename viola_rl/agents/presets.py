@@ -1,0 +1,205 @@
+"""Training presets: the paper's settings, a CPU-sized variant, and a smoke-test variant.
+
+A preset is a :class:`TrainConfig`. ``get_preset(name, task=..., **overrides)`` returns a validated copy;
+unknown override names raise ``TypeError`` listing the valid ones.
+
+Why the ``cpu`` preset is sized the way it is (2-core x86 machine with AVX-512/AMX-bf16, no GPU). The
+whole of ``examples/bc_sorting.py`` (collect demos + proposals + train + evaluate 50 episodes) must finish in
+60 minutes from an empty cache:
+
+* Training step, batch 16, measured with ``torch.set_num_threads(1)`` in the same conditions (a shared
+  machine at load ~10, so absolute times are ~5x the idle ones): 128 px / K 20 / T 10 (paper) 10.7 s;
+  64 px / K 10 / T 5 (this preset) 1.46 s, i.e. 7.3x cheaper. On an idle machine the paper size is ~2.0 s
+  (STACK.md), so this preset is ~0.3 s/step: 2500 steps ~ 12-15 minutes.
+* Evaluation is bound by the simulator: ~55 ms per step for two rendered cameras at any resolution, plus
+  ~25-45 ms per policy step, so 50 episodes cost up to ~30 minutes if every episode runs to the horizon;
+  hence ``eval_horizon=400`` (the scripted Sorting demos measured 319-328 steps; the paper's 1000-step
+  horizon would not fit). Collection (30 demos, 2 workers) and proposals take ~5-7 minutes.
+* ``image_size=64``: the two ResNet-18 trunks dominate a step and scale with pixels; the proposal stage
+  upsamples to the RPN's 128 px (see the example). ``num_proposals=10``: the paper's recall curve is flat
+  after K=10 (69 % vs 77 % at K=40) while attention cost grows with (K + 5) * T tokens. ``history=5``: half
+  the window halves the CNN and attention cost per sample and still spans 0.25 s at 20 Hz.
+* ``num_demos=30``: about 9k frames, ~4 passes of batch-16 windows in 2500 steps.
+* The CNN trunks run under bf16 autocast with channels-last (``PolicyConfig.cnn_autocast``): 2.2x faster
+  forward+backward at batch 160 on this CPU (STACK.md). Do not run 2 torch threads on a loaded machine:
+  with other processes competing, 2 threads were ~80x slower than 1 here (OpenMP spinning).
+
+The ``paper`` preset keeps every number from the paper and the authors' configuration (128 px, K=20, history
+10, 100 demos, 50 epochs, cosine restarted every epoch, checkpoint every 5 epochs); it is GPU-sized.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+__all__ = ["TrainConfig", "PRESETS", "get_preset", "LONG_HORIZON_TASKS"]
+
+#: tasks trained with the small gradient-norm clip (0.1) in the paper's configuration.
+LONG_HORIZON_TASKS = ("kitchen",)
+
+Schedule = Literal["cosine", "cosine_restarts", "constant"]
+Precision = Literal["auto", "bf16", "fp16", "fp32"]
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of one training run. Plain values only, so it round-trips through JSON."""
+
+    policy: Literal["viola", "bc", "bc_rnn", "patch"] = "viola"
+    """Which actor to build (`viola_rl.modules` builders)."""
+    image_size: int = 128
+    """Side of the square camera images (both cameras)."""
+    num_proposals: int = 20
+    """K, region proposals per frame."""
+    history: int = 10
+    """Window length T (H + 1 steps) seen by the transformer."""
+    num_demos: int | None = None
+    """Use the first N training demos of the dataset (None: all)."""
+    batch_size: int = 16
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    lr_min: float = 1e-6
+    """Floor of the cosine schedule."""
+    lr_schedule: Schedule = "cosine"
+    """"cosine" over the whole run, "cosine_restarts" restarted every epoch (authors' config), "constant"."""
+    grad_clip: float | None = 10.0
+    """Max gradient norm (0.1 for Kitchen); None disables clipping."""
+    epochs: float | None = None
+    """Training length in passes over the windows of the dataset (used when total_steps is None)."""
+    total_steps: int | None = None
+    """Training length in optimiser steps (takes precedence over epochs)."""
+    checkpoint_every: int | None = None
+    """Steps between eval-mode loss passes over the training data (None: every 5 epochs)."""
+    checkpoint_batches: int = 32
+    """Batches in each checkpoint-selection loss pass (fixed windows, same every time)."""
+    log_every: int = 10
+    """Steps between logged scalars."""
+    crop_pad: int = 4
+    """Replicate-pad then random-crop back (pixels); 0 disables."""
+    random_erasing: bool = True
+    """Random erasing on both images (VIOLA and its variants; off for BC / BC-RNN)."""
+    seed: int = 7
+    precision: Precision = "auto"
+    """"auto": on CUDA bf16 autocast (fp16 + grad scaler where bf16 is unsupported); on CPU no outer autocast,
+    the CNN trunks autocast themselves (PolicyConfig.cnn_autocast). "bf16"/"fp16"/"fp32" force it."""
+    channels_last: bool = True
+    """Store conv weights and images channels-last (faster on CPU with bf16)."""
+    compile: bool = False
+    """Wrap the loss module in torch.compile."""
+    device: str = "auto"
+    """"auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:1", ..."""
+    model: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments for `viola_rl.modules.PolicyConfig` (token size, layers, ...)."""
+    eval_horizon: int | None = None
+    """Horizon used by the example's evaluation (None: the task's evaluation horizon)."""
+    eval_episodes: int = 50
+    """Episodes the example evaluates."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "image_size": self.image_size >= 16,
+            "num_proposals": self.num_proposals >= 1,
+            "history": self.history >= 1,
+            "batch_size": self.batch_size >= 1,
+            "lr": self.lr > 0,
+            "weight_decay": self.weight_decay >= 0,
+            "lr_min": 0 <= self.lr_min <= self.lr,
+            "log_every": self.log_every >= 1,
+            "checkpoint_batches": self.checkpoint_batches >= 1,
+            "crop_pad": self.crop_pad >= 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range")
+        choices = {
+            "policy": ("viola", "bc", "bc_rnn", "patch"),
+            "lr_schedule": ("cosine", "cosine_restarts", "constant"),
+            "precision": ("auto", "bf16", "fp16", "fp32"),
+        }
+        for name, valid in choices.items():
+            if getattr(self, name) not in valid:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}; expected one of {valid}")
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ValueError(f"TrainConfig.grad_clip={self.grad_clip!r} must be > 0 or None")
+        if self.total_steps is not None and self.total_steps < 1:
+            raise ValueError(f"TrainConfig.total_steps={self.total_steps!r} must be >= 1")
+        if self.epochs is not None and self.epochs <= 0:
+            raise ValueError(f"TrainConfig.epochs={self.epochs!r} must be > 0")
+        if self.num_demos is not None and self.num_demos < 1:
+            raise ValueError(f"TrainConfig.num_demos={self.num_demos!r} must be >= 1 or None")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
+        if self.total_steps is None and self.epochs is None:
+            raise ValueError("TrainConfig needs total_steps or epochs")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        return cls(**data)
+
+    def replace(self, **overrides: Any) -> TrainConfig:
+        valid = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - valid)
+        if unknown:
+            raise TypeError(f"unknown training setting(s) {unknown}; valid: {sorted(valid)}")
+        return dataclasses.replace(self, **overrides)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # every number from the paper / the authors' configuration (GPU-sized)
+    "paper": TrainConfig(
+        image_size=128,
+        num_proposals=20,
+        history=10,
+        num_demos=100,
+        epochs=50,
+        lr_schedule="cosine_restarts",
+        checkpoint_every=None,  # every 5 epochs
+        eval_episodes=100,
+    ),
+    # sized for a 2-core CPU so examples/bc_sorting.py finishes in 60 minutes (see the module docstring)
+    "cpu": TrainConfig(
+        image_size=64,
+        num_proposals=10,
+        history=5,
+        num_demos=30,
+        total_steps=2500,
+        checkpoint_every=250,
+        checkpoint_batches=16,
+        lr_schedule="cosine",
+        eval_horizon=400,
+        eval_episodes=50,
+    ),
+    # smoke test: the whole pipeline in a few minutes; the success rate means nothing
+    "quick": TrainConfig(
+        image_size=32,
+        num_proposals=4,
+        history=3,
+        num_demos=2,
+        total_steps=6,
+        checkpoint_every=3,
+        checkpoint_batches=2,
+        batch_size=4,
+        log_every=1,
+        eval_horizon=20,
+        eval_episodes=2,
+        model={"num_layers": 1, "mlp_dims": [64, 64], "rnn_hidden": 32, "rnn_layers": 1},
+    ),
+}
+
+
+def get_preset(name: str, *, task: str | None = None, **overrides: Any) -> TrainConfig:
+    """The named preset with task-specific defaults (Kitchen's 0.1 grad clip) and ``overrides`` applied."""
+    if isinstance(name, TrainConfig):
+        config = name
+    elif name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: {sorted(PRESETS)}")
+    else:
+        config = PRESETS[name]
+    if task in LONG_HORIZON_TASKS and "grad_clip" not in overrides:
+        overrides["grad_clip"] = 0.1
+    return config.replace(**overrides)

@@ -1,0 +1,432 @@
+"""Behaviour-cloning training loop: AdamW, cosine schedule, clipping, mixed precision, checkpoints, resume.
+
+The loop is deliberately small and framework-light: batches are TensorDicts of shape (B, T) as the data
+sampler produces them, the objective is any TorchRL ``LossModule`` whose output holds ``loss_*`` entries
+(summed into the training loss), and metrics go through a ``torchrl.record.loggers`` logger.
+
+Checkpoints (``torch.load(path, weights_only=True)`` loads them):
+
+* ``last.pt``: everything needed to resume exactly: policy, optimiser, scheduler and grad-scaler state,
+  torch / CUDA / numpy / Python RNG states (as tensors), step, the selected best weights and its loss,
+  the learning curve, the logger's state and the config as a plain dict.
+* ``best.pt``: the policy weights with the lowest eval-mode loss over the training data (the paper's
+  checkpoint choice), plus the config.
+
+Both are written atomically (temporary file in the same folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import math
+import os
+import random
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from viola_rl.agents.presets import TrainConfig
+
+__all__ = [
+    "Trainer",
+    "get_rng_state",
+    "set_rng_state",
+    "seeded",
+    "atomic_save",
+    "resolve_device",
+    "resolve_precision",
+    "make_logger",
+]
+
+log = logging.getLogger(__name__)
+
+#: a callback gets the trainer and the step's metrics; returning False stops training.
+Callback = Callable[["Trainer", dict[str, float]], "bool | None"]
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device} requested but CUDA is not available; use device='cpu'")
+    return device
+
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype for ``precision`` on ``device`` (None = full fp32)."""
+    if precision == "fp32":
+        return None
+    if precision == "fp16":
+        return torch.float16
+    if precision == "bf16":
+        return torch.bfloat16
+    # auto
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    # CPU: bf16 pays off for the conv trunks only (STACK.md: 2.2x there, nothing for the transformer), and
+    # the encoder autocasts those itself; the transformer and the GMM likelihood stay in fp32.
+    return None
+
+
+def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
+    """Torch, CUDA, numpy, Python and ``generators``' RNG states, all as tensors (weights_only-loadable)."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+        "numpy_meta": torch.tensor([np_state[2], np_state[3]], dtype=torch.int64),
+        "numpy_gauss": torch.tensor([np_state[4]], dtype=torch.float64),
+        "python": torch.tensor([py_version, *py_internal], dtype=torch.int64),
+        "python_gauss": torch.tensor([math.nan if py_gauss is None else py_gauss], dtype=torch.float64),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = list(torch.cuda.get_rng_state_all())
+    state["generators"] = [g.get_state() for g in generators]
+    return state
+
+
+def set_rng_state(state: dict[str, Any], generators: Sequence[torch.Generator] = ()) -> None:
+    """Inverse of :func:`get_rng_state` (``generators`` in the same order)."""
+    torch.set_rng_state(state["torch"])
+    meta = state["numpy_meta"].tolist()
+    np.random.set_state(
+        (
+            "MT19937",
+            state["numpy_keys"].numpy().astype(np.uint32),
+            meta[0],
+            meta[1],
+            float(state["numpy_gauss"]),
+        )
+    )
+    py = state["python"].tolist()
+    gauss = float(state["python_gauss"])
+    random.setstate((py[0], tuple(py[1:]), None if math.isnan(gauss) else gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    saved = state.get("generators", [])
+    if len(saved) != len(generators):
+        raise ValueError(f"checkpoint has {len(saved)} generator states, this run has {len(generators)}")
+    for g, s in zip(generators, saved):
+        g.set_state(s)
+
+
+@contextlib.contextmanager
+def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[None]:
+    """Run a block with every RNG seeded to ``seed``, then put the previous states back."""
+    saved = get_rng_state(generators)
+    try:
+        torch.manual_seed(seed)
+        for g in generators:
+            g.manual_seed(seed)
+        np.random.seed(seed % 2**32)
+        random.seed(seed)
+        yield
+    finally:
+        set_rng_state(saved, generators)
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, then rename (no half-written checkpoints)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def make_logger(kind: str | None, log_dir: str | os.PathLike, exp_name: str, state: dict | None = None):
+    """A ``torchrl.record.loggers`` logger: "csv" (default), "tensorboard", "wandb", or None for none."""
+    from torchrl.record.loggers import get_logger
+
+    if kind in (None, "", "none"):
+        return None
+    if kind == "tensorboard" and importlib_find("tensorboard") is None:
+        raise ImportError("logger='tensorboard' needs TensorBoard: pip install 'viola_rl[tensorboard]'")
+    if kind == "wandb" and importlib_find("wandb") is None:
+        raise ImportError("logger='wandb' needs W&B: pip install 'viola_rl[wandb]'")
+    return get_logger(kind, str(log_dir), exp_name, state_dict=state)
+
+
+def importlib_find(name: str):
+    import importlib.util
+
+    return importlib.util.find_spec(name)
+
+
+def _sum_losses(out: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The sum of the ``loss_*`` entries, and every scalar entry (losses and metrics) for logging."""
+    losses = [v for k, v in out.items() if isinstance(k, str) and k.startswith("loss")]
+    if not losses:
+        raise KeyError(f"the loss module returned no 'loss_*' entries (got keys {list(out.keys())})")
+    total = sum(v.float().mean() for v in losses)
+    scalars = {k: v for k, v in out.items() if isinstance(k, str) and torch.is_tensor(v) and v.numel() == 1}
+    return total, scalars
+
+
+# ----------------------------------------------------------------------------------------------- trainer
+class Trainer:
+    """Trains ``policy`` by minimising ``loss_module`` on batches drawn from ``sample()``.
+
+    Args:
+        policy: the module whose weights are checkpointed (the actor).
+        loss_module: maps a (B, T) batch to a TensorDict with ``loss_*`` entries; holds ``policy``.
+        sample: returns the next training batch (TensorDict, shape (B, T), with ``mask``).
+        config: the run's settings.
+        steps_per_epoch: optimiser steps that make one pass over the dataset's windows.
+        augment: applied to each training batch on the device (not to the checkpoint-selection batches).
+        logger: a ``torchrl.record.loggers`` logger, or None.
+        checkpoint_dir: where ``last.pt`` / ``best.pt`` go; None keeps everything in memory.
+        extra: plain data stored in every checkpoint (e.g. the model config for rebuilding).
+        generators: private ``torch.Generator`` s the sampler or augmentation draw from (their states are
+            checkpointed, and seeded for the checkpoint-selection pass); the global RNGs always are.
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        loss_module: nn.Module,
+        sample: Callable[[], TensorDictBase],
+        config: TrainConfig,
+        *,
+        steps_per_epoch: int,
+        augment: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        logger: Any = None,
+        checkpoint_dir: str | os.PathLike | None = None,
+        extra: dict[str, Any] | None = None,
+        generators: Sequence[torch.Generator] = (),
+    ) -> None:
+        self.config = config
+        self.generators = list(generators)
+        self.device = resolve_device(config.device)
+        self.policy = policy
+        self.loss_module = loss_module.to(self.device)
+        if config.channels_last:
+            self.loss_module.to(memory_format=torch.channels_last)
+        self.sample = sample
+        self.augment = augment
+        self.logger = logger
+        self.checkpoint_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
+        self.extra = dict(extra or {})
+        self.steps_per_epoch = max(1, int(steps_per_epoch))
+        self.total_steps = self._total_steps()
+        self.checkpoint_every = config.checkpoint_every or 5 * self.steps_per_epoch
+        self.autocast_dtype = resolve_precision(config.precision, self.device)
+        params = list(dict.fromkeys(p for p in self.loss_module.parameters() if p.requires_grad))
+        self.optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+        self.scheduler = self._make_scheduler()
+        use_scaler = self.autocast_dtype is torch.float16 and self.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
+        self._forward = torch.compile(self.loss_module) if config.compile else self.loss_module
+        self.step = 0
+        self.best_loss = math.inf
+        self.best_step = -1
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.curve: dict[str, list[float]] = {"step": [], "loss": [], "ckpt_step": [], "ckpt_loss": []}
+
+    # ---- configuration
+    def _total_steps(self) -> int:
+        if self.config.total_steps is not None:
+            return int(self.config.total_steps)
+        return max(1, math.ceil(float(self.config.epochs) * self.steps_per_epoch))
+
+    def _make_scheduler(self) -> torch.optim.lr_scheduler.LRScheduler:
+        cfg = self.config
+        if cfg.lr_schedule == "cosine":
+            return torch.optim.lr_scheduler.CosineAnnealingLR(
+                self.optimizer, T_max=self.total_steps, eta_min=cfg.lr_min
+            )
+        if cfg.lr_schedule == "cosine_restarts":
+            return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+                self.optimizer, T_0=self.steps_per_epoch, eta_min=cfg.lr_min
+            )
+        return torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda _: 1.0)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+
+    # ---- one step
+    def train_step(self) -> dict[str, float]:
+        """One optimiser step on a fresh batch; returns its metrics."""
+        self.loss_module.train()
+        t0 = time.perf_counter()
+        batch = self.sample().to(self.device)
+        if self.augment is not None:
+            batch = self.augment(batch)
+        with self._autocast():
+            out = self._forward(batch)
+        loss, parts = _sum_losses(out)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"training loss is {loss.item()} at step {self.step}; lower lr or grad_clip"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        grad_norm = math.nan
+        if self.config.grad_clip is not None:
+            self.scaler.unscale_(self.optimizer)
+            grad_norm = float(
+                nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"], self.config.grad_clip)
+            )
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.scheduler.step()
+        self.step += 1
+        n_pred = int(batch["mask"].sum()) if "mask" in batch.keys() else batch.numel()
+        dt = max(time.perf_counter() - t0, 1e-9)
+        metrics = {f"train/{k}": float(v.detach().float().mean()) for k, v in parts.items()}
+        metrics.update({"train/loss": float(loss.detach()), "train/lr": lr, "train/grad_norm": grad_norm})
+        metrics["charts/predictions_per_s"] = n_pred / dt
+        return metrics
+
+    # ---- checkpoint selection
+    @torch.no_grad()
+    def selection_loss(self) -> float:
+        """Eval-mode loss averaged over ``checkpoint_batches`` fixed windows of the training data."""
+        was_training = self.loss_module.training
+        self.loss_module.eval()
+        total, count = 0.0, 0
+        try:
+            with seeded(self.config.seed + 1, self.generators):
+                for _ in range(self.config.checkpoint_batches):
+                    batch = self.sample().to(self.device)
+                    with self._autocast():
+                        loss, _ = _sum_losses(self._forward(batch))
+                    total += float(loss)
+                    count += 1
+        finally:
+            self.loss_module.train(was_training)
+        return total / max(count, 1)
+
+    def _select(self) -> float:
+        loss = self.selection_loss()
+        self.curve["ckpt_step"].append(float(self.step))
+        self.curve["ckpt_loss"].append(loss)
+        if loss < self.best_loss:
+            self.best_loss, self.best_step = loss, self.step
+            self.best_state = {
+                k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()
+            }
+            if self.checkpoint_dir is not None:
+                atomic_save(self.best_checkpoint(), self.checkpoint_dir / "best.pt")
+        if self.logger is not None:
+            self.logger.log_scalar("train/selection_loss", loss, step=self.step)
+        log.info(
+            "step %d: selection loss %.4f (best %.4f at %d)", self.step, loss, self.best_loss, self.best_step
+        )
+        return loss
+
+    # ---- the loop
+    def fit(
+        self,
+        total_steps: int | None = None,
+        callback: Callback | None = None,
+        progress_bar: bool = True,
+    ) -> dict[str, Any]:
+        """Train until ``total_steps`` (default: the config's length); resumes from ``self.step``."""
+        from tqdm.auto import tqdm
+
+        end = self.total_steps if total_steps is None else int(total_steps)
+        bar = tqdm(total=end, initial=self.step, disable=not progress_bar, desc="train", unit="step")
+        metrics: dict[str, float] = {}
+        try:
+            while self.step < end:
+                metrics = self.train_step()
+                self.curve["step"].append(float(self.step))
+                self.curve["loss"].append(metrics["train/loss"])
+                if self.logger is not None and (self.step % self.config.log_every == 0 or self.step == end):
+                    for name, value in metrics.items():
+                        if math.isfinite(value):
+                            self.logger.log_scalar(name, value, step=self.step)
+                bar.update(1)
+                bar.set_postfix(
+                    loss=f"{metrics['train/loss']:.3f}",
+                    lr=f"{metrics['train/lr']:.1e}",
+                    pred_s=f"{metrics['charts/predictions_per_s']:.0f}",
+                )
+                if self.step % self.checkpoint_every == 0 or self.step == end:
+                    self._select()
+                    if self.checkpoint_dir is not None:
+                        atomic_save(self.state_dict(), self.checkpoint_dir / "last.pt")
+                if callback is not None and callback(self, metrics) is False:
+                    log.info("callback stopped training at step %d", self.step)
+                    break
+        finally:
+            bar.close()
+        return {"step": self.step, "best_loss": self.best_loss, "best_step": self.best_step, **metrics}
+
+    def load_best_into_policy(self) -> bool:
+        """Put the selected (lowest-loss) weights into the policy; False if none was selected yet."""
+        if self.best_state is None:
+            return False
+        self.policy.load_state_dict(self.best_state)
+        return True
+
+    # ---- state
+    def best_checkpoint(self) -> dict[str, Any]:
+        return {
+            "policy": self.best_state,
+            "config": self.config.to_dict(),
+            "step": self.best_step,
+            "loss": self.best_loss,
+            "extra": copy.deepcopy(self.extra),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything for an exact resume (plain containers and tensors only)."""
+        return {
+            "format": "viola_rl.trainer/1",
+            "policy": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "rng": get_rng_state(self.generators),
+            "step": self.step,
+            "best_loss": self.best_loss,
+            "best_step": self.best_step,
+            "best_state": self.best_state,
+            "curve": copy.deepcopy(self.curve),
+            "config": self.config.to_dict(),
+            "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
+            "extra": copy.deepcopy(self.extra),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("format") != "viola_rl.trainer/1":
+            raise ValueError("not a viola_rl trainer checkpoint (expected a 'last.pt' written by Trainer)")
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        set_rng_state(state["rng"], self.generators)
+        self.step = int(state["step"])
+        self.best_loss = float(state["best_loss"])
+        self.best_step = int(state["best_step"])
+        self.best_state = state["best_state"]
+        self.curve = {k: list(v) for k, v in state["curve"].items()}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        return atomic_save(self.state_dict(), path)
+
+    def resume(self, path: str | os.PathLike) -> None:
+        """Load ``last.pt`` (or any file :meth:`save` wrote) and continue from its step."""
+        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        log.info("resumed from %s at step %d", path, self.step)

@@ -1,0 +1,666 @@
+"""The VIOLA agent: a stable-baselines3-style front door to training and acting.
+
+::
+
+    from viola_rl import VIOLA, evaluate_policy
+    model = VIOLA("sorting", dataset="data/sorting.hdf5", preset="cpu")
+    model.learn()                                   # the preset's length; or total_steps= / epochs=
+    model.save("sorting_viola.pt")
+    model = VIOLA.load("sorting_viola.pt")
+    action, state = model.predict(obs)              # one env, or a batch of envs
+
+Observations for :meth:`VIOLA.predict` are a dict (numpy arrays or torch tensors) or a TensorDict with the
+TorchRL env's keys: ``agentview_image`` and ``robot0_eye_in_hand_image`` uint8, either CHW ``(3, H, W)``
+(TorchRL env, datasets) or HWC ``(H, W, 3)`` (robosuite / ``viola_envs``), ``robot0_joint_pos`` (7,),
+``robot0_gripper_qpos`` (2,), and optionally ``proposals`` (K, 4) XYXY pixels; without ``proposals`` the
+agent runs its proposal module (the shipped sim-pretrained RPN) on the agentview image. A leading batch
+dimension (N environments) is optional on every key. Other keys are ignored.
+
+History: the agent keeps, per environment, the last ``history`` per-step token sets of its encoder, so each
+call encodes only the new frame; ``episode_start`` (bool per env) starts a new history. A new episode's
+window is left-padded with its first frame and masked, exactly as training windows are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from viola_rl.agents.presets import TrainConfig, get_preset
+from viola_rl.agents.trainer import Trainer, atomic_save, make_logger, resolve_device
+from viola_rl.modules import (
+    GMM,
+    BCRNNNet,
+    GMMHead,
+    ImageProprioNet,
+    ObjectCentricEncoder,
+    PolicyConfig,
+    find_module,
+    make_bc_actor,
+    make_bc_rnn_actor,
+    make_patch_actor,
+    make_viola_actor,
+)
+
+__all__ = ["VIOLA", "PolicyState", "train_main", "eval_main"]
+
+log = logging.getLogger(__name__)
+
+IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+PROPRIO_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
+FORMAT = "viola_rl.VIOLA/1"
+_BUILDERS = {
+    "viola": make_viola_actor,
+    "patch": make_patch_actor,
+    "bc": make_bc_actor,
+    "bc_rnn": make_bc_rnn_actor,
+}
+
+
+@dataclass
+class PolicyState:
+    """Per-environment acting memory (what ``predict`` returns as ``state``).
+
+    ``tokens`` (N, T, N_tok, D): the cached per-step encodings of the last T frames (VIOLA / Patch / BC);
+    ``length`` (N,): real frames in the window; ``rnn`` the LSTM state and ``count`` the per-env step count
+    (BC-RNN, reset every ``rnn_horizon`` steps as robomimic does).
+    """
+
+    tokens: torch.Tensor | None = None
+    length: torch.Tensor | None = None
+    rnn: tuple[torch.Tensor, torch.Tensor] | None = None
+    count: torch.Tensor | None = None
+
+    @property
+    def n_envs(self) -> int:
+        ref = self.length if self.length is not None else self.count
+        return 0 if ref is None else int(ref.shape[0])
+
+
+def _split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    model_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    train, model = {}, {}
+    for key, value in hp.items():
+        if key in train_fields:
+            train[key] = value
+        elif key in model_fields:
+            model[key] = value
+        else:
+            raise TypeError(
+                f"unknown hyperparameter {key!r}; training settings: {sorted(train_fields)}; "
+                f"model settings: {sorted(model_fields)}"
+            )
+    return train, model
+
+
+def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
+    """Image size, action/proprio sizes, K and split names of a robomimic HDF5 file."""
+    from viola_rl.data.hdf5 import demo_names, open_dataset
+
+    with open_dataset(path) as f:
+        names = demo_names(f, "train") if "mask" in f and "train" in f["mask"] else demo_names(f)
+        obs = f["data"][names[0]]["obs"]
+        missing = [k for k in (*IMAGE_KEYS, *PROPRIO_KEYS) if k not in obs]
+        if missing:
+            raise KeyError(f"{path}: demos lack observation keys {missing} (have {sorted(obs.keys())})")
+        env_args = json.loads(f["data"].attrs.get("env_args", "{}") or "{}")
+        return {
+            "names": names,
+            "image_size": int(obs[IMAGE_KEYS[0]].shape[1]),
+            "action_dim": int(f["data"][names[0]]["actions"].shape[-1]),
+            "joint_dim": int(obs[PROPRIO_KEYS[0]].shape[-1]),
+            "gripper_dim": int(obs[PROPRIO_KEYS[1]].shape[-1]),
+            "num_proposals": int(obs["proposals"].shape[1]) if "proposals" in obs else None,
+            "task": env_args.get("env_kwargs", {}).get("task"),
+        }
+
+
+class VIOLA:
+    """Object-centric imitation policy (or a baseline: ``policy="bc" | "bc_rnn" | "patch"``).
+
+    Args:
+        env_or_task: a task name (``"sorting"``), a ``viola_envs`` TaskEnv or a ``viola_rl.envs.ViolaEnv``;
+            used for the action size when there is no dataset, and by :meth:`evaluate`. May be None.
+        dataset: robomimic HDF5 path with ``obs/proposals`` (see ``viola_rl.proposals``) for :meth:`learn`.
+        preset: ``"paper"``, ``"cpu"`` or ``"quick"`` (:mod:`viola_rl.agents.presets`) or a TrainConfig.
+        proposal_module: maps ``agentview_image`` (N, 3, H, W) to ``proposals`` when observations lack
+            them; default: the shipped sim-pretrained RPN (loaded on first need).
+        logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or None; logs go to ``log_dir/exp_name``.
+        **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``image_size``, ...) or
+            :class:`viola_rl.modules.PolicyConfig` field (``num_layers``, ``embed_dim``, ...).
+    """
+
+    def __init__(
+        self,
+        env_or_task: Any = None,
+        dataset: str | os.PathLike | None = None,
+        preset: str | TrainConfig = "cpu",
+        *,
+        proposal_module: Callable | None = None,
+        logger: str | None = "csv",
+        log_dir: str | os.PathLike = "runs",
+        exp_name: str | None = None,
+        **hyperparameters: Any,
+    ) -> None:
+        self.env = None if isinstance(env_or_task, str) else env_or_task
+        self.task = env_or_task if isinstance(env_or_task, str) else getattr(env_or_task, "task", None)
+        self.dataset = None if dataset is None else Path(dataset)
+        train_hp, model_hp = _split_hyperparameters(hyperparameters)
+        self.config = get_preset(preset, task=self.task, **train_hp)
+        self.info = _dataset_info(self.dataset) if self.dataset is not None else {}
+        self.task = self.task or self.info.get("task")
+        self.policy_config = self._make_policy_config(model_hp)
+        self.device = resolve_device(self.config.device)
+        torch.manual_seed(self.config.seed)
+        self.policy = _BUILDERS[self.config.policy](self.policy_config).to(self.device)
+        self.proposal_module = proposal_module
+        self.logger_kind, self.log_dir = logger, Path(log_dir)
+        self.exp_name = (
+            exp_name or f"{self.task or 'viola'}_{self.config.policy}_{time.strftime('%Y%m%d_%H%M%S')}"
+        )
+        self.trainer: Trainer | None = None
+        self._state: PolicyState | None = None
+        self._bind_parts()
+
+    # ------------------------------------------------------------------ construction helpers
+    def _make_policy_config(self, model_hp: dict[str, Any]) -> PolicyConfig:
+        cfg = self.config
+        kwargs: dict[str, Any] = {**cfg.model, **model_hp}
+        kwargs.setdefault("image_size", cfg.image_size)
+        kwargs.setdefault("num_proposals", cfg.num_proposals)
+        kwargs.setdefault("history", cfg.history)
+        # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
+        kwargs.setdefault("random_erasing", cfg.random_erasing and cfg.policy in ("viola", "patch"))
+        kwargs.setdefault("channels_last", cfg.channels_last)
+        kwargs.setdefault("cnn_autocast", cfg.precision != "fp32")
+        for key in ("action_dim", "joint_dim", "gripper_dim"):
+            if key in self.info:
+                kwargs.setdefault(key, self.info[key])
+        if "action_dim" not in kwargs and self.env is not None:
+            kwargs["action_dim"] = int(getattr(self.env, "task_env", self.env).action_dim)
+        if "action_dim" not in kwargs:
+            kwargs["action_dim"] = 4  # OSC_POSITION, the authors' controller
+        if self.info and self.info["image_size"] != kwargs["image_size"]:
+            raise ValueError(
+                f"dataset {self.dataset} has {self.info['image_size']} px images but image_size="
+                f"{kwargs['image_size']}; collect at that size or pass image_size={self.info['image_size']}"
+            )
+        k_data = self.info.get("num_proposals")
+        if cfg.policy == "viola" and self.info and (k_data is None or k_data < kwargs["num_proposals"]):
+            raise ValueError(
+                f"dataset {self.dataset} has {k_data} proposals per frame, the policy needs "
+                f"{kwargs['num_proposals']}; run `viola-rl propose` on it or lower num_proposals"
+            )
+        return PolicyConfig(**kwargs)
+
+    def _bind_parts(self) -> None:
+        self.encoder = None
+        if self.config.policy in ("viola", "patch"):
+            self.encoder = find_module(self.policy, ObjectCentricEncoder)
+        self.head = find_module(self.policy, GMMHead)
+        self.rnn = find_module(self.policy, BCRNNNet) if self.config.policy == "bc_rnn" else None
+        self.bc_net = find_module(self.policy, ImageProprioNet) if self.config.policy == "bc" else None
+
+    @property
+    def uses_proposals(self) -> bool:
+        return self.encoder is not None and self.encoder.uses_proposals
+
+    # ------------------------------------------------------------------ training
+    def _training_data(self):
+        from viola_rl.data.sampler import SequenceDataset
+
+        if self.dataset is None:
+            raise ValueError("VIOLA.learn() needs a dataset: VIOLA(task, dataset='path/to/demos.hdf5')")
+        names = self.info["names"][: self.config.num_demos] if self.config.num_demos else self.info["names"]
+        if self.config.num_demos and len(names) < self.config.num_demos:
+            log.warning(
+                "dataset has %d training demos, fewer than num_demos=%d", len(names), self.config.num_demos
+            )
+        keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if self.uses_proposals else [])
+        # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
+        return SequenceDataset(
+            self.dataset, keys, split=names, seq_len=self.config.history, batch_size=self.config.batch_size
+        )
+
+    def _make_trainer(self) -> Trainer:
+        from viola_rl.data.augment import make_augmentation
+        from viola_rl.objectives import ViolaBCLoss
+
+        data = self._training_data()
+        k = self.policy_config.num_proposals
+
+        def sample() -> TensorDictBase:
+            td = data.sample()
+            if "proposals" in td.keys():
+                td.set("proposals", td.get("proposals")[..., :k, :].contiguous())  # top-K by score
+            return td
+
+        erase = self.policy_config.random_erasing
+        augment = make_augmentation(
+            shift=self.config.crop_pad, random_erasing=erase, image_size=self.config.image_size
+        )
+        augment.train()
+        run_dir = self.log_dir / self.exp_name
+        logger = make_logger(self.logger_kind, self.log_dir, self.exp_name)
+        return Trainer(
+            self.policy,
+            ViolaBCLoss(self.policy),
+            sample,
+            self.config,
+            steps_per_epoch=max(1, len(data) // self.config.batch_size),
+            augment=augment,
+            logger=logger,
+            checkpoint_dir=run_dir / "checkpoints",
+            extra={"policy_config": self._policy_config_dict(), "task": self.task},
+        )
+
+    def learn(
+        self,
+        total_steps: int | None = None,
+        epochs: float | None = None,
+        callback: Callable | None = None,
+        progress_bar: bool = True,
+        *,
+        resume: bool | str | os.PathLike = False,
+    ) -> VIOLA:
+        """Train by behavioural cloning; the policy ends with the lowest-selection-loss weights.
+
+        ``total_steps`` / ``epochs`` override the preset's length (total optimiser steps, counted from the
+        start of the run); ``callback(trainer, metrics) -> False`` stops early; ``resume=True`` continues from
+        this run's ``checkpoints/last.pt`` (or give a path).
+        """
+        if total_steps is not None or epochs is not None:
+            self.config = self.config.replace(total_steps=total_steps, epochs=epochs or self.config.epochs)
+            if self.config.total_steps is None and self.config.epochs is None:
+                raise ValueError("give total_steps or epochs")
+        if self.trainer is None:
+            self.trainer = self._make_trainer()
+        else:
+            self.trainer.config = self.config
+            self.trainer.total_steps = self.trainer._total_steps()
+        if resume:
+            path = (
+                Path(resume)
+                if not isinstance(resume, bool)
+                else self.log_dir / self.exp_name / "checkpoints/last.pt"
+            )
+            if path.exists():
+                self.trainer.resume(path)
+            else:
+                log.warning("resume requested but %s does not exist; starting from scratch", path)
+        self.trainer.fit(callback=callback, progress_bar=progress_bar)
+        self.trainer.load_best_into_policy()
+        self.reset()
+        return self
+
+    # ------------------------------------------------------------------ acting
+    def reset(self) -> None:
+        """Forget the internal per-environment history (the one used when ``predict`` gets no state)."""
+        self._state = None
+
+    def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
+        if self.proposal_module is None:
+            from viola_rl.proposals.base import ProposalModule
+            from viola_rl.proposals.rpn import pretrained_proposals
+
+            rpn = pretrained_proposals(self.policy_config.image_size, self.policy_config.num_proposals)
+            self.proposal_module = ProposalModule(rpn).to(self.device)
+        out = self.proposal_module(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
+        return out.get("proposals") if isinstance(out, TensorDictBase) else out
+
+    def prepare_observation(self, observation: Any) -> TensorDict:
+        """Validate and convert an observation (see the module docstring) to a (N,) TensorDict on the device."""
+        return _prepare_observation(
+            observation,
+            self.policy_config,
+            needs_proposals=self.uses_proposals,
+            device=self.device,
+            propose=self._proposals_for,
+        )
+
+    @torch.no_grad()
+    def predict(
+        self,
+        observation: Any,
+        state: PolicyState | None = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, PolicyState]:
+        """Actions for one or N environments: ``(actions (A,) or (N, A) float32 numpy, state)``.
+
+        ``state=None`` uses (and updates) the agent's internal history; pass the returned state back to keep
+        several independent histories. ``episode_start`` (bool or (N,) bools) restarts the history of those
+        environments; a change in the number of environments restarts all. ``deterministic`` takes the most
+        probable mixture component's mean instead of sampling (the paper sampled).
+        """
+        single = _is_single(observation)
+        td = self.prepare_observation(observation)
+        n = td.shape[0]
+        st = self._state if state is None else state
+        starts = _episode_starts(episode_start, n, self.device)
+        if st is None or st.n_envs != n:
+            st, starts = PolicyState(), torch.ones(n, dtype=torch.bool, device=self.device)
+        self.policy.eval()
+        if self.rnn is not None:
+            emb, st = self._step_rnn(td, st, starts)
+        else:
+            emb, st = self._step_window(td, st, starts)
+        dist = GMM(*self.head(emb))
+        action = dist.deterministic_sample if deterministic else dist.sample()
+        action = action.clamp(-1.0, 1.0).float().cpu().numpy()
+        if state is None:
+            self._state = st
+        return (action[0] if single else action), st
+
+    def _step_window(self, td: TensorDict, st: PolicyState, starts: torch.Tensor):
+        if self.encoder is None:  # BC: the current frame only
+            emb = self.bc_net(*[td.get(k) for k in (*IMAGE_KEYS, *PROPRIO_KEYS)])
+            return emb, PolicyState(length=torch.ones(td.shape[0], dtype=torch.long, device=self.device))
+        t = self.config.history
+        tokens = self.encoder.encode_frames(td)  # (N, N_tok, D): only the new frame runs the CNNs
+        if st.tokens is None:
+            window = tokens[:, None].expand(-1, t, -1, -1).clone()
+            length = torch.zeros(td.shape[0], dtype=torch.long, device=self.device)
+        else:
+            window = torch.cat([st.tokens[:, 1:], tokens[:, None]], dim=1)
+            length = st.length.clone()
+        # a new episode: pad the window with its first frame (as training windows are), masked out
+        window[starts] = tokens[starts, None].expand(-1, t, -1, -1)
+        length[starts] = 0
+        length = (length + 1).clamp_max(t)
+        mask = torch.arange(t, device=self.device)[None, :] >= (t - length[:, None])
+        emb = self.encoder.aggregate(window, mask)
+        return emb, PolicyState(tokens=window, length=length)
+
+    def _step_rnn(self, td: TensorDict, st: PolicyState, starts: torch.Tensor):
+        n = td.shape[0]
+        count = torch.zeros(n, dtype=torch.long, device=self.device) if st.count is None else st.count.clone()
+        count[starts] = 0
+        rnn = st.rnn
+        reset = (count % self.policy_config.rnn_horizon == 0) | starts
+        if rnn is not None and reset.any():
+            keep = (~reset).to(rnn[0].dtype)[None, :, None]
+            rnn = (rnn[0] * keep, rnn[1] * keep)
+        obs = [td.get(k) for k in (*IMAGE_KEYS, *PROPRIO_KEYS)]
+        emb, rnn = self.rnn.step(*obs, state=rnn)
+        return emb, PolicyState(rnn=rnn, count=count + 1)
+
+    @torch.no_grad()
+    def action_distribution(self, window: TensorDictBase) -> GMM:
+        """The policy's GMM over a (B, T) window in eval mode (every step), as training computes it."""
+        self.policy.eval()
+        td = window.to(self.device).clone()
+        return self.policy.get_dist(td)
+
+    # ------------------------------------------------------------------ persistence
+    def _policy_config_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self.policy_config)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write weights + configs to one file (plain tensors/dicts; ``torch.load(weights_only=True)``)."""
+        payload = {
+            "format": FORMAT,
+            "policy": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
+            "policy_config": self._policy_config_dict(),
+            "train_config": self.config.to_dict(),
+            "task": self.task,
+            "dataset": None if self.dataset is None else str(self.dataset),
+            "best": None
+            if self.trainer is None
+            else {"step": self.trainer.best_step, "loss": self.trainer.best_loss},
+        }
+        return atomic_save(payload, path)
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike, env: Any = None, *, device: str | None = None, **kwargs: Any
+    ) -> VIOLA:
+        """Rebuild an agent saved with :meth:`save` (``env`` for evaluation; ``device`` overrides)."""
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a VIOLA.save() file (format {FORMAT!r})")
+        train = dict(data["train_config"])
+        if device is not None:
+            train["device"] = device
+        agent = cls(
+            env if env is not None else data.get("task"),
+            None,
+            TrainConfig.from_dict(train),
+            **{**data["policy_config"], **kwargs},
+        )
+        agent.policy.load_state_dict(data["policy"])
+        agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
+        return agent
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, n_eval_episodes: int | None = None, variant: str = "canonical", **kwargs: Any):
+        """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task)."""
+        from viola_rl.evaluation.rollout import evaluate_policy
+
+        env = self.env
+        if env is None:
+            import viola_envs
+
+            env = viola_envs.make_task(self.task, variant=variant, image_size=self.policy_config.image_size)
+            self.env = env
+        n = self.config.eval_episodes if n_eval_episodes is None else n_eval_episodes
+        kwargs.setdefault("horizon", self.config.eval_horizon)
+        return evaluate_policy(self, env, n, **kwargs)
+
+
+# ---------------------------------------------------------------------------- observation handling
+def _is_single(observation: Any) -> bool:
+    img = observation.get("agentview_image") if hasattr(observation, "get") else None
+    if isinstance(observation, TensorDictBase):
+        return observation.batch_dims == 0
+    return img is not None and np.ndim(img) == 3
+
+
+def _episode_starts(episode_start: Any, n: int, device: torch.device) -> torch.Tensor:
+    if episode_start is None:
+        return torch.zeros(n, dtype=torch.bool, device=device)
+    starts = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=device)
+    if starts.numel() == 1:
+        starts = starts.expand(n).clone()
+    if starts.shape != (n,):
+        raise ValueError(
+            f"episode_start must be a bool or ({n},) bools for {n} environments, got {tuple(starts.shape)}"
+        )
+    return starts
+
+
+def _as_tensor(value: Any, key: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    try:
+        return torch.from_numpy(np.ascontiguousarray(np.asarray(value)))
+    except (TypeError, ValueError) as e:
+        raise TypeError(
+            f"observation[{key!r}] must be a numpy array or torch tensor, got {type(value)}"
+        ) from e
+
+
+def _image(value: Any, key: str, size: int) -> torch.Tensor:
+    x = _as_tensor(value, key)
+    expected = f"(3, {size}, {size}) or ({size}, {size}, 3) uint8, optionally with a leading env dimension"
+    if x.dtype != torch.uint8:
+        raise TypeError(f"observation[{key!r}] must be uint8 images {expected}; got dtype {x.dtype}")
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4:
+        raise ValueError(f"observation[{key!r}] must be {expected}; got shape {tuple(x.shape)}")
+    if x.shape[1:] == (3, size, size):
+        return x
+    if x.shape[1:] == (size, size, 3):
+        return x.permute(0, 3, 1, 2).contiguous()
+    raise ValueError(f"observation[{key!r}] must be {expected}; got shape {tuple(x.shape)}")
+
+
+def _vector(value: Any, key: str, dim: int) -> torch.Tensor:
+    x = _as_tensor(value, key).float()
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[-1] != dim:
+        raise ValueError(f"observation[{key!r}] must have shape ({dim},) or (N, {dim}); got {tuple(x.shape)}")
+    return x
+
+
+def _prepare_observation(
+    observation: Any,
+    config: PolicyConfig,
+    *,
+    needs_proposals: bool,
+    device: torch.device,
+    propose: Callable[[torch.Tensor], torch.Tensor],
+) -> TensorDict:
+    if not (isinstance(observation, (Mapping, TensorDictBase))):
+        raise TypeError(
+            f"observation must be a dict or TensorDict of arrays, got {type(observation).__name__}"
+        )
+    keys = set(observation.keys())
+    missing = [k for k in (*IMAGE_KEYS, *PROPRIO_KEYS) if k not in keys]
+    if missing:
+        raise KeyError(
+            f"observation is missing {missing}; expected images {IMAGE_KEYS} and proprio {PROPRIO_KEYS} "
+            f"(+ optional 'proposals'); got keys {sorted(map(str, keys))}"
+        )
+    s = config.image_size
+    out = {k: _image(observation[k], k, s) for k in IMAGE_KEYS}
+    out[PROPRIO_KEYS[0]] = _vector(observation[PROPRIO_KEYS[0]], PROPRIO_KEYS[0], config.joint_dim)
+    out[PROPRIO_KEYS[1]] = _vector(observation[PROPRIO_KEYS[1]], PROPRIO_KEYS[1], config.gripper_dim)
+    n = out[IMAGE_KEYS[0]].shape[0]
+    bad = {k: v.shape[0] for k, v in out.items() if v.shape[0] != n}
+    if bad:
+        raise ValueError(f"observation entries disagree on the number of environments ({n} images): {bad}")
+    out = {k: v.to(device) for k, v in out.items()}
+    if needs_proposals:
+        k = config.num_proposals
+        if "proposals" in keys:
+            p = _as_tensor(observation["proposals"], "proposals").float()
+            p = p[None] if p.ndim == 2 else p
+            if p.shape != (n, k, 4):
+                raise ValueError(
+                    f"observation['proposals'] must be ({k}, 4) or ({n}, {k}, 4) XYXY pixel boxes "
+                    f"(K = num_proposals = {k}); got {tuple(p.shape)}"
+                )
+            out["proposals"] = p.to(device)
+        else:
+            out["proposals"] = propose(out[IMAGE_KEYS[0]]).float().to(device)
+    return TensorDict(out, batch_size=[n], device=device)
+
+
+# ---------------------------------------------------------------------------- command line
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="viola-rl train", description="Train a VIOLA (or baseline) policy by BC."
+    )
+    p.add_argument("--dataset", required=True, help="robomimic HDF5 with obs/proposals")
+    p.add_argument("--task", default=None, help="task name (default: from the dataset's env_args)")
+    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "quick"])
+    p.add_argument("--policy", default=None, choices=["viola", "bc", "bc_rnn", "patch"])
+    p.add_argument("--total-steps", type=int, default=None)
+    p.add_argument("--epochs", type=float, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
+    p.add_argument("--log-dir", default="runs")
+    p.add_argument("--exp-name", default=None, help="run folder name (reuse it with --resume)")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from <log-dir>/<exp-name>/checkpoints/last.pt"
+    )
+    p.add_argument("--out", default=None, help="where to save the model (default: <run>/model.pt)")
+    p.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="any hyperparameter, JSON values"
+    )
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """``viola-rl train``: train on a dataset, save the model, print where it went."""
+    args = _train_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    hp: dict[str, Any] = {}
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        hp[key] = _parse_value(value)
+    if args.policy:
+        hp["policy"] = args.policy
+    if args.device:
+        hp["device"] = args.device
+    logger = None if args.logger == "none" else args.logger
+    model = VIOLA(
+        args.task,
+        args.dataset,
+        args.preset,
+        logger=logger,
+        log_dir=args.log_dir,
+        exp_name=args.exp_name,
+        **hp,
+    )
+    model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
+    out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
+    model.save(out)
+    print(
+        f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step {model.trainer.best_step})"
+    )
+    return 0
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    """``viola-rl eval``: evaluate a saved model on the fixed initial states; print and optionally write JSON."""
+    p = argparse.ArgumentParser(prog="viola-rl eval", description="Evaluate a saved policy (paper protocol).")
+    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
+    p.add_argument("--task", default=None)
+    p.add_argument("--variant", default="canonical")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--run", type=int, default=0, help="which of the 3 stored runs of initial states")
+    p.add_argument("--horizon", type=int, default=None, help="default: the task's evaluation horizon")
+    p.add_argument("--deterministic", action="store_true")
+    p.add_argument("--device", default=None)
+    p.add_argument("--video", default=None, help="MP4/GIF of the first episode")
+    p.add_argument("--json", default=None, help="write the result here")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import viola_envs
+    from viola_envs import initial_states
+    from viola_rl.evaluation.rollout import evaluate_policy
+
+    model = VIOLA.load(args.model, device=args.device)
+    task = args.task or model.task
+    if task is None:
+        raise SystemExit("the model does not record its task; pass --task")
+    env = viola_envs.make_task(task, variant=args.variant, image_size=model.policy_config.image_size)
+    scenes = initial_states.load(task, args.variant).run(args.run)
+    result = evaluate_policy(
+        model, env, args.episodes, deterministic=args.deterministic, initial_states=scenes,
+        horizon=args.horizon, video_path=args.video, progress_bar=True,
+    )  # fmt: skip
+    summary = {"task": task, "variant": args.variant, "run": args.run, **result.to_dict()}
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    print(f"{task}/{args.variant}: success {result.success_rate:.3f} over {result.n_episodes} episodes")
+    return 0

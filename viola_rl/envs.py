@@ -1,0 +1,305 @@
+"""TorchRL environment over the VIOLA robosuite tasks (``viola_envs``).
+
+:class:`ViolaEnv` wraps one :class:`viola_envs.core.TaskEnv` as a :class:`torchrl.envs.EnvBase` with an
+empty batch size. :func:`make_env` is the entry point::
+
+    from viola_rl.envs import make_env
+    env = make_env("sorting", variant="canonical", image_size=128, seed=0)
+    rollout = env.rollout(10)          # random actions
+
+Keys (all with the env's empty batch size):
+
+- images ``agentview_image`` / ``robot0_eye_in_hand_image``: ``(3, H, W)`` uint8 (only when ``camera_obs``);
+- proprioception, one key per entry of ``proprio_keys``: float32 vectors;
+- ``gt_boxes`` ``(N, 4)`` float32 XYXY pixels and ``gt_boxes_valid`` ``(N,)`` bool (only when ``gt_boxes``);
+- ``object`` float32 privileged object state (only when ``object_obs``);
+- ``success`` and ``sim_failure`` ``(1,)`` bool (observations, not done keys);
+- ``action`` float32 bounded in ``[-1, 1]``; ``reward`` ``(1,)`` float32;
+- ``done`` / ``terminated`` (success) / ``truncated`` (horizon or simulation failure) ``(1,)`` bool.
+
+Fixed evaluation scenes. ``reset`` reads two optional entries of its input tensordict:
+``initial_state`` (flat float64 MuJoCo state as stored by :mod:`viola_envs.initial_states`) and
+``episode_index`` (int, selects the camera pose in the ``camera_jitter`` variant)::
+
+    td = TensorDict({"initial_state": torch.from_numpy(s), "episode_index": torch.tensor(7)}, [])
+    td = env.reset(td)
+
+Alternatively pass ``initial_states=viola_envs.initial_states.load(task, variant).run(0)`` (or any
+``(N, S)`` array, optionally with ``episode_index``) at construction: every reset that is not given an
+explicit ``initial_state`` then takes the next state of that sequence, in order, wrapping around after the
+last one (with a log message). This is the way to use fixed scenes under collectors and
+:class:`~torchrl.envs.ParallelEnv`, which do not forward extra reset entries to the workers.
+``env.reset(td, set_state=True)`` is also accepted and then requires ``initial_state``.
+
+Seeding: :meth:`set_seed` seeds a numpy generator from which every random reset draws the seed of the
+task's scene sampler, so a seeded env replays the same sequence of scenes.
+
+Headless rendering: importing :mod:`viola_envs` sets ``MUJOCO_GL=egl`` unless the variable is already set,
+which renders with Mesa (llvmpipe) on machines without a display or GPU. Set ``MUJOCO_GL`` yourself
+(``egl`` or ``osmesa``) before the first import of mujoco/robosuite if you need another backend.
+Rendering dominates the step time on CPU: use ``camera_obs=False`` where images are not needed.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from viola_envs.core import TaskEnv, make_task
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DEFAULT_PROPRIO_KEYS", "IMAGE_KEYS", "ViolaEnv", "make_env"]
+
+IMAGE_KEYS: tuple[str, ...] = ("agentview_image", "robot0_eye_in_hand_image")
+DEFAULT_PROPRIO_KEYS: tuple[str, ...] = (
+    "robot0_joint_pos",
+    "robot0_gripper_qpos",
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+)
+
+
+def _as_state_sequence(
+    initial_states: Any,
+) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """Normalises ``initial_states`` (array ``(N, S)``, sequence of states, or an object with
+    ``states``/``episode_index`` such as :class:`viola_envs.initial_states.InitialStates`)."""
+    if initial_states is None:
+        return None
+    episode_index = None
+    if hasattr(initial_states, "states"):
+        episode_index = getattr(initial_states, "episode_index", None)
+        initial_states = initial_states.states
+    states = np.asarray(initial_states, dtype=np.float64)
+    if states.ndim == 1:
+        states = states[None]
+    if states.ndim == 3:  # (runs, episodes, S): runs one after the other
+        states = states.reshape(-1, states.shape[-1])
+    if states.ndim != 2 or states.shape[0] == 0:
+        raise ValueError(
+            f"initial_states must be a non-empty (N, state_dim) or (runs, N, state_dim) array of flat "
+            f"MuJoCo states, got shape {states.shape}."
+        )
+    if episode_index is not None:
+        episode_index = np.asarray(episode_index, dtype=np.int64).reshape(-1)
+        if episode_index.shape[0] != states.shape[0]:
+            raise ValueError(
+                f"initial_states has {states.shape[0]} states but {episode_index.shape[0]} episode indices."
+            )
+    return states, episode_index
+
+
+class ViolaEnv(EnvBase):
+    """TorchRL env over one :class:`viola_envs.core.TaskEnv` (see the module docstring for keys,
+    fixed initial states, seeding and headless rendering).
+
+    Args:
+        task_env: the framework-free task environment to wrap (the wrapper owns and closes it).
+
+    Keyword Args:
+        proprio_keys: proprioceptive observation keys to expose (cast to float32).
+        object_obs: also expose the privileged ``object`` state vector.
+        device: device of the output tensors.
+        seed: seed of the scene sampler (see :meth:`set_seed`); random if ``None``.
+        initial_states: fixed scenes that resets walk through in order (see the module docstring).
+    """
+
+    batch_locked = True
+    _supports_set_state = True
+
+    def __init__(
+        self,
+        task_env: TaskEnv,
+        *,
+        proprio_keys: Sequence[str] = DEFAULT_PROPRIO_KEYS,
+        object_obs: bool = False,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+        initial_states: Any = None,
+    ) -> None:
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self._task = task_env
+        self.proprio_keys = tuple(proprio_keys)
+        self.object_obs = bool(object_obs)
+        self._fixed = _as_state_sequence(initial_states)
+        self._cursor = 0
+        self._rng = np.random.default_rng(seed)
+        self._make_specs(self._task.reset(seed=int(self._rng.integers(2**31 - 1))))
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def task_env(self) -> TaskEnv:
+        """The wrapped :class:`~viola_envs.core.TaskEnv` (for privileged access, e.g. experts)."""
+        return self._task
+
+    @property
+    def horizon(self) -> int:
+        return int(self._task.horizon)
+
+    @property
+    def image_keys(self) -> tuple[str, ...]:
+        return tuple(k for k in IMAGE_KEYS if k in self.observation_spec.keys())
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self, obs: dict[str, np.ndarray]) -> None:
+        missing = [k for k in self.proprio_keys if k not in obs]
+        if missing:
+            raise KeyError(
+                f"proprio_keys {missing} are not observations of task {self._task.task!r}; "
+                f"available: {sorted(obs)}"
+            )
+        spec: dict[str, Any] = {}
+        for key in IMAGE_KEYS:
+            if key in obs:
+                h, w, c = obs[key].shape
+                spec[key] = Bounded(0, 255, shape=(c, h, w), dtype=torch.uint8, device=self.device)
+        for key in self.proprio_keys + (("object",) if self.object_obs else ()):
+            spec[key] = Unbounded(shape=obs[key].shape, dtype=torch.float32, device=self.device)
+        if "gt_boxes" in obs:
+            spec["gt_boxes"] = Unbounded(shape=obs["gt_boxes"].shape, dtype=torch.float32, device=self.device)
+            spec["gt_boxes_valid"] = Categorical(
+                2, shape=obs["gt_boxes_valid"].shape, dtype=torch.bool, device=self.device
+            )
+        for key in ("success", "sim_failure"):
+            spec[key] = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.observation_spec = Composite(spec, shape=())
+        self.action_spec = Bounded(
+            -1.0, 1.0, shape=(self._task.action_dim,), dtype=torch.float32, device=self.device
+        )
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {
+                key: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+                for key in ("done", "terminated", "truncated")
+            },
+            shape=(),
+        )
+
+    # ------------------------------------------------------------------ conversions
+    def _read_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        out: dict[str, torch.Tensor] = {}
+        for key in self.image_keys:
+            out[key] = torch.from_numpy(np.ascontiguousarray(obs[key].transpose(2, 0, 1)))
+        for key in self.proprio_keys + (("object",) if self.object_obs else ()):
+            out[key] = torch.from_numpy(np.asarray(obs[key], dtype=np.float32))
+        if "gt_boxes" in self.observation_spec.keys():
+            out["gt_boxes"] = torch.from_numpy(np.asarray(obs["gt_boxes"], dtype=np.float32))
+            out["gt_boxes_valid"] = torch.from_numpy(np.asarray(obs["gt_boxes_valid"], dtype=bool))
+        return out
+
+    @staticmethod
+    def _flag(value: Any) -> torch.Tensor:
+        return torch.tensor([bool(value)], dtype=torch.bool)
+
+    def _read_reset_request(
+        self, tensordict: TensorDictBase | None, set_state: bool
+    ) -> tuple[np.ndarray | None, int | None]:
+        """The fixed scene to reset to: from the input tensordict, else from the construction-time
+        sequence, else ``(None, None)`` (random scene)."""
+        state = episode = None
+        if tensordict is not None:
+            state = tensordict.get("initial_state", None)
+            episode = tensordict.get("episode_index", None)
+        if set_state and state is None:
+            raise ValueError("reset(set_state=True) needs an 'initial_state' entry in the input tensordict.")
+        if state is not None:
+            state = state.detach().cpu().numpy().astype(np.float64).reshape(-1)
+            return state, None if episode is None else int(episode.reshape(-1)[0].item())
+        if self._fixed is None:
+            return None, None if episode is None else int(episode.reshape(-1)[0].item())
+        states, indices = self._fixed
+        i = self._cursor % len(states)
+        if self._cursor and i == 0:
+            logger.info(
+                "ViolaEnv: all %d fixed initial states used; starting again from the first", len(states)
+            )
+        self._cursor += 1
+        return states[i], (int(indices[i]) if indices is not None else i)
+
+    # ------------------------------------------------------------------ EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        state, episode = self._read_reset_request(tensordict, bool(kwargs.get("set_state", False)))
+        reset_kwargs: dict[str, Any] = {}
+        if episode is not None:
+            reset_kwargs["episode_index"] = episode
+        if state is not None:
+            obs = self._task.reset(initial_state=state, **reset_kwargs)
+        else:
+            obs = self._task.reset(seed=int(self._rng.integers(2**31 - 1)), **reset_kwargs)
+        out = self._read_obs(obs)
+        false = self._flag(False)
+        for key in ("success", "sim_failure", "done", "terminated", "truncated"):
+            out[key] = false.clone()
+        return TensorDict(out, batch_size=(), device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        obs, reward, terminated, truncated, info = self._task.step(action)
+        out = self._read_obs(obs)
+        out["reward"] = torch.tensor([float(reward)], dtype=torch.float32)
+        out["terminated"] = self._flag(terminated)
+        out["truncated"] = self._flag(truncated)
+        out["done"] = self._flag(terminated or truncated)
+        out["success"] = self._flag(info.get("success", terminated))
+        out["sim_failure"] = self._flag(info.get("sim_failure", False))
+        return TensorDict(out, batch_size=(), device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        task = self.__dict__.pop("_task", None)  # closing twice must not close robosuite twice
+        if task is not None:
+            task.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_env(
+    task: str,
+    variant: str = "canonical",
+    *,
+    image_size: int = 128,
+    controller: str = "OSC_POSITION",
+    camera_obs: bool = True,
+    proprio_keys: Sequence[str] = DEFAULT_PROPRIO_KEYS,
+    gt_boxes: bool = False,
+    object_obs: bool = False,
+    device: torch.device | str = "cpu",
+    seed: int | None = None,
+    initial_states: Any = None,
+    **task_kwargs: Any,
+) -> ViolaEnv:
+    """Builds a :class:`ViolaEnv` for ``task`` (one of ``viola_envs.TASKS``) and ``variant``.
+
+    ``task_kwargs`` (e.g. ``horizon``) go to :func:`viola_envs.core.make_task`; unknown task or variant
+    names raise its ``ValueError``. The function and its arguments are picklable, so
+    ``functools.partial(make_env, "sorting", image_size=84)`` is a valid ``create_env_fn`` for
+    :class:`~torchrl.envs.ParallelEnv` and the multi-process collectors.
+    """
+    task_env = make_task(
+        task,
+        variant=variant,
+        controller=controller,
+        image_size=image_size,
+        camera_obs=camera_obs,
+        gt_boxes=gt_boxes,
+        **task_kwargs,
+    )
+    return ViolaEnv(
+        task_env,
+        proprio_keys=proprio_keys,
+        object_obs=object_obs,
+        device=device,
+        seed=seed,
+        initial_states=initial_states,
+    )

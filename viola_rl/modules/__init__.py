@@ -1,0 +1,67 @@
+"""Networks of viola_rl: VIOLA's object-centric encoder, its parts, the GMM head and the policy builders."""
+
+from __future__ import annotations
+
+from viola_rl.modules.encoder import ImageProprioNet, ObjectCentricEncoder, ViolaEncoderNet, grid_boxes
+from viola_rl.modules.gmm import GMM, GMMHead
+from viola_rl.modules.online import (
+    IBRLPolicy,
+    IBRLSelector,
+    QNet,
+    RLActorNet,
+    make_bc_proposal,
+    make_critic,
+    make_rl_actor,
+)
+from viola_rl.modules.policies import (
+    BCRNNNet,
+    BCRNNStepper,
+    PolicyConfig,
+    find_module,
+    make_bc_actor,
+    make_bc_rnn_actor,
+    make_patch_actor,
+    make_viola_actor,
+)
+from viola_rl.modules.roi import RoIAlign, roi_align_grid_sample
+from viola_rl.modules.temporal import TemporalCode, sinusoidal_code
+from viola_rl.modules.tokens import BoxPositionCode, KeypointToken, RegionTokens, box_position_code
+from viola_rl.modules.transformer import DropPath, TemporalTransformer, block_causal_mask
+from viola_rl.modules.trunks import ResNet18Trunk, SpatialSoftmax
+
+__all__ = [
+    "make_rl_actor",
+    "make_critic",
+    "make_bc_proposal",
+    "RLActorNet",
+    "QNet",
+    "IBRLSelector",
+    "IBRLPolicy",
+    "BCRNNNet",
+    "BCRNNStepper",
+    "BoxPositionCode",
+    "DropPath",
+    "GMM",
+    "GMMHead",
+    "ImageProprioNet",
+    "KeypointToken",
+    "ObjectCentricEncoder",
+    "PolicyConfig",
+    "RegionTokens",
+    "ResNet18Trunk",
+    "RoIAlign",
+    "SpatialSoftmax",
+    "TemporalCode",
+    "TemporalTransformer",
+    "ViolaEncoderNet",
+    "block_causal_mask",
+    "box_position_code",
+    "find_module",
+    "grid_boxes",
+    "make_bc_actor",
+    "make_bc_rnn_actor",
+    "make_patch_actor",
+    "make_viola_actor",
+    "roi_align_grid_sample",
+    "sinusoidal_code",
+]

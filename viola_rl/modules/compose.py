@@ -1,0 +1,334 @@
+"""VIOLA's object-centric encoder as a part of other agents (SAC, PPO, ... on TorchRL envs).
+
+Three pieces, used together::
+
+    from torchrl.envs import TransformedEnv
+    from viola_rl.envs import make_env
+    from viola_rl.modules.compose import EncoderEmbedding, history_transform, load_encoder
+
+    encoder = load_encoder("sorting_viola.pt")                    # a VIOLA.save() file (or a fresh encoder)
+    env = TransformedEnv(make_env("sorting", image_size=64), history_transform(encoder.net.config.history))
+    embed = EncoderEmbedding(encoder, frozen=True)                # obs windows -> ("viola", "embedding")
+    td = embed(env.reset())                                       # td["viola", "embedding"]: (D,)
+
+Contract of :class:`EncoderEmbedding` (the module other agents put in front of their actor and critic):
+
+- Reads, per env (any batch shape ``*B``, including none): ``agentview_image`` and
+  ``robot0_eye_in_hand_image`` (*B, T, 3, H, W) uint8, ``robot0_joint_pos`` (*B, T, 7) and
+  ``robot0_gripper_qpos`` (*B, T, 2) float: the last ``T`` steps, oldest first, as
+  :func:`history_transform` stacks them (a key without the ``T`` dimension is taken as a window of one step).
+  Optionally ``proposals`` (*B, T, K, 4) XYXY pixels; without them the proposal source runs on the frames.
+  Optionally ``step_count`` (*B, 1) (TorchRL's ``StepCounter``): the window's first ``T - min(step_count + 1,
+  T)`` steps are padding of a young episode (copies of its first frame) and are masked out, exactly as VIOLA
+  trains and acts.
+- Writes ``("viola", "embedding")`` (*B, D), D = ``PolicyConfig.embed_dim``: "the embedding" is the output of
+  VIOLA's temporal transformer at the action token of the NEWEST step of the window (the same vector VIOLA's
+  GMM head reads in :meth:`viola_rl.VIOLA.predict`).
+- Frozen (``frozen=True``, the default): the encoder's parameters get ``requires_grad=False``, it runs in eval
+  mode under ``torch.no_grad`` and ``.train()`` on a parent module does not switch it back to training mode.
+  Unfrozen: gradients of whatever reads the embedding reach the encoder (its dropout / box noise follow
+  ``train()`` / ``eval()``).
+
+The encoder itself (:class:`viola_rl.modules.ObjectCentricEncoder`) is shared, not copied: the same object can
+be inside a VIOLA agent, an :class:`viola_rl.agents.online.OnlineFinetuner` and an ``EncoderEmbedding``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import CatFrames, Compose, StepCounter, Transform, UnsqueezeTransform
+
+from viola_rl.modules.encoder import EMBEDDING_KEY, OBS_KEYS, ObjectCentricEncoder
+from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
+
+__all__ = [
+    "EncoderEmbedding",
+    "ProposalTransform",
+    "STEP_COUNT_KEY",
+    "add_next_embedding",
+    "default_proposal_module",
+    "history_transform",
+    "load_encoder",
+]
+
+log = logging.getLogger(__name__)
+
+IMAGE_KEYS = OBS_KEYS[:2]
+VECTOR_KEYS = OBS_KEYS[2:]
+PROPOSALS_KEY = "proposals"
+STEP_COUNT_KEY = "step_count"
+#: format tag of :meth:`viola_rl.VIOLA.save` files (kept equal to ``viola_rl.agents.viola.FORMAT``)
+VIOLA_FORMAT = "viola_rl.VIOLA/1"
+
+
+# ------------------------------------------------------------------------------------------ loading
+def _read_viola_file(path: Path) -> dict:
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(data, dict) or data.get("format") != VIOLA_FORMAT:
+        raise ValueError(
+            f"{path} is not a VIOLA.save() file (format {VIOLA_FORMAT!r}); pass the model file written by "
+            f"`VIOLA.save` / `viola-rl train`, or an OnlineFinetuner.save() directory"
+        )
+    return data
+
+
+def load_encoder(
+    checkpoint_path: str | os.PathLike,
+    *,
+    proposal_module: nn.Module | None = None,
+    device: str | torch.device = "cpu",
+) -> ObjectCentricEncoder:
+    """The object-centric encoder of a saved VIOLA (or VIOLA-Patch) policy, with its trained weights.
+
+    ``checkpoint_path``: a :meth:`viola_rl.VIOLA.save` file, or an ``OnlineFinetuner.save()`` directory (its
+    ``bc.pt`` gives the architecture, its ``online.pt`` the possibly fine-tuned encoder weights).
+    ``proposal_module`` (``agentview_image`` -> ``proposals``) becomes the encoder's own proposal source.
+    Its :class:`~viola_rl.modules.PolicyConfig` is ``encoder.net.config``. The encoder comes back in eval mode
+    and trainable; freeze it with :class:`EncoderEmbedding` (``frozen=True``) or
+    ``encoder.requires_grad_(False).eval()``.
+    """
+    path = Path(checkpoint_path)
+    online = None
+    if path.is_dir():
+        if not (path / "bc.pt").exists():
+            raise FileNotFoundError(
+                f"{path} is a directory without bc.pt; expected an OnlineFinetuner.save() dir"
+            )
+        online = path / "online.pt"
+        path = path / "bc.pt"
+    elif not path.exists():
+        raise FileNotFoundError(f"no VIOLA checkpoint at {path}")
+    data = _read_viola_file(path)
+    kind = data.get("train_config", {}).get("policy", "viola")
+    if kind not in ("viola", "patch"):
+        raise ValueError(
+            f"{path} holds a {kind!r} policy, which has no object-centric encoder; use a 'viola' or 'patch' one"
+        )
+    config = PolicyConfig(**data["policy_config"])
+    actor = make_viola_actor(config, proposal_module) if kind == "viola" else make_patch_actor(config)
+    actor.load_state_dict(data["policy"])
+    encoder = find_module(actor, ObjectCentricEncoder)
+    if online is not None and online.exists():
+        state = torch.load(online, map_location="cpu", weights_only=True)
+        encoder.load_state_dict(state["encoder"])
+    log.info("loaded the %s encoder of %s (D = %d, T = %d)", kind, path, config.embed_dim, config.history)
+    return encoder.to(device).eval()
+
+
+def default_proposal_module(image_size: int, num_proposals: int) -> nn.Module:
+    """The shipped sim-pretrained RPN as a TensorDict module (``agentview_image`` -> ``proposals``, K boxes).
+
+    Frames smaller than the RPN's 128 px are upsampled for it and the boxes scaled back (as
+    :meth:`viola_rl.VIOLA.predict` does). Raises ``FileNotFoundError`` when the weights are not installed.
+    """
+    from viola_rl.proposals.base import ProposalModule
+    from viola_rl.proposals.rpn import pretrained_proposals
+
+    return ProposalModule(pretrained_proposals(image_size, num_proposals))
+
+
+# ------------------------------------------------------------------------------------------ env side
+class ProposalTransform(Transform):
+    """Env transform: runs a proposal source on each new ``agentview_image`` (3, H, W) and writes
+    ``proposals`` (K, 4) XYXY pixels, at reset and at every step (once per frame, not once per window).
+
+    Own class rather than ``torchrl.envs.transforms.ModuleTransform``: in TorchRL 0.15 that one does not run on
+    reset, so the first observation of an episode would have no proposals.
+    """
+
+    def __init__(
+        self, proposal_module: nn.Module, num_proposals: int, image_key: str = IMAGE_KEYS[0]
+    ) -> None:
+        super().__init__(in_keys=[image_key], out_keys=[PROPOSALS_KEY])
+        self.proposal_module, self.num_proposals = proposal_module, num_proposals
+
+    @torch.no_grad()
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        img = next_tensordict.get(self.in_keys[0])
+        flat = img.reshape(-1, *img.shape[-3:])
+        boxes = self.proposal_module(TensorDict({self.in_keys[0]: flat}, [flat.shape[0]])).get(PROPOSALS_KEY)
+        next_tensordict.set(PROPOSALS_KEY, boxes.reshape(*img.shape[:-3], *boxes.shape[1:]).float())
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[PROPOSALS_KEY] = Unbounded(
+            shape=(*observation_spec.shape, self.num_proposals, 4),
+            dtype=torch.float32,
+            device=observation_spec.device,
+        )
+        return observation_spec
+
+
+def history_transform(
+    history: int,
+    *,
+    image_keys: Sequence[str] = IMAGE_KEYS,
+    vector_keys: Sequence[str] = VECTOR_KEYS,
+    box_keys: Sequence[str] = (),
+    proposal_module: nn.Module | None = None,
+    num_proposals: int | None = None,
+) -> Compose:
+    """TorchRL transforms that make a single-step env deliver windows of its last ``history`` steps.
+
+    ``StepCounter`` (writes ``step_count``, from which :class:`EncoderEmbedding` masks the padding), then per
+    key ``UnsqueezeTransform`` + ``CatFrames(padding="same")``: images (3, H, W) -> (T, 3, H, W), vectors
+    (F,) -> (T, F), boxes (K, 4) -> (T, K, 4) (e.g. ``box_keys=["proposals"]`` after a proposal transform).
+    A fresh episode's window repeats its first frame (as VIOLA's training windows do).
+    With ``proposal_module`` (and ``num_proposals``, its K), a :class:`ProposalTransform` first adds
+    ``proposals`` per frame, stacked to (T, K, 4) as well.
+    """
+    if history < 1:
+        raise ValueError(f"history must be >= 1, got {history}")
+    parts: list = [StepCounter()]
+    if proposal_module is not None:
+        if num_proposals is None:
+            raise ValueError("history_transform(proposal_module=...) also needs num_proposals (its K)")
+        parts.insert(0, ProposalTransform(proposal_module, num_proposals))
+        box_keys = [*box_keys, PROPOSALS_KEY]
+    for keys, dim in ((image_keys, -4), (vector_keys, -2), (box_keys, -3)):
+        if keys:
+            parts += [
+                UnsqueezeTransform(dim, in_keys=list(keys)),
+                CatFrames(history, dim, in_keys=list(keys)),
+            ]
+    return Compose(*parts)
+
+
+# ------------------------------------------------------------------------------------------ module
+class EncoderEmbedding(TensorDictModuleBase):
+    """Observation windows -> the encoder's embedding of the newest step (the contract is in the module doc).
+
+    Args:
+        encoder: an :class:`ObjectCentricEncoder` (shared, not copied; e.g. from :func:`load_encoder`).
+        proposal_module: ``agentview_image`` (N, 3, H, W) -> ``proposals`` (N, K, 4), run on the frames when the
+            input has no ``proposals``; default: the encoder's own ``proposal_module``.
+        frozen: freeze the encoder (no gradients, eval mode, no autograd graph); see the module docstring.
+        out_key: where the embedding goes.
+    """
+
+    def __init__(
+        self,
+        encoder: ObjectCentricEncoder,
+        *,
+        proposal_module: nn.Module | None = None,
+        frozen: bool = True,
+        out_key: str | tuple[str, ...] = EMBEDDING_KEY,
+    ) -> None:
+        super().__init__()
+        if not isinstance(encoder, ObjectCentricEncoder):
+            raise TypeError(f"EncoderEmbedding needs an ObjectCentricEncoder, got {type(encoder).__name__}")
+        self.encoder = encoder
+        self.proposal_module = proposal_module if proposal_module is not None else encoder.proposal_module
+        self.frozen = frozen
+        self.in_keys = list(encoder.in_keys) + [STEP_COUNT_KEY]
+        self.out_keys = [out_key]
+        self.embed_dim = encoder.net.config.embed_dim
+        if frozen:
+            encoder.requires_grad_(False).eval()
+
+    def train(self, mode: bool = True) -> EncoderEmbedding:
+        super().train(mode)
+        if self.frozen:
+            self.encoder.eval()
+        return self
+
+    def _window(self, td: TensorDictBase) -> TensorDict:
+        """The inputs as a (N, T) TensorDict (N = all batch elements), padding single steps to T = 1."""
+        img = td.get(IMAGE_KEYS[0])
+        stacked = img.ndim - td.batch_dims == 4
+        if img.ndim - td.batch_dims not in (3, 4):
+            raise ValueError(
+                f"{IMAGE_KEYS[0]} must be (*batch, T, 3, H, W) or (*batch, 3, H, W); got {tuple(img.shape)} "
+                f"with batch {tuple(td.batch_size)}"
+            )
+        keys = list(OBS_KEYS) + ([PROPOSALS_KEY] if self.encoder.uses_proposals else [])
+        n = td.batch_size.numel()
+        out = {}
+        for key in keys:
+            if key not in td.keys():
+                if key == PROPOSALS_KEY:
+                    continue
+                raise KeyError(f"EncoderEmbedding needs {key!r}; the input has {sorted(map(str, td.keys()))}")
+            x = td.get(key)
+            x = x if stacked else x.unsqueeze(td.batch_dims)
+            out[key] = x.reshape(n, *x.shape[td.batch_dims :])
+        t = out[IMAGE_KEYS[0]].shape[1]
+        window = TensorDict(out, batch_size=[n, t], device=img.device)
+        if self.encoder.uses_proposals and PROPOSALS_KEY not in window.keys():
+            if self.proposal_module is None:
+                raise KeyError(
+                    "the observations have no `proposals` and there is no proposal source: pass "
+                    "EncoderEmbedding(..., proposal_module=default_proposal_module(image_size, K)) or add "
+                    "proposals to the env"
+                )
+            with torch.no_grad():
+                frames = window.select(IMAGE_KEYS[0]).reshape(-1)
+                boxes = self.proposal_module(frames).get(PROPOSALS_KEY)
+            window.set(PROPOSALS_KEY, boxes.reshape(n, t, *boxes.shape[1:]))
+        return window
+
+    def _mask(self, td: TensorDictBase, n: int, t: int, device: torch.device) -> torch.Tensor | None:
+        count = td.get(STEP_COUNT_KEY, None)
+        if count is None:
+            return None
+        length = (count.reshape(n).to(device) + 1).clamp(1, t)
+        return torch.arange(t, device=device)[None, :] >= (t - length[:, None])
+
+    def embed(self, td: TensorDictBase) -> torch.Tensor:
+        """The embedding (*batch, D) of the observation windows in ``td`` (does not write into ``td``)."""
+        window = self._window(td)
+        n, t = window.batch_size
+        mask = self._mask(td, n, t, window.device)
+        tokens = self.encoder.encode_frames(window)  # (N, T, N_tok, D)
+        return self.encoder.aggregate(tokens, mask).reshape(*td.batch_size, -1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.frozen:
+            with torch.no_grad():
+                emb = self.embed(tensordict)
+        else:
+            emb = self.embed(tensordict)
+        tensordict.set(self.out_keys[0], emb)
+        return tensordict
+
+
+@torch.no_grad()
+def add_next_embedding(batch: TensorDictBase, embed: EncoderEmbedding) -> TensorDictBase:
+    """Write ``("next", <embedding key>)`` into a collector batch whose root already holds the embedding.
+
+    For a FROZEN encoder the next observation's embedding of step t is the embedding of step t + 1 whenever
+    t + 1 continues the same trajectory (same ``("collector", "traj_ids")``, step t not done), so only the
+    remaining steps (episode ends, the batch's last step) run the encoder. Time is the last batch dimension
+    (as TorchRL collectors return it). Returns ``batch``.
+    """
+    if not embed.frozen:
+        raise ValueError("add_next_embedding reuses embeddings, which is only exact for a frozen encoder")
+    key = embed.out_keys[0]
+    emb = batch.get(key, None)
+    if emb is None:
+        raise KeyError(
+            f"the batch has no {key!r}: collect with a policy that starts with the EncoderEmbedding"
+        )
+    traj = batch.get(("collector", "traj_ids"))
+    done = batch.get(("next", "done")).reshape(traj.shape)
+    need = torch.ones_like(done)
+    need[..., :-1] = (traj[..., 1:] != traj[..., :-1]) | done[..., :-1]
+    nxt = torch.empty_like(emb)
+    nxt[..., :-1, :] = emb[..., 1:, :]
+    idx = need.nonzero(as_tuple=True)
+    if idx[0].numel():
+        nxt[idx] = embed.embed(batch.get("next")[idx])
+    batch.set(("next", key), nxt)
+    return batch

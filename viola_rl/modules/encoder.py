@@ -1,0 +1,269 @@
+"""VIOLA's object-centric encoder (per-step tokens + temporal transformer) and the BC / BC-RNN observation nets."""
+
+from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from viola_rl.modules.temporal import TemporalCode
+from viola_rl.modules.tokens import KeypointToken, RegionTokens
+from viola_rl.modules.transformer import TemporalTransformer
+from viola_rl.modules.trunks import ResNet18Trunk, SpatialSoftmax
+
+if TYPE_CHECKING:
+    from viola_rl.modules.policies import PolicyConfig
+
+__all__ = ["ObjectCentricEncoder", "ViolaEncoderNet", "ImageProprioNet", "grid_boxes", "OBS_KEYS"]
+
+AGENTVIEW, EYE, JOINT, GRIPPER, PROPOSALS = (
+    "agentview_image",
+    "robot0_eye_in_hand_image",
+    "robot0_joint_pos",
+    "robot0_gripper_qpos",
+    "proposals",
+)
+OBS_KEYS = (AGENTVIEW, EYE, JOINT, GRIPPER)
+TOKENS_KEY = ("viola", "tokens")
+EMBEDDING_KEY = ("viola", "embedding")
+
+
+def grid_boxes(image_size: int, grid: int) -> torch.Tensor:
+    """A regular ``grid x grid`` tiling of the image as XYXY pixel boxes, row-major: (grid * grid, 4)."""
+    edges = torch.linspace(0.0, float(image_size), grid + 1)
+    y1, x1 = torch.meshgrid(edges[:-1], edges[:-1], indexing="ij")
+    y2, x2 = torch.meshgrid(edges[1:], edges[1:], indexing="ij")
+    return torch.stack([x1, y1, x2, y2], dim=-1).reshape(-1, 4)
+
+
+class _CnnRunner(nn.Module):
+    """Runs a trunk on uint8 (or [0, 1] float) images with channels_last + bf16 autocast when enabled."""
+
+    def __init__(self, trunk: nn.Module, image_size: int, channels_last: bool, autocast: bool) -> None:
+        super().__init__()
+        self.trunk, self.image_size = trunk, image_size
+        self.channels_last, self.autocast = channels_last, autocast
+        if channels_last:
+            self.trunk.to(memory_format=torch.channels_last)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.shape[-3:] != (3, self.image_size, self.image_size):
+            raise ValueError(
+                f"expected images (..., 3, {self.image_size}, {self.image_size}) (CHW), got "
+                f"{tuple(images.shape)}; set PolicyConfig.image_size to the dataset's image size"
+            )
+        lead = images.shape[:-3]
+        x = images.reshape(-1, *images.shape[-3:])
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        ctx = (
+            torch.autocast(device_type=x.device.type, dtype=torch.bfloat16)
+            if self.autocast
+            else contextlib.nullcontext()
+        )
+        with ctx:
+            feat = self.trunk(x)
+        # keep the trunk's memory format: a contiguous (NCHW) gradient arriving at a channels_last bf16 conv
+        # makes its backward take a slow path (measured 10x slower on CPU)
+        return feat.float().reshape(*lead, *feat.shape[1:])
+
+
+class ViolaEncoderNet(nn.Module):
+    """Plain-tensor core of :class:`ObjectCentricEncoder` (same shapes, see there).
+
+    ``encode(agentview, eye, joint, gripper, proposals)`` -> tokens (*lead, N_tok, D) (no temporal code);
+    ``aggregate(tokens (B, T, N_tok, D), mask=None)`` -> (B, T, D) action-token outputs;
+    ``forward(...)`` -> (tokens, embedding).
+    """
+
+    def __init__(self, config: PolicyConfig, fixed_boxes: torch.Tensor | None = None) -> None:
+        super().__init__()
+        c, d = config, config.embed_dim
+        self.config = c
+        self.workspace = _CnnRunner(ResNet18Trunk("layer2"), c.image_size, c.channels_last, c.cnn_autocast)
+        self.eye = _CnnRunner(ResNet18Trunk("layer2"), c.image_size, c.channels_last, c.cnn_autocast)
+        self.global_token = KeypointToken(128, c.global_keypoints, d)
+        self.eye_token = KeypointToken(128, c.eye_keypoints, d)
+        self.has_regions = c.region_visual or c.region_position
+        if self.has_regions:
+            self.regions = RegionTokens(
+                128, d, c.image_size, roi_size=c.roi_size, box_noise=c.box_noise, visual=c.region_visual,
+                position=c.region_position, roi_impl=c.roi_impl, feat_stride=8,
+            )  # fmt: skip
+        self.joint_token = nn.Linear(c.joint_dim, d)
+        self.gripper_token = nn.Linear(c.gripper_dim, d)
+        init = torch.zeros(d) if c.action_token_init == "zeros" else torch.randn(d)
+        self.action_token = nn.Parameter(init)
+        self.temporal = TemporalCode(d) if c.temporal_code else None
+        self.transformer = TemporalTransformer(
+            d,
+            c.num_layers,
+            c.num_heads,
+            c.head_dim,
+            c.ff_dim,
+            c.dropout,
+            c.drop_path,
+            causal=c.temporal_window,
+        )
+        self.register_buffer("fixed_boxes", fixed_boxes, persistent=False)
+        self.num_boxes = c.num_proposals if fixed_boxes is None else fixed_boxes.shape[0]
+        self.tokens_per_step = 5 + (self.num_boxes if self.has_regions else 0)
+
+    def encode(
+        self,
+        agentview: torch.Tensor,
+        eye: torch.Tensor,
+        joint: torch.Tensor,
+        gripper: torch.Tensor,
+        proposals: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        lead = agentview.shape[:-3]
+        feat = self.workspace(agentview)
+        feat = feat.reshape(-1, *feat.shape[-3:])
+        n = feat.shape[0]
+        parts = [self.action_token.expand(n, 1, -1), self.global_token(feat)[:, None]]
+        if self.has_regions:
+            parts.append(self.regions(feat, self._boxes(proposals, lead, n)))
+        eye_feat = self.eye(eye)
+        parts.append(self.eye_token(eye_feat.reshape(n, *eye_feat.shape[-3:]))[:, None])
+        parts.append(self.joint_token(joint.float().reshape(n, -1))[:, None])
+        parts.append(self.gripper_token(gripper.float().reshape(n, -1))[:, None])
+        return torch.cat(parts, dim=1).reshape(*lead, self.tokens_per_step, -1)
+
+    def _boxes(self, proposals: torch.Tensor | None, lead: torch.Size, n: int) -> torch.Tensor:
+        if self.fixed_boxes is not None:
+            return self.fixed_boxes.expand(n, -1, -1)
+        if proposals is None:
+            raise KeyError("the encoder needs `proposals` (..., K, 4): add them or give a proposal_module")
+        if proposals.shape != (*lead, self.num_boxes, 4):
+            raise ValueError(
+                f"proposals must be {(*lead, self.num_boxes, 4)} (K = PolicyConfig.num_proposals = "
+                f"{self.num_boxes}), got {tuple(proposals.shape)}"
+            )
+        return proposals.reshape(n, self.num_boxes, 4)
+
+    def aggregate(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if self.temporal is not None:
+            tokens = self.temporal(tokens)
+        return self.transformer(tokens, mask)[:, :, 0]
+
+    def forward(
+        self,
+        agentview: torch.Tensor,
+        eye: torch.Tensor,
+        joint: torch.Tensor,
+        gripper: torch.Tensor,
+        proposals: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        tokens = self.encode(agentview, eye, joint, gripper, proposals)
+        return tokens, self.aggregate(tokens, mask)
+
+
+class ObjectCentricEncoder(TensorDictModuleBase):
+    """VIOLA's encoder as a TensorDictModule.
+
+    Reads (B, T, ...) entries: ``agentview_image`` and ``robot0_eye_in_hand_image`` (B, T, 3, H, W) uint8
+    (scaled to [0, 1] here; float input is taken as already scaled), ``robot0_joint_pos`` (B, T, 7),
+    ``robot0_gripper_qpos`` (B, T, 2), ``proposals`` (B, T, K, 4) float XYXY pixels (not read by the Patch
+    variant, which uses fixed grid boxes), and optionally ``mask`` (B, T) bool (False = padding at an episode
+    start; real steps never attend to padded steps).
+
+    Writes ``("viola", "tokens")`` (B, T, N_tok, D): the per-step tokens
+    ``[action, global, K regions, eye-in-hand, joint, gripper]`` (N_tok = K + 5; 5 without region tokens),
+    WITHOUT the temporal code (that is added inside :meth:`aggregate`, by window index), and
+    ``("viola", "embedding")`` (B, T, D): the transformer output at each step's action token (step t sees
+    steps <= t only, or step t only with ``temporal_window=False``).
+
+    Closed loop: ``encode_frames(obs_td)`` runs the CNNs on new frames only (any batch dims) and returns
+    their tokens; keep the last ``history`` of them and call ``aggregate(tokens_window (B, T, N, D), mask)``
+    for the embedding of the newest step (B, D). ``proposal_module`` (a TensorDictModule reading
+    ``agentview_image`` and writing ``proposals``) is run when ``proposals`` is missing.
+    ``image_size`` sets the ResNet map (image_size / 8) and so the ROI scale (1/8).
+    To freeze it: ``encoder.requires_grad_(False).eval()``.
+
+    To use it inside other agents from raw env observations (a frame-history transform,
+    :class:`~viola_rl.modules.compose.EncoderEmbedding`, :func:`~viola_rl.modules.compose.load_encoder` from a
+    VIOLA checkpoint), see :mod:`viola_rl.modules.compose` and ``docs/compose_encoder.md``.
+    """
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        proposal_module: TensorDictModuleBase | None = None,
+        fixed_boxes: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        self.net = ViolaEncoderNet(config, fixed_boxes=fixed_boxes)
+        self.proposal_module = proposal_module
+        self.uses_proposals = fixed_boxes is None and self.net.has_regions
+        self.in_keys = list(OBS_KEYS) + ([PROPOSALS] if self.uses_proposals else [])
+        self.out_keys = [TOKENS_KEY, EMBEDDING_KEY]
+
+    def _proposals(self, td: TensorDictBase) -> torch.Tensor | None:
+        if not self.uses_proposals:
+            return None
+        if PROPOSALS not in td.keys() and self.proposal_module is not None:
+            flat = td.select(AGENTVIEW).reshape(-1)
+            props = self.proposal_module(flat).get(PROPOSALS)
+            return props.reshape(*td.batch_size, *props.shape[1:])
+        return td.get(PROPOSALS, None)
+
+    def encode_frames(self, obs_td: TensorDictBase) -> torch.Tensor:
+        """Tokens (*batch, N_tok, D) of the frames in ``obs_td`` (no temporal code)."""
+        return self.net.encode(
+            obs_td.get(AGENTVIEW),
+            obs_td.get(EYE),
+            obs_td.get(JOINT),
+            obs_td.get(GRIPPER),
+            self._proposals(obs_td),
+        )
+
+    def aggregate(self, tokens_window: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Embedding (B, D) of the LAST step of a (B, T, N_tok, D) window of cached tokens."""
+        return self.net.aggregate(tokens_window, mask)[:, -1]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tokens = self.encode_frames(tensordict)
+        tensordict.set(TOKENS_KEY, tokens)
+        tensordict.set(EMBEDDING_KEY, self.net.aggregate(tokens, tensordict.get("mask", None)))
+        return tensordict
+
+
+class ImageProprioNet(nn.Module):
+    """robomimic-style per-step observation encoder for the BC / BC-RNN baselines.
+
+    Per camera: ResNet18Conv (torchvision ResNet-18 to ``layer4``, random init) -> SpatialSoftmax (32 keypoints)
+    -> Linear(64, 64); concatenated with joint and gripper positions. (*lead, ...) -> (*lead, 128 + 7 + 2).
+    """
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        c = config
+        self.cnns = nn.ModuleList(
+            [
+                _CnnRunner(ResNet18Trunk(c.bc_trunk_depth), c.image_size, c.channels_last, c.cnn_autocast)
+                for _ in range(2)
+            ]
+        )
+        ch = self.cnns[0].trunk.out_channels
+        self.keypoints = nn.ModuleList([SpatialSoftmax(ch, c.bc_keypoints) for _ in range(2)])
+        self.proj = nn.ModuleList([nn.Linear(2 * c.bc_keypoints, c.bc_feature_dim) for _ in range(2)])
+        self.out_dim = 2 * c.bc_feature_dim + c.joint_dim + c.gripper_dim
+
+    def forward(
+        self, agentview: torch.Tensor, eye: torch.Tensor, joint: torch.Tensor, gripper: torch.Tensor
+    ) -> torch.Tensor:
+        lead = agentview.shape[:-3]
+        feats = []
+        for img, cnn, kp, proj in zip((agentview, eye), self.cnns, self.keypoints, self.proj):
+            f = cnn(img)
+            feats.append(proj(kp(f.reshape(-1, *f.shape[-3:]))))
+        n = feats[0].shape[0]
+        feats += [joint.float().reshape(n, -1), gripper.float().reshape(n, -1)]
+        return torch.cat(feats, dim=-1).reshape(*lead, self.out_dim)

@@ -1,0 +1,273 @@
+"""Networks of the online (IBRL) path: the RL actor, the twin critics and the IBRL action selection.
+
+All of them read VIOLA's per-step embedding ``("viola", "embedding")`` (..., D) written by
+:class:`viola_rl.modules.ObjectCentricEncoder` (the same encoder object as the BC policy's), so the online
+modules are small MLPs on top of the shared encoder:
+
+- :class:`RLActorNet`: MLP with LayerNorm + dropout (0.5, IBRL) after every hidden layer and a tanh output.
+- :class:`QNet`: one critic head, MLP over ``[embedding, action]`` with LayerNorm in every hidden layer.
+  TD3/IBRL's two heads are two parameter sets of this one module (TorchRL's ``TD3Loss`` stacks them).
+- :class:`GMMDeterministic`: the BC policy's proposal (most probable mixture mean of its GMM head).
+- :class:`IBRLSelector` / :func:`ibrl_select`: argmax over the proposals of ``min`` over the critic heads.
+- :class:`IBRLPolicy`: the acting policy for TorchRL collectors (per-env token history, both proposals,
+  exploration noise, selection by the target critic).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
+
+from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
+from viola_rl.modules.gmm import GMM, GMMHead
+
+__all__ = [
+    "FRAME_TOKENS_KEY",
+    "GMMDeterministic",
+    "IBRLPolicy",
+    "IBRLSelector",
+    "QNet",
+    "RLActorNet",
+    "critic_heads_like",
+    "ibrl_select",
+    "make_bc_proposal",
+    "make_critic",
+    "make_rl_actor",
+]
+
+#: the tokens of the newest frame only (N_tok, D), written by :class:`IBRLPolicy` for the replay buffer.
+FRAME_TOKENS_KEY = ("viola", "frame_tokens")
+ActMode = Literal["ibrl", "bc", "rl"]
+
+
+def _mlp(in_dim: int, hidden: Sequence[int], dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    prev = in_dim
+    for h in hidden:
+        layers += [nn.Linear(prev, h), nn.LayerNorm(h)]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        layers.append(nn.ReLU())
+        prev = h
+    return nn.Sequential(*layers)
+
+
+class RLActorNet(nn.Module):
+    """Deterministic RL actor: ``[Linear, LayerNorm, Dropout, ReLU] x len(hidden)`` -> Linear -> tanh.
+
+    ``forward(embedding (..., D))`` -> action mean (..., A) in (-1, 1).
+    """
+
+    def __init__(
+        self, in_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 1024), dropout: float = 0.5
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"RLActorNet dropout must be in [0, 1), got {dropout!r}")
+        self.body = _mlp(in_dim, hidden, dropout)
+        self.out = nn.Linear(hidden[-1] if hidden else in_dim, action_dim)
+
+    def forward(self, embedding: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.out(self.body(embedding.float())))
+
+
+class QNet(nn.Module):
+    """One critic head: ``[embedding, action]`` -> ``[Linear, LayerNorm, ReLU] x len(hidden)`` -> Q (..., 1)."""
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 1024)) -> None:
+        super().__init__()
+        self.body = _mlp(in_dim + action_dim, hidden, 0.0)
+        self.out = nn.Linear(hidden[-1] if hidden else in_dim + action_dim, 1)
+
+    def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(torch.cat([embedding.float(), action.float()], dim=-1)))
+
+
+class GMMDeterministic(nn.Module):
+    """The BC proposal: the most probable component's mean of a :class:`GMMHead` on the embedding."""
+
+    def __init__(self, head: GMMHead) -> None:
+        super().__init__()
+        self.head = head
+
+    def forward(self, embedding: torch.Tensor) -> torch.Tensor:
+        return GMM(*self.head(embedding)).deterministic_sample
+
+
+def make_rl_actor(
+    embed_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 1024), dropout: float = 0.5
+) -> TensorDictModule:
+    """The RL actor as a TensorDictModule: ``("viola", "embedding")`` -> ``action`` (as ``TD3Loss`` expects)."""
+    return TensorDictModule(
+        RLActorNet(embed_dim, action_dim, hidden, dropout), in_keys=[EMBEDDING_KEY], out_keys=["action"]
+    )
+
+
+def make_critic(embed_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 1024)) -> TensorDictModule:
+    """One critic head: ``(("viola", "embedding"), action)`` -> ``state_action_value`` (..., 1)."""
+    return TensorDictModule(
+        QNet(embed_dim, action_dim, hidden),
+        in_keys=[EMBEDDING_KEY, "action"],
+        out_keys=["state_action_value"],
+    )
+
+
+def make_bc_proposal(bc_actor: nn.Module, out_key: str = "bc_action") -> TensorDictModule:
+    """The BC actor's GMM head (the same module object, not a copy) as ``("viola", "embedding")`` -> ``out_key``."""
+    from viola_rl.modules.policies import find_module
+
+    return TensorDictModule(
+        GMMDeterministic(find_module(bc_actor, GMMHead)), in_keys=[EMBEDDING_KEY], out_keys=[out_key]
+    )
+
+
+def ibrl_select(scores: torch.Tensor, beta: float | None = None) -> torch.Tensor:
+    """Index (B,) of the chosen proposal from ``scores`` (C, B): argmax (``beta=None``, IBRL pixel) or a draw
+    from ``softmax(beta * scores)`` over the C proposals (IBRL "soft", beta = 10 in its state configs)."""
+    if beta is None:
+        return scores.argmax(0)
+    probs = torch.softmax(beta * scores.float(), dim=0)  # (C, B)
+    return torch.multinomial(probs.transpose(0, 1), 1).squeeze(-1)
+
+
+class IBRLSelector(nn.Module):
+    """Scores the proposals with the critic heads (min over heads) and picks one per sample.
+
+    Args:
+        critics: the critic heads (:class:`QNet`); for acting these hold the TARGET critic's weights
+            (the agent copies them in after every update, as IBRL scores with ``critic_target``).
+        beta: ``None`` for the greedy argmax, else the soft-IBRL temperature.
+
+    ``forward(embedding (B, D), proposals (C, B, A))`` -> ``(action (B, A), index (B,), scores (C, B))``.
+    """
+
+    def __init__(self, critics: Sequence[nn.Module], beta: float | None = None) -> None:
+        super().__init__()
+        if len(critics) == 0:
+            raise ValueError("IBRLSelector needs at least one critic head")
+        self.critics = nn.ModuleList(critics)
+        self.beta = beta
+
+    def scores(self, embedding: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
+        c = proposals.shape[0]
+        emb = embedding.expand(c, *embedding.shape)
+        q = torch.stack([head(emb, proposals).squeeze(-1) for head in self.critics])  # (heads, C, B)
+        return q.min(0).values
+
+    def forward(self, embedding: torch.Tensor, proposals: torch.Tensor):  # noqa: ANN201
+        scores = self.scores(embedding, proposals)
+        idx = ibrl_select(scores, self.beta)
+        action = proposals.gather(0, idx[None, :, None].expand(1, *proposals.shape[1:])).squeeze(0)
+        return action, idx, scores
+
+
+class IBRLPolicy(TensorDictModuleBase):
+    """Acting policy for TorchRL collectors (one or more envs, batch ``[]`` or ``[B]``).
+
+    Per step: the encoder's CNNs run on the new frame only (``encode_frames``), the tokens join a per-env
+    queue of the last ``history`` steps (cleared where ``is_init`` is True, from TorchRL's ``InitTracker``),
+    ``aggregate`` gives the embedding, then:
+
+    - ``mode="ibrl"``: proposals a_IL (BC deterministic) and a_RL (actor mean, plus ``N(0, sigma)`` noise
+      without clipping when ``explore`` is on, then clamped to [-1, 1]); the selector picks one.
+    - ``mode="bc"``: the BC GMM head's action (sampled, or its deterministic sample if not ``explore``):
+      the acting policy of the filtered-BC baseline.
+    - ``mode="rl"``: the RL actor alone (plain TD3 acting).
+
+    ``proposal_module`` (``agentview_image`` -> ``proposals``) runs when the observations lack proposals.
+    Writes ``action``, ``("viola", "embedding")``, ``("viola", "frame_tokens")`` and ``chose_bc`` (bool (1,)).
+    The encoder, BC head and actor are the SAME module objects as the agent's (not copies).
+    """
+
+    def __init__(
+        self,
+        encoder: ObjectCentricEncoder,
+        bc_head: GMMHead,
+        rl_actor: nn.Module,
+        selector: IBRLSelector,
+        *,
+        history: int,
+        sigma: float = 0.1,
+        mode: ActMode = "ibrl",
+        explore: bool = True,
+        proposal_module: nn.Module | None = None,
+    ) -> None:
+        super().__init__()
+        if mode not in ("ibrl", "bc", "rl"):
+            raise ValueError(f"IBRLPolicy mode must be 'ibrl', 'bc' or 'rl', got {mode!r}")
+        self.encoder, self.bc_head, self.rl_actor, self.selector = encoder, bc_head, rl_actor, selector
+        self.history, self.sigma, self.mode, self.explore = history, sigma, mode, explore
+        self.proposal_module = proposal_module
+        self.in_keys = list(encoder.in_keys) + ["is_init"]
+        self.out_keys = ["action", EMBEDDING_KEY, FRAME_TOKENS_KEY, "chose_bc"]
+        self._window: torch.Tensor | None = None
+        self._mask: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        """Forget every env's token history."""
+        self._window = self._mask = None
+
+    def _push(self, tokens: torch.Tensor, is_init: torch.Tensor) -> None:
+        b = tokens.shape[0]
+        if self._window is None or self._window.shape[0] != b or self._window.shape[2:] != tokens.shape[1:]:
+            self._window = tokens.new_zeros(b, self.history, *tokens.shape[1:])
+            self._mask = torch.zeros(b, self.history, dtype=torch.bool, device=tokens.device)
+        keep = ~is_init.reshape(b, 1)
+        self._window = torch.cat([self._window[:, 1:] * keep[..., None, None], tokens[:, None]], dim=1)
+        self._mask = torch.cat([self._mask[:, 1:] & keep, torch.ones_like(keep)], dim=1)
+
+    @torch.no_grad()
+    def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action (B, A), chose_bc (B,)) for embeddings (B, D)."""
+        if self.mode == "bc":
+            dist = GMM(*self.bc_head(embedding))
+            action = dist.sample() if self.explore else dist.deterministic_sample
+            return action.clamp(-1, 1), torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
+        a_rl = self.rl_actor(embedding)
+        if self.explore and self.sigma > 0:
+            a_rl = a_rl + self.sigma * torch.randn_like(a_rl)
+        a_rl = a_rl.clamp(-1, 1)
+        if self.mode == "rl":
+            return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
+        a_il = GMM(*self.bc_head(embedding)).deterministic_sample
+        action, idx, _ = self.selector(embedding, torch.stack([a_il, a_rl]))
+        return action, idx == 0
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        unbatched = tensordict.batch_dims == 0
+        td = tensordict.unsqueeze(0) if unbatched else tensordict
+        if td.batch_dims != 1:
+            raise ValueError(f"IBRLPolicy expects batch [] or [B], got {tuple(td.batch_size)}")
+        if self.encoder.uses_proposals and "proposals" not in td.keys():
+            if self.proposal_module is None:
+                raise KeyError("IBRLPolicy: observations lack `proposals` and no proposal_module was given")
+            td = td.clone(False)
+            td.set("proposals", self.proposal_module(td.select("agentview_image")).get("proposals"))
+        tokens = self.encoder.encode_frames(td)  # (B, N, D)
+        is_init = td.get("is_init", None)
+        if is_init is None:
+            is_init = torch.zeros(td.shape[0], dtype=torch.bool, device=tokens.device)
+        self._push(tokens, is_init)
+        embedding = self.encoder.aggregate(self._window, self._mask)
+        action, chose_bc = self.act(embedding)
+        out = {
+            "action": action,
+            EMBEDDING_KEY: embedding,
+            FRAME_TOKENS_KEY: tokens,
+            "chose_bc": chose_bc[:, None],
+        }
+        for key, value in out.items():
+            tensordict.set(key, value[0] if unbatched else value)
+        return tensordict
+
+
+def critic_heads_like(critic: TensorDictModule, n: int = 2) -> list[nn.Module]:
+    """``n`` independent deep copies of a critic's :class:`QNet` (for :class:`IBRLSelector`)."""
+    return [copy.deepcopy(critic.module) for _ in range(n)]

@@ -1,0 +1,220 @@
+"""IBRL (imitation-bootstrapped RL, Hu et al. 2024) as a TorchRL ``LossModule`` built on ``TD3Loss``.
+
+TD3Loss supplies the functional actor / twin-critic parameters, their target copies (for ``SoftUpdate``),
+the vmapped critic evaluation, ``set_keys`` and the TD(0) value estimator (which reads
+``steps_to_next_obs`` for n-step returns: the bootstrap factor is ``gamma ** steps_to_next_obs`` and 0 where
+``("next", "terminated")``). Two parts differ from TD3 and are overridden:
+
+- ``value_loss``: the bootstrap action at s' is chosen between the target actor's proposal (with clipped
+  smoothing noise) and the BC policy's proposal a_IL(s'), by the target critic (min over heads); the target
+  is ``R_n + gamma^k * min_heads Q_target(s', a*)``. ``bootstrap="td3"`` gives TD3's target instead.
+- ``actor_loss``: ``-mean min_heads Q(s, actor(s) + clipped noise)`` (IBRL/DrQ-v2 use the min over heads and
+  the noisy action; TD3Loss uses head 0 and the mean action).
+
+Optionally a ``feature_network`` (e.g. the encoder's temporal transformer over cached per-step tokens)
+computes ``("viola", "embedding")`` first: the critic loss trains it, the actor loss sees it detached, and
+the next state's features come from the same (online) network without gradient (IBRL has no target
+encoder).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torchrl.data.tensor_specs import TensorSpec
+from torchrl.envs.utils import step_mdp
+from torchrl.objectives import TD3Loss
+from torchrl.objectives.utils import distance_loss
+
+from viola_rl.modules.encoder import EMBEDDING_KEY
+from viola_rl.modules.online import ibrl_select
+
+__all__ = ["IBRLLoss"]
+
+_PARAMS = (
+    "actor_network_params",
+    "qvalue_network_params",
+    "target_actor_network_params",
+    "target_qvalue_network_params",
+)
+
+
+class IBRLLoss(TD3Loss):
+    """IBRL's critic and actor losses.
+
+    Args:
+        actor_network: the RL actor (``("viola", "embedding")`` -> ``action``), e.g.
+            :func:`viola_rl.modules.online.make_rl_actor`.
+        qvalue_network: one critic head (``(embedding, action)`` -> ``state_action_value``); it is duplicated
+            into ``num_qvalue_nets`` independently initialised heads.
+        bc_proposal: the frozen IL policy's proposal (``("viola", "embedding")`` -> ``bc_action``), e.g.
+            :func:`viola_rl.modules.online.make_bc_proposal`. Run without gradient. Not needed for
+            ``bootstrap="td3"``.
+
+    Keyword Args:
+        action_spec / bounds: the action bounds (exactly one), as in ``TD3Loss``.
+        num_qvalue_nets: critic heads (2).
+        policy_noise: std of the smoothing noise on the target and actor-loss actions (IBRL 0.1).
+        noise_clip: clip of that noise (IBRL 0.3).
+        loss_function: the critic regression loss (IBRL: ``"l2"``, summed over heads).
+        bootstrap: ``"ibrl"`` (greedy), ``"ibrl_soft"`` (softmax(beta * Q) draw) or ``"td3"``.
+        soft_beta: temperature of ``"ibrl_soft"`` (IBRL 10).
+        feature_network: optional TensorDictModule writing ``("viola", "embedding")`` from stored features,
+            applied to the root (with gradient) and to ``"next"`` (without).
+
+    Input keys (flat batch [B]): ``("viola", "embedding")`` (or the feature network's inputs), ``action``,
+    ``("next", "viola", "embedding")``, ``("next", "reward")`` (the n-step return), ``("next", "done")``,
+    ``("next", "terminated")``, optionally ``steps_to_next_obs`` (B, 1). Output: ``loss_actor``,
+    ``loss_qvalue``, and detached ``pred_value``, ``target_value``, ``next_state_value``, ``bc_chosen_frac``
+    (the share of targets bootstrapped from the BC proposal), ``state_action_value_actor``.
+    """
+
+    @dataclass
+    class _AcceptedKeys(TD3Loss._AcceptedKeys):
+        """TD3Loss's keys plus ``bc_action`` (where the BC proposal is written) and ``steps_to_next_obs``."""
+
+        bc_action: NestedKey = "bc_action"
+        steps_to_next_obs: NestedKey = "steps_to_next_obs"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = [*TD3Loss.out_keys, "bc_chosen_frac"]
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        qvalue_network: TensorDictModuleBase,
+        bc_proposal: TensorDictModuleBase | None = None,
+        *,
+        action_spec: TensorSpec | None = None,
+        bounds: tuple[float, float] | None = None,
+        num_qvalue_nets: int = 2,
+        policy_noise: float = 0.1,
+        noise_clip: float = 0.3,
+        loss_function: Literal["l2", "l1", "smooth_l1"] = "l2",
+        bootstrap: Literal["ibrl", "ibrl_soft", "td3"] = "ibrl",
+        soft_beta: float = 10.0,
+        feature_network: TensorDictModuleBase | None = None,
+    ) -> None:
+        if bootstrap not in ("ibrl", "ibrl_soft", "td3"):
+            raise ValueError(f"bootstrap must be 'ibrl', 'ibrl_soft' or 'td3', got {bootstrap!r}")
+        if bootstrap != "td3" and bc_proposal is None:
+            raise ValueError(f"bootstrap={bootstrap!r} needs a bc_proposal module (or use bootstrap='td3')")
+        super().__init__(
+            actor_network, qvalue_network, action_spec=action_spec, bounds=bounds,
+            num_qvalue_nets=num_qvalue_nets, policy_noise=policy_noise, noise_clip=noise_clip,
+            loss_function=loss_function, delay_actor=True, delay_qvalue=True,
+        )  # fmt: skip
+        # plain attributes, not functionalised: the BC head and the encoder are shared with the BC actor
+        self.bc_proposal = bc_proposal
+        self.feature_network = feature_network
+        self.bootstrap, self.soft_beta = bootstrap, soft_beta
+
+    def _noisy(self, action: torch.Tensor) -> torch.Tensor:
+        noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+        return (action + noise).clamp(self.min_action, self.max_action)
+
+    def _q_all(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
+        """(num_qvalue_nets, *batch) Q-values of ``td``'s embedding and action under ``params``."""
+        expanded = td.select(*self.qvalue_network.in_keys, strict=False).expand(
+            self.num_qvalue_nets, *td.batch_size
+        )
+        return (
+            self._vmap_qvalue_network00(expanded, params).get(self.tensor_keys.state_action_value).squeeze(-1)
+        )
+
+    def features(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Adds ``("viola", "embedding")`` at the root (with gradient) and under ``"next"`` (without) when a
+        feature network is set; returns a shallow copy."""
+        td = tensordict.copy()
+        if self.feature_network is None:
+            return td
+        td = self.feature_network(td)
+        with torch.no_grad():
+            td.set("next", self.feature_network(td.get("next").copy()))
+        return td
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        td = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td = self.actor_network(td)
+        td.set(self.tensor_keys.action, self._noisy(td.get(self.tensor_keys.action)))
+        q = self._q_all(td, self._cached_detach_qvalue_network_params)
+        loss = self._reduce_loss(-q.min(0).values, tensordict=tensordict, weights=None)
+        self._clear_weakrefs(tensordict, *_PARAMS)
+        return loss, {"state_action_value_actor": q.detach()}
+
+    @torch.no_grad()
+    def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """(V(s') (B,), chose_bc (B,) bool): min-head target Q of the bootstrap action chosen at s'."""
+        next_td = step_mdp(tensordict, keep_other=False).select(*self.actor_network.in_keys, strict=False)
+        with self.target_actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            rl_td = self.actor_network(next_td.copy())
+        rl_td.set(self.tensor_keys.action, self._noisy(rl_td.get(self.tensor_keys.action)))
+        v_rl = self._q_all(rl_td, self.target_qvalue_network_params).min(0).values
+        if self.bootstrap == "td3":
+            return v_rl, torch.zeros_like(v_rl, dtype=torch.bool)
+        il_td = self.bc_proposal(next_td.copy())
+        il_td.set(
+            self.tensor_keys.action,
+            il_td.get(self.tensor_keys.bc_action).clamp(self.min_action, self.max_action),
+        )
+        v_il = self._q_all(il_td, self.target_qvalue_network_params).min(0).values
+        scores = torch.stack([v_il, v_rl])  # (2, B): index 0 = IL proposal
+        idx = ibrl_select(scores, None if self.bootstrap == "ibrl" else self.soft_beta)
+        return scores.gather(0, idx[None]).squeeze(0), idx == 0
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        weights = self._maybe_get_priority_weight(tensordict)
+        td = tensordict.clone(False)
+        next_value, chose_bc = self.next_state_value(td)
+        td.set(("next", self.tensor_keys.state_action_value), next_value.unsqueeze(-1))
+        current = self._q_all(td, self.qvalue_network_params)
+        target = self.value_estimator.value_estimate(td).squeeze(-1)
+        loss = distance_loss(current, target.expand_as(current), loss_function=self.loss_function).sum(0)
+        metadata = {
+            "td_error": (current - target).pow(2).detach(),
+            "next_state_value": next_value.detach(),
+            "pred_value": current.detach(),
+            "target_value": target.detach(),
+            "bc_chosen_frac": chose_bc.float().mean(),
+        }
+        loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
+        self._clear_weakrefs(tensordict, *_PARAMS)
+        return loss, metadata
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = self.features(tensordict)
+        loss_actor, meta_actor = self.actor_loss(td)
+        loss_qvalue, meta_value = self.value_loss(td)
+        tensordict.set(self.tensor_keys.priority, meta_value.pop("td_error").max(0)[0])
+        return TensorDict(loss_actor=loss_actor, loss_qvalue=loss_qvalue, **meta_actor, **meta_value)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        super()._forward_value_estimator_keys(**kwargs)
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(steps_to_next_obs=self.tensor_keys.steps_to_next_obs)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = set(super().in_keys) | {self.tensor_keys.steps_to_next_obs}
+        if self.feature_network is not None:
+            keys |= set(self.feature_network.in_keys) | {
+                ("next", *_tup(k)) for k in self.feature_network.in_keys
+            }
+            keys -= {EMBEDDING_KEY, ("next", *EMBEDDING_KEY)}
+        return list(keys)
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:  # noqa: ANN001
+        self._in_keys = values
+
+
+def _tup(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)

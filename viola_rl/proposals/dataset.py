@@ -1,0 +1,153 @@
+"""Add proposals to every demo of a robomimic HDF5 dataset (``viola-rl propose DATASET``).
+
+Writes ``data/demo_i/obs/proposals`` (T, K, 4) float32 XYXY pixels and ``obs/proposal_scores`` (T, K)
+float32, computed in batches from ``obs/agentview_image`` (T, H, W, 3) uint8. Resumable: a demo whose
+``proposals`` dataset already carries the same ``source`` and ``k`` attributes is skipped. Each demo is written
+under temporary names first and renamed into place only when complete, with its attributes (the completion
+mark) set last, and the file is flushed after every demo, so an interrupted run leaves no half-written
+``proposals`` dataset behind. The ``data`` group records ``proposal_source`` and ``proposal_k``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from viola_rl.proposals.base import DEFAULT_K, ProposalModel
+
+logger = logging.getLogger(__name__)
+
+BOXES_KEY = "proposals"
+SCORES_KEY = "proposal_scores"
+
+
+def _demo_names(data: h5py.Group) -> list[str]:
+    names = [n for n in data.keys() if n.startswith("demo_")]
+    return sorted(names, key=lambda n: int(n.split("_")[1]) if n.split("_")[1].isdigit() else n)
+
+
+def has_proposals(obs: h5py.Group, source: str, k: int) -> bool:
+    """True when ``obs`` holds complete proposals of this ``source`` and ``k``."""
+    if BOXES_KEY not in obs or SCORES_KEY not in obs:
+        return False
+    attrs = obs[BOXES_KEY].attrs
+    return attrs.get("source") == source and int(attrs.get("k", -1)) == k
+
+
+def propose_images(
+    model: ProposalModel, images: np.ndarray, batch_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T, H, W, 3) uint8 -> boxes (T, K, 4) float32, scores (T, K) float32."""
+    boxes, scores = [], []
+    for i in range(0, images.shape[0], batch_size):
+        x = torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).permute(0, 3, 1, 2)
+        b, s = model(x)
+        boxes.append(b.float().numpy())
+        scores.append(s.float().numpy())
+    return np.concatenate(boxes), np.concatenate(scores)
+
+
+def _write_demo(obs: h5py.Group, boxes: np.ndarray, scores: np.ndarray, source: str, k: int) -> None:
+    for key in (BOXES_KEY + "__tmp", SCORES_KEY + "__tmp"):
+        if key in obs:
+            del obs[key]
+    obs.create_dataset(SCORES_KEY + "__tmp", data=scores.astype(np.float32))
+    obs.create_dataset(BOXES_KEY + "__tmp", data=boxes.astype(np.float32))
+    for key in (SCORES_KEY, BOXES_KEY):
+        if key in obs:
+            del obs[key]
+        obs.move(key + "__tmp", key)
+    obs[SCORES_KEY].attrs.update(source=source, k=k)
+    obs[BOXES_KEY].attrs.update(source=source, k=k)  # written last: marks the demo as complete
+
+
+def propose_dataset(
+    path: str | Path,
+    model: ProposalModel,
+    source: str,
+    k: int = DEFAULT_K,
+    batch_size: int = 64,
+    image_key: str = "agentview_image",
+    progress: bool = True,
+) -> dict[str, int]:
+    """Add proposals to every demo of the robomimic HDF5 file at ``path``; returns counts written/skipped."""
+    model.configure(k=k)
+    written = skipped = 0
+    with h5py.File(path, "r+") as f:
+        if "data" not in f:
+            raise ValueError(f"{path} is not a robomimic dataset (no 'data' group)")
+        data = f["data"]
+        demos = _demo_names(data)
+        bar = tqdm(demos, desc="propose", unit="demo", disable=not progress)
+        for name in bar:
+            obs = data[name]["obs"]
+            if image_key not in obs:
+                raise KeyError(f"{path}: {name}/obs has no {image_key!r} (keys: {sorted(obs.keys())})")
+            if has_proposals(obs, source, k):
+                skipped += 1
+                continue
+            images = obs[image_key][()]
+            boxes, scores = propose_images(model, images, batch_size)
+            _write_demo(obs, boxes, scores, source, k)
+            f.flush()
+            written += 1
+            bar.set_postfix(frames=images.shape[0])
+        data.attrs["proposal_source"] = source
+        data.attrs["proposal_k"] = k
+    logger.info("%s: proposals written for %d demos, %d already present", path, written, skipped)
+    return dict(written=written, skipped=skipped)
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
+def model_from_args(args: argparse.Namespace) -> tuple[ProposalModel, str]:
+    """The proposal model and its source string (which names the weights' content hash)."""
+    if args.checkpoint:
+        from viola_rl.proposals.torchvision_ckpt import load_torchvision_checkpoint
+
+        path = Path(args.checkpoint)
+        return load_torchvision_checkpoint(path, args.arch), f"torchvision:{args.arch}:{_file_digest(path)}"
+    from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, load_pretrained_rpn
+
+    path = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
+    return load_pretrained_rpn(path), f"sim_rpn:{_file_digest(path)}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="viola-rl propose", description=__doc__.splitlines()[0])
+    p.add_argument("dataset", help="robomimic HDF5 file (modified in place)")
+    p.add_argument("--k", type=int, default=DEFAULT_K, help="proposals per frame")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--weights", default=None, help="sim RPN state dict (default: the shipped weights)")
+    p.add_argument("--checkpoint", default=None, help="use a torchvision detection checkpoint instead")
+    p.add_argument("--arch", default="fasterrcnn_resnet50_fpn", help="architecture of --checkpoint")
+    p.add_argument("--image-key", default="agentview_image")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(args.threads)
+    if not Path(args.dataset).exists():
+        logger.error("dataset not found: %s", args.dataset)
+        return 2
+    model, source = model_from_args(args)
+    propose_dataset(args.dataset, model, source, args.k, args.batch_size, args.image_key, args.progress)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,240 @@
+"""Pretrain the class-agnostic RPN on randomised simulation scenes (``viola-rl rpn pretrain``).
+
+Two resumable stages under ``--out`` (default ``runs/rpn_pretrain``):
+1. render ``--frames`` frames of :mod:`viola_envs.random_scenes` in chunks (``scenes/chunk_*.npz``; existing
+   chunks are kept), each frame with ground-truth boxes from instance segmentation;
+2. train :class:`~viola_rl.proposals.rpn.SimRPN` for ``--steps`` steps (AdamW, cosine schedule, bf16 autocast,
+   horizontal flips + colour jitter), checkpointing to ``ckpt.pt`` every ``--ckpt-every`` steps.
+At the end the weights (plain state dict) and a JSON card are written to ``--weights``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchvision.transforms.v2 import functional as TF
+
+from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, SimRPN
+
+logger = logging.getLogger(__name__)
+
+MAX_BOXES = 40
+
+
+def _atomic_save_npz(path: Path, **arrays: np.ndarray) -> None:
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def render_scenes(out: Path, frames: int, seed: int, image_size: int, chunk: int = 250) -> list[Path]:
+    """Render (or reuse) ``frames`` random-scene frames in chunks; chunk i uses seed ``seed * 100003 + i``."""
+    from viola_envs.random_scenes import RandomSceneGenerator, SceneConfig
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range((frames + chunk - 1) // chunk):
+        path = out / f"chunk_{i:04d}.npz"
+        paths.append(path)
+        if path.exists():
+            continue
+        t0 = time.time()
+        gen = RandomSceneGenerator(seed=seed * 100003 + i, config=SceneConfig(image_size=image_size))
+        n = min(chunk, frames - i * chunk)
+        images = np.zeros((n, image_size, image_size, 3), np.uint8)
+        boxes = np.zeros((n, MAX_BOXES, 4), np.float32)
+        counts = np.zeros(n, np.int64)
+        for j in range(n):
+            img, b = gen.sample()
+            images[j], counts[j] = img, min(len(b), MAX_BOXES)
+            boxes[j, : counts[j]] = b[:MAX_BOXES]
+        gen.close()
+        _atomic_save_npz(path, images=images, boxes=boxes, counts=counts)
+        logger.info("rendered %s (%d frames, %.1f ms/frame)", path.name, n, 1000 * (time.time() - t0) / n)
+    return paths
+
+
+def load_scenes(paths: list[Path]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    data = [np.load(p) for p in paths]
+    images = torch.from_numpy(np.concatenate([d["images"] for d in data])).permute(0, 3, 1, 2).contiguous()
+    boxes = torch.from_numpy(np.concatenate([d["boxes"] for d in data]))
+    counts = torch.from_numpy(np.concatenate([d["counts"] for d in data]))
+    return images, boxes, counts
+
+
+def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generator):
+    """Horizontal flip (p 0.5) and per-image colour jitter (0.3, 0.3, 0.3, hue 0.05) like the demonstrations."""
+    w = images.shape[-1]
+    out_imgs, out_boxes = [], []
+    for img, b in zip(images, boxes):
+        r = torch.rand(5, generator=gen)
+        if r[0] < 0.5:
+            img = img.flip(-1)
+            b = torch.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], dim=1)
+        img = TF.adjust_brightness(img, float(0.7 + 0.6 * r[1]))
+        img = TF.adjust_contrast(img, float(0.7 + 0.6 * r[2]))
+        img = TF.adjust_saturation(img, float(0.7 + 0.6 * r[3]))
+        img = TF.adjust_hue(img, float(-0.05 + 0.1 * r[4]))
+        out_imgs.append(img)
+        out_boxes.append(b)
+    return torch.stack(out_imgs), out_boxes
+
+
+def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> None:
+    images, boxes, counts = data
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.steps, pct_start=0.05)
+    gen = torch.Generator().manual_seed(args.seed)
+    step = 0
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        gen.set_state(ck["gen"])
+        step = int(ck["step"])
+        logger.info("resumed from %s at step %d", ckpt_path, step)
+    model.train()
+    t0, run = time.time(), 0.0
+    while step < args.steps:
+        idx = torch.randint(0, images.shape[0], (args.batch,), generator=gen)
+        tgt = [boxes[i, : counts[i]] for i in idx]
+        imgs, tgt = augment(images[idx], tgt, gen)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            losses = model.losses(imgs, [{"boxes": b} for b in tgt])
+        loss = sum(v.float() for v in losses.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        sched.step()
+        step += 1
+        lv = float(loss.detach())
+        run = 0.98 * run + 0.02 * lv if step > 1 else lv
+        if step % 50 == 0:
+            logger.info("step %d/%d loss %.4f (%.2f s/step)", step, args.steps, run, (time.time() - t0) / 50)
+            t0 = time.time()
+        if step % args.ckpt_every == 0 or step == args.steps:
+            _atomic_torch_save(
+                dict(
+                    model=model.state_dict(),
+                    opt=opt.state_dict(),
+                    sched=sched.state_dict(),
+                    gen=gen.get_state(),
+                    step=step,
+                ),
+                ckpt_path,
+            )
+
+
+def write_weights(model: SimRPN, args: argparse.Namespace, wall_s: float, n_frames: int) -> None:
+    path = Path(args.weights)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    _atomic_torch_save(state, path)
+    card = {
+        "name": "viola_rl sim-pretrained class-agnostic RPN",
+        "model_config": model.config,
+        "command": "viola-rl rpn pretrain " + " ".join(args.argv),
+        "seed": args.seed,
+        "training_data": (
+            f"{n_frames} frames ({args.image_size} px) of viola_envs.random_scenes: random robosuite objects "
+            "(primitives, xml objects: bottle/can/bread/milk/cereal/lemon/nuts/plate, composites: bins, pots, "
+            "hollow cylinders, flat plates), random colours/textures/lighting, camera poses near the tasks' "
+            "agentview, random Panda arm poses and gripper openings; ground-truth boxes from instance "
+            "segmentation (one per object, the arm, the gripper, the mount, as robosuite splits instances). The tasks' own object layouts were not used."
+        ),
+        "training": dict(
+            steps=args.steps,
+            batch=args.batch,
+            lr=args.lr,
+            bf16=args.bf16,
+            augment="hflip + colour jitter 0.3/0.3/0.3/0.05",
+        ),
+        "wall_time_s": round(wall_s, 1),
+        "torch": torch.__version__,
+        "machine": platform.processor() or platform.machine(),
+    }
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2))
+    os.replace(tmp, path.with_suffix(".json"))
+    logger.info("wrote %s and its card", path)
+
+
+def export_checkpoint(ckpt_path: Path, args: argparse.Namespace) -> int:
+    """Write the weights + card from a (possibly unfinished) training checkpoint."""
+    if not ckpt_path.exists():
+        logger.error("no checkpoint at %s: run the pretraining first", ckpt_path)
+        return 1
+    ck = torch.load(ckpt_path, weights_only=True)
+    model = SimRPN()
+    model.load_state_dict(ck["model"])
+    model.eval()
+    args.steps_done = int(ck["step"])
+    write_weights(model, args, float("nan"), args.frames)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="viola-rl rpn pretrain", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/rpn_pretrain", help="work folder (scenes + checkpoint), resumable")
+    p.add_argument(
+        "--weights", default=str(DEFAULT_WEIGHTS), help="where the final state dict + JSON card go"
+    )
+    p.add_argument("--frames", type=int, default=4000)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--no-bf16", dest="bf16", action="store_false")
+    p.add_argument(
+        "--export-only", action="store_true", help="write --weights from the current checkpoint and stop"
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    if args.export_only:
+        return export_checkpoint(out / "ckpt.pt", args)
+    t0 = time.time()
+    timing_path = out / "wall_time.json"
+    prior = json.loads(timing_path.read_text())["wall_s"] if timing_path.exists() else 0.0
+    paths = render_scenes(out / "scenes", args.frames, args.seed, args.image_size)
+    data = load_scenes(paths)
+    logger.info("scenes: %d frames, %.1f boxes/frame", data[0].shape[0], float(data[2].float().mean()))
+    model = SimRPN()
+    train(model, data, args, out / "ckpt.pt")
+    wall = prior + time.time() - t0
+    timing_path.write_text(json.dumps({"wall_s": wall}))
+    model.eval()
+    write_weights(model, args, wall, data[0].shape[0])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

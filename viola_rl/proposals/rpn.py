@@ -1,0 +1,168 @@
+"""A small class-agnostic region proposal network for 128 px simulation frames.
+
+torchvision's ``RegionProposalNetwork`` + ``AnchorGenerator`` over a 7-conv backbone with one feature level at
+stride 8 (16 x 16 for a 128 px frame, native resolution, no upscaling) and anchors sized for table-top objects in
+128 px images. Trained in simulation by :mod:`viola_rl.proposals.pretrain`; the shipped weights live in
+``viola_rl/proposals/weights/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import torch
+from torch import nn
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead, concat_box_prediction_layers
+
+from viola_rl.proposals.base import ProposalModel, ResizedProposals
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "sim_rpn.pt"
+DEFAULT_CARD = WEIGHTS_DIR / "sim_rpn.json"
+#: the frame size the shipped RPN was pretrained at (its card may say otherwise for other weights)
+RPN_IMAGE_SIZE = 128
+ANCHOR_SIZES = (8, 14, 22, 34, 52, 80)
+ASPECT_RATIOS = (0.5, 1.0, 2.0)
+
+
+def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class SmallBackbone(nn.Module):
+    """Stride-8 conv trunk (receptive field about 90 px): (N, 3, H, W) float in [0, 1] -> (N, C, H/8, W/8)."""
+
+    def __init__(self, width: int = 32, out_channels: int = 128):
+        super().__init__()
+        self.out_channels = out_channels
+        self.body = nn.Sequential(
+            _conv(3, width, 2),
+            _conv(width, 2 * width, 2),
+            _conv(2 * width, 2 * width),
+            _conv(2 * width, out_channels, 2),
+            _conv(out_channels, out_channels),
+            _conv(out_channels, out_channels, dilation=2),
+            _conv(out_channels, out_channels, dilation=2),
+        )
+        self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body((x - self.mean) / self.std)
+
+
+class SimRPN(ProposalModel):
+    """Class-agnostic RPN: images (N, 3, H, W) uint8 -> per-image boxes (XYXY pixels) and objectness scores."""
+
+    def __init__(
+        self,
+        width: int = 32,
+        channels: int = 128,
+        anchor_sizes: tuple[int, ...] = ANCHOR_SIZES,
+        aspect_ratios: tuple[float, ...] = ASPECT_RATIOS,
+        pre_nms_top_n: int = 300,
+        post_nms_top_n: int = 100,
+        nms_thresh: float = 0.7,
+    ):
+        super().__init__()
+        self.config = dict(
+            width=width,
+            channels=channels,
+            anchor_sizes=list(anchor_sizes),
+            aspect_ratios=list(aspect_ratios),
+            pre_nms_top_n=pre_nms_top_n,
+            post_nms_top_n=post_nms_top_n,
+            nms_thresh=nms_thresh,
+        )
+        self.backbone = SmallBackbone(width, channels)
+        anchors = AnchorGenerator(sizes=(tuple(anchor_sizes),), aspect_ratios=(tuple(aspect_ratios),))
+        head = RPNHead(channels, anchors.num_anchors_per_location()[0])
+        self.rpn = RegionProposalNetwork(
+            anchors,
+            head,
+            fg_iou_thresh=0.6,
+            bg_iou_thresh=0.3,
+            batch_size_per_image=256,
+            positive_fraction=0.5,
+            pre_nms_top_n=dict(training=2 * pre_nms_top_n, testing=pre_nms_top_n),
+            post_nms_top_n=dict(training=2 * post_nms_top_n, testing=post_nms_top_n),
+            nms_thresh=nms_thresh,
+        )
+
+    def _features(self, images: torch.Tensor) -> tuple[ImageList, dict[str, torch.Tensor]]:
+        x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+        sizes = [tuple(x.shape[-2:])] * x.shape[0]
+        return ImageList(x, sizes), {"0": self.backbone(x)}
+
+    def losses(self, images: torch.Tensor, targets: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """Training losses (objectness + box regression) for uint8 images and per-image ``{"boxes": (n, 4)}``."""
+        image_list, feats = self._features(images)
+        _, losses = self.rpn(image_list, feats, targets)
+        return losses
+
+    @torch.no_grad()
+    def raw_proposals(self, images: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Per image: boxes (n, 4) float XYXY pixels and scores (n,) in [0, 1], after the RPN's own NMS.
+
+        torchvision's ``RegionProposalNetwork.forward`` returns boxes without scores, so the same pieces are
+        called here in the same order (head, anchors, decode, ``filter_proposals``).
+        """
+        image_list, feats = self._features(images)
+        rpn = self.rpn
+        objectness, deltas = rpn.head(list(feats.values()))
+        anchors = rpn.anchor_generator(image_list, list(feats.values()))
+        num_per_level = [o[0].numel() for o in objectness]
+        objectness, deltas = concat_box_prediction_layers(objectness, deltas)
+        boxes = rpn.box_coder.decode(deltas.detach(), anchors).view(len(anchors), -1, 4)
+        boxes, scores = rpn.filter_proposals(boxes, objectness, image_list.image_sizes, num_per_level)
+        return boxes, scores
+
+
+def _read_card(path: Path) -> dict:
+    card = path.with_suffix(".json")
+    return json.loads(card.read_text()) if card.exists() else {}
+
+
+def load_pretrained_rpn(path: str | Path | None = None, map_location: str = "cpu") -> SimRPN:
+    """The sim-pretrained RPN in eval mode, from ``path`` or the shipped weights.
+
+    The file is a plain state dict (``torch.load(weights_only=True)``); its model configuration is read from the
+    JSON card next to it (same name, ``.json``) when present.
+    """
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.exists():
+        raise FileNotFoundError(
+            f"RPN weights not found at {path}. Train them with `viola-rl rpn pretrain` "
+            f"or pass the path of a state dict saved by viola_rl.proposals.pretrain."
+        )
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    config = _read_card(path).get("model_config", {})
+    model = SimRPN(**config)
+    model.load_state_dict(state)
+    model.eval()
+    return model
+
+
+def pretrained_proposals(
+    image_size: int, k: int, path: str | Path | None = None, map_location: str = "cpu"
+) -> ProposalModel:
+    """The sim-pretrained RPN configured for ``k`` boxes on ``image_size`` px frames.
+
+    Frames smaller than the size the RPN was trained at (``image_size`` in its JSON card, else 128) are
+    upsampled for it and the boxes scaled back (:class:`~viola_rl.proposals.base.ResizedProposals`).
+    """
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    rpn = load_pretrained_rpn(path, map_location=map_location)
+    train_size = int(_read_card(path).get("image_size", RPN_IMAGE_SIZE))
+    model: ProposalModel = ResizedProposals(rpn, train_size) if image_size < train_size else rpn
+    return model.configure(k=k)
