@@ -368,8 +368,20 @@ class ViolaTableEnv(ManipulationEnv):
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._render_sim_id = id(self.sim)
 
+    def _make_render_current(self) -> None:
+        """Make this env's GL context current before rendering. robosuite's ``MjRenderContext.render`` does not,
+        so with two envs in one process (or after a second env was built and closed, e.g. by a state-size check)
+        the other context would be current and the frames would be garbage."""
+        ctx = self.sim._render_context_offscreen
+        if ctx is None:
+            self._render_sim_id = None
+            self._setup_fast_render()
+            ctx = self.sim._render_context_offscreen
+        ctx.gl_ctx.make_current()
+
     def render_images(self) -> dict[str, np.ndarray]:
         """Upright (H, W, 3) uint8 images of both cameras at the current state."""
+        self._make_render_current()
         s = self.image_size
         return {
             f"{cam}_image": np.ascontiguousarray(self.sim.render(s, s, camera_name=cam)[::-1])
@@ -378,6 +390,7 @@ class ViolaTableEnv(ManipulationEnv):
 
     def render_gt_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth agentview boxes: (N_MAX_BOXES, 4) float32 XYXY pixels and (N_MAX_BOXES,) bool."""
+        self._make_render_current()
         s = self.image_size
         seg = self.sim.render(s, s, camera_name="agentview", segmentation=True)[::-1]
         geom = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)

@@ -176,3 +176,21 @@ def test_osc_pose_and_env_args_rebuild():
         assert "agentview_image" not in obs
     finally:
         env.close()
+
+
+def test_rendering_survives_a_second_env_in_the_same_process():
+    """Building and closing another env (as a state-size check does) must not garble this env's frames:
+    each render makes its own GL context current."""
+    a = viola_envs.make_task("sorting", image_size=32)
+    obs = a.reset(seed=3)
+    state, reference = a.get_state(), obs["agentview_image"].copy()
+    b = viola_envs.make_task("stacking", image_size=32)
+    b.reset(seed=0)
+    b.close()
+    again = a.reset_to(state)
+    np.testing.assert_array_equal(again["agentview_image"], reference)
+    c = viola_envs.make_task("sorting", image_size=32)  # alive and rendering in between
+    c.reset(seed=4)
+    np.testing.assert_array_equal(a.reset_to(state)["agentview_image"], reference)
+    a.close()
+    c.close()
