@@ -204,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         "best_step": int(last["best_step"]),
         "train_config": cfg.to_dict(),
         "n_demos": n_demos,
+        "model_path": str(model_path),
+        "dataset": str(data),
         "times_s": times,
         "torch_threads": args.threads,
     }

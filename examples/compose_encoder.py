@@ -12,7 +12,7 @@ training loop on top of the encoder. With a frozen encoder (the default) the rep
 ``--finetune-encoder`` stores the observation windows and trains the encoder with the SAC losses.
 
     python examples/compose_encoder.py                                  # ~3 min on 2 CPU cores
-    python examples/compose_encoder.py --encoder-checkpoint runs/bc_sorting/viola.pt
+    python examples/compose_encoder.py --encoder-checkpoint outputs/bc_sorting/cpu/model.pt
     python examples/compose_encoder.py --total-frames 40 --frames-per-batch 20 --horizon 10   # smoke run
 """
 

@@ -1,6 +1,7 @@
 """Online fine-tuning of the VIOLA Sorting policy: IBRL vs filtered BC at equal env steps.
 
-Reads the checkpoint that examples/bc_sorting.py wrote (``--bc-checkpoint`` and its ``--dataset``),
+Reads the checkpoint that examples/bc_sorting.py wrote (named in its ``results.json``; a quick one is trained
+when there is none),
 evaluates on fixed Canonical initial states, fine-tunes, evaluates on the same states again, and writes
 ``results.json`` and ``success_vs_steps.png`` (drawn with cv2) into ``--out``.
 
@@ -14,6 +15,8 @@ import argparse
 import dataclasses
 import json
 import logging
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,11 +31,14 @@ from viola_rl.evaluation.rollout import evaluate_policy
 
 @dataclass
 class Args:
-    bc_checkpoint: str = "runs/bc_sorting/viola.pt"
-    """VIOLA.save() file written by examples/bc_sorting.py."""
-    dataset: str = "runs/bc_sorting/demos.hdf5"
-    """The demonstrations (with obs/proposals) that trained it."""
-    out: str = "runs/online_finetune"
+    bc_results: str = "outputs/bc_sorting/cpu/results.json"
+    """results.json of examples/bc_sorting.py: names the model and the demonstrations (with proposals) it
+    trained on. Missing: a quick BC policy is trained first (examples/bc_sorting.py --quick)."""
+    bc_checkpoint: str = ""
+    """VIOLA.save() file (overrides the one named in --bc-results)."""
+    dataset: str = ""
+    """the demonstrations with obs/proposals (overrides the one named in --bc-results)."""
+    out: str = "outputs/online_finetune"
     """Output directory (checkpoints, results.json, success_vs_steps.png)."""
     frames: int = 20_000
     """Env steps of fine-tuning per method (about 20-25 min per method on 2 CPU cores)."""
@@ -81,11 +87,26 @@ def draw_curve(curves: dict[str, tuple[list[float], list[float]]], path: Path) -
     cv2.imwrite(str(path), img)
 
 
+def bc_starting_point(args: Args) -> tuple[str, str]:
+    """(checkpoint, dataset) of the BC policy to start from; trains a quick one when none exists."""
+    results = Path(args.bc_results)
+    if not (args.bc_checkpoint and args.dataset) and not results.exists():
+        quick = Path("outputs/bc_sorting/quick/results.json")
+        if not quick.exists():
+            logging.info("%s not found: training a quick BC policy (examples/bc_sorting.py --quick)", results)
+            script = Path(__file__).with_name("bc_sorting.py")
+            subprocess.run([sys.executable, str(script), "--quick"], check=True)
+        results = quick
+    named = json.loads(results.read_text()) if results.exists() else {}
+    return args.bc_checkpoint or named["model_path"], args.dataset or named["dataset"]
+
+
 def main() -> None:
     args = parse_args()
     logging.basicConfig(level=logging.INFO)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    args.bc_checkpoint, args.dataset = bc_starting_point(args)
 
     # ---- fixed evaluation scenes and the starting BC policy
     states = viola_envs.initial_states.load("sorting", "canonical").states[0, : args.eval_episodes]

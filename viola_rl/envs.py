@@ -67,7 +67,7 @@ DEFAULT_PROPRIO_KEYS: tuple[str, ...] = (
 )
 
 
-def _as_state_sequence(
+def as_initial_states(
     initial_states: Any,
 ) -> tuple[np.ndarray, np.ndarray | None] | None:
     """Normalises ``initial_states`` (array ``(N, S)``, sequence of states, or an object with
@@ -129,7 +129,7 @@ class ViolaEnv(EnvBase):
         self._task = task_env
         self.proprio_keys = tuple(proprio_keys)
         self.object_obs = bool(object_obs)
-        self._fixed = _as_state_sequence(initial_states)
+        self._fixed = as_initial_states(initial_states)
         self._cursor = 0
         self._rng = np.random.default_rng(seed)
         self._make_specs(self._task.reset(seed=int(self._rng.integers(2**31 - 1))))

@@ -2,8 +2,8 @@
 
 ::
 
-    bc = VIOLA.load("runs/bc_sorting/viola.pt")
-    ft = OnlineFinetuner(bc, "sorting", dataset="demos.hdf5", method="ibrl")
+    bc = VIOLA.load("outputs/bc_sorting/cpu/model.pt")
+    ft = OnlineFinetuner(bc, "sorting", dataset="outputs/bc_sorting/cpu/sorting_64px_30demos.hdf5", method="ibrl")
     ft.learn(total_frames=20_000)
     ft.save("runs/ft")                        # weights, optimisers, counters AND the replay buffers
     ft = OnlineFinetuner.load("runs/ft")      # ... and ft.learn(...) continues

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from viola_rl.evaluation.rollout import WARMUP_STEPS, warmup, write_video
+from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, warmup, write_video
 
 __all__ = ["AttentionRecorder", "draw_regions", "rollout_attention", "attention_main", "TOP_K"]
 
@@ -197,19 +197,9 @@ def attention_main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     import viola_envs
     from viola_envs import initial_states
-    from viola_rl.agents.viola import VIOLA
     from viola_rl.evaluation.parallel import task_horizon
 
-    agent = VIOLA.load(args.model, device=args.device)
-    task = args.task or agent.task
-    if task is None:
-        raise SystemExit("the model does not record its task; pass --task")
-    if args.rpn is not None:
-        from viola_rl.proposals.base import ProposalModule
-        from viola_rl.proposals.rpn import load_pretrained_rpn
-
-        rpn = load_pretrained_rpn(args.rpn).configure(k=agent.policy_config.num_proposals)
-        agent.proposal_module = ProposalModule(rpn).to(agent.device)
+    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
     steps = args.steps or task_horizon(task, args.variant)
     env = viola_envs.make_task(
         task, variant=args.variant, image_size=agent.policy_config.image_size, horizon=steps + WARMUP_STEPS

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from viola_rl.evaluation.rollout import WARMUP_STEPS, write_video
+from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, write_video
 
 __all__ = [
     "ABLATION_FLAGS",
@@ -533,18 +533,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from viola_envs.core import VARIANTS
-    from viola_rl.agents.viola import VIOLA
 
-    agent = VIOLA.load(args.model, device=args.device)
-    task = args.task or agent.task
-    if task is None:
-        raise SystemExit("the model does not record its task; pass --task")
-    if args.rpn is not None:
-        from viola_rl.proposals.base import ProposalModule
-        from viola_rl.proposals.rpn import load_pretrained_rpn
-
-        rpn = load_pretrained_rpn(args.rpn).configure(k=agent.policy_config.num_proposals)
-        agent.proposal_module = ProposalModule(rpn).to(agent.device)
+    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
     variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
     summary = evaluate_parallel(

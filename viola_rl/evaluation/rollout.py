@@ -21,7 +21,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-__all__ = ["EvalResult", "evaluate_policy", "as_initial_states", "write_video", "WARMUP_STEPS"]
+from viola_rl.envs import as_initial_states
+
+__all__ = [
+    "EvalResult",
+    "evaluate_policy",
+    "as_initial_states",
+    "load_agent_for_eval",
+    "write_video",
+    "WARMUP_STEPS",
+]
 
 log = logging.getLogger(__name__)
 
@@ -58,30 +67,6 @@ class EvalResult:
             "mean_episode_length": float(np.mean(self.episode_lengths)) if self.episode_lengths else 0.0,
             "initial_state_indices": self.initial_state_indices,
         }
-
-
-def as_initial_states(initial_states: Any) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """``(states (N, S), episode_index (N,) or None)`` from an array ``(N, S)`` / ``(R, N, S)`` (runs are
-    concatenated) or an object with ``states`` (and optionally ``episode_index``)."""
-    if initial_states is None:
-        return None
-    episode_index = None
-    if hasattr(initial_states, "states"):
-        episode_index = getattr(initial_states, "episode_index", None)
-        initial_states = initial_states.states
-    states = np.asarray(initial_states, dtype=np.float64)
-    if states.ndim == 3:
-        states = states.reshape(-1, states.shape[-1])
-        episode_index = None if episode_index is None else np.asarray(episode_index).reshape(-1)
-    if states.ndim == 1:
-        states = states[None]
-    if states.ndim != 2 or len(states) == 0:
-        raise ValueError(f"initial_states must be (N, state_dim) or (runs, N, state_dim), got {states.shape}")
-    if episode_index is not None:
-        episode_index = np.asarray(episode_index, dtype=np.int64).reshape(-1)
-        if episode_index.shape[0] != states.shape[0]:
-            episode_index = None
-    return states, episode_index
 
 
 def _task_env(env: Any) -> Any:
@@ -261,3 +246,24 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int 
         writer.release()
     os.replace(tmp, path)
     return path
+
+
+def load_agent_for_eval(
+    model: str | Path, *, task: str | None = None, rpn: str | Path | None = None, device: str | None = None
+) -> tuple[Any, str]:
+    """A saved :class:`~viola_rl.VIOLA` and the task to evaluate it on (``task`` overrides the recorded one);
+    ``rpn`` replaces its proposal source by other sim-RPN weights (frames upsampled as the shipped ones)."""
+    from viola_rl.agents.viola import VIOLA
+
+    agent = VIOLA.load(model, device=device)
+    task = task or agent.task
+    if task is None:
+        raise SystemExit(f"{model} does not record its task; pass --task")
+    if rpn is not None:
+        from viola_rl.proposals.base import ProposalModule
+        from viola_rl.proposals.rpn import pretrained_proposals
+
+        cfg = agent.policy_config
+        agent.proposal_module = ProposalModule(pretrained_proposals(cfg.image_size, cfg.num_proposals, rpn))
+        agent.proposal_module.to(agent.device)
+    return agent, task
