@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 import viola_envs
+from viola_envs import initial_states
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
 from viola_rl.evaluation.rollout import evaluate_policy
@@ -98,7 +99,10 @@ def bc_starting_point(args: Args) -> tuple[str, str]:
             subprocess.run([sys.executable, str(script), "--quick"], check=True)
         results = quick
     named = json.loads(results.read_text()) if results.exists() else {}
-    return args.bc_checkpoint or named["model_path"], args.dataset or named["dataset"]
+    # results.json of older runs does not name them: the model and the one dataset sit beside it
+    model = named.get("model_path") or str(results.with_name("model.pt"))
+    dataset = named.get("dataset") or str(next(results.parent.glob("*.hdf5"), ""))
+    return args.bc_checkpoint or model, args.dataset or dataset
 
 
 def main() -> None:
@@ -109,7 +113,7 @@ def main() -> None:
     args.bc_checkpoint, args.dataset = bc_starting_point(args)
 
     # ---- fixed evaluation scenes and the starting BC policy
-    states = viola_envs.initial_states.load("sorting", "canonical").states[0, : args.eval_episodes]
+    states = initial_states.load("sorting", "canonical").states[0, : args.eval_episodes]
     bc = VIOLA.load(args.bc_checkpoint)
     env = viola_envs.make_task("sorting", variant="canonical", image_size=bc.policy_config.image_size)
     before = evaluate_policy(bc, env, args.eval_episodes, initial_states=states, horizon=args.horizon)
