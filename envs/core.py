@@ -119,6 +119,7 @@ class TaskEnv:
         self._step = 0
         self._done = False
         self._raw_obs: dict = {}
+        self._ever_reset = False
 
     # ------------------------------------------------------------------ spec
     def obs_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -155,6 +156,7 @@ class TaskEnv:
                 episode_index = int(np.random.default_rng([seed, 1]).integers(5))
             self.env.set_camera_pose_index(episode_index)
         self.env.reset()
+        self._ever_reset = True
         if initial_state is not None:
             return self.reset_to(initial_state)
         return self._begin()
@@ -165,6 +167,10 @@ class TaskEnv:
         expected = 1 + self.env.sim.model.nq + self.env.sim.model.nv
         if state.shape != (expected,):
             raise ValueError(f"state has shape {state.shape}, expected ({expected},) for task {self.task!r}")
+        if not self._ever_reset:
+            # robosuite initialises parts of the scene that are not in the flat state (e.g. visual settings)
+            # in its first reset: a freshly built env would render a loaded state slightly differently
+            self.reset(seed=0)
         self.env.sim.set_state_from_flattened(state)
         self.env.sim.forward()
         self.env.restore_task_state()

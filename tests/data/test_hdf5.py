@@ -173,3 +173,32 @@ def test_info_summary(dataset: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert "action min" in text and text.rstrip().endswith("problems: 0")
     assert info_main([str(dataset)]) == 0
     assert "demos: 11" in capsys.readouterr().out
+
+
+def test_env_args_in_the_file_rebuild_an_equivalent_env(tmp_path: Path) -> None:
+    """robomimic users rebuild the env from `data.attrs["env_args"]`: the rebuilt env must replay the stored
+    states to the stored frames."""
+    import viola_envs
+
+    env = viola_envs.make_task("sorting", image_size=24)
+    obs = [env.reset(seed=5)]
+    states = [env.get_state()]
+    for _ in range(3):
+        obs.append(env.step(np.array([0.3, 0.0, 0.0, -1.0]))[0])
+        states.append(env.get_state())
+    writer = DemoWriter(tmp_path / "e.hdf5", env_args=env.env_args())
+    writer.add({
+        "obs": {k: np.stack([o[k] for o in obs]) for k in ("agentview_image", "robot0_joint_pos")},
+        "actions": np.zeros((4, 4), np.float32), "rewards": np.zeros(4), "dones": np.zeros(4, np.int64),
+        "states": np.stack(states), "model_file": env.model_xml(),
+    })  # fmt: skip
+    writer.finalize()
+    env.close()
+    with h5py.File(tmp_path / "e.hdf5", "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        stored_states = f["data/demo_0/states"][()]
+        stored_frames = f["data/demo_0/obs/agentview_image"][()]
+    rebuilt = viola_envs.make_task(**env_args["env_kwargs"])
+    for state, frame in zip(stored_states, stored_frames):
+        np.testing.assert_array_equal(rebuilt.reset_to(state)["agentview_image"], frame)
+    rebuilt.close()
