@@ -89,6 +89,9 @@ class SceneConfig:
     camera_pos_noise: float = 0.06
     camera_rot_noise_deg: float = 5.0
     arm_joint_noise: float = 0.4
+    #: probability that an object is drawn from the small / fixture-like set (:func:`small_object`); 0 keeps
+    #: the original object mix and random stream exactly
+    small_object_frac: float = 0.0
 
 
 def _random_material(rng: np.random.Generator, tag: str):
@@ -169,10 +172,39 @@ def _composite(kind: str, name: str, rng: np.random.Generator):
     )
 
 
-def random_object(name: str, rng: np.random.Generator):
-    """One random robosuite object (primitive, xml or composite)."""
+SMALL_KINDS = ("small_box", "loaf", "lever", "button", "flat_plate", "small_ball", "small_cylinder")
+
+
+def small_object(kind: str, name: str, rng: np.random.Generator):
+    """Small and fixture-like primitives (sizes are half-extents in m): small cubes and loaves, thin levers and
+    handles, flat buttons and knobs, thin flat plates, small balls and cylinders. At the tasks' camera distance
+    these are about 5-25 px in a 128 px frame."""
     from robosuite.models import objects as O
 
+    mat = _random_material(rng, name) if rng.random() < 0.5 else None
+    kw = dict(name=name, rgba=_random_rgba(rng), material=mat)
+    if kind == "small_box":
+        return O.BoxObject(size=rng.uniform([0.006, 0.006, 0.006], [0.02, 0.02, 0.02]).tolist(), **kw)
+    if kind == "loaf":
+        return O.BoxObject(size=rng.uniform([0.012, 0.006, 0.006], [0.03, 0.014, 0.014]).tolist(), **kw)
+    if kind == "lever":
+        return O.BoxObject(size=rng.uniform([0.003, 0.012, 0.003], [0.01, 0.04, 0.012]).tolist(), **kw)
+    if kind == "button":
+        return O.CylinderObject(size=rng.uniform([0.008, 0.003], [0.028, 0.014]).tolist(), **kw)
+    if kind == "flat_plate":
+        return O.BoxObject(size=rng.uniform([0.015, 0.015, 0.002], [0.06, 0.06, 0.006]).tolist(), **kw)
+    if kind == "small_ball":
+        return O.BallObject(size=[float(rng.uniform(0.007, 0.016))], **kw)
+    return O.CylinderObject(size=rng.uniform([0.006, 0.008], [0.016, 0.03]).tolist(), **kw)
+
+
+def random_object(name: str, rng: np.random.Generator, small_frac: float = 0.0):
+    """One random robosuite object: with probability ``small_frac`` a small / fixture-like one
+    (:func:`small_object`), else a primitive, xml or composite object."""
+    from robosuite.models import objects as O
+
+    if small_frac > 0 and rng.random() < small_frac:
+        return small_object(str(rng.choice(SMALL_KINDS)), name, rng)
     group = rng.choice(["primitive", "xml", "composite"], p=[0.55, 0.3, 0.15])
     if group == "xml":
         return getattr(O, str(rng.choice(_XML_OBJECTS)))(name=name)
@@ -277,7 +309,8 @@ class RandomSceneGenerator:
     def _new_build(self) -> None:
         self.close()
         n = self.cfg.objects_per_build
-        self.objects = [random_object(f"o{self._builds}_{i}", self.rng) for i in range(n)]
+        frac = self.cfg.small_object_frac
+        self.objects = [random_object(f"o{self._builds}_{i}", self.rng, frac) for i in range(n)]
         self.model = _build_model(self.objects)
         self.data = mujoco.MjData(self.model)
         size = self.cfg.image_size

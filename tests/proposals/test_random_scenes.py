@@ -27,3 +27,20 @@ def test_random_scenes_render_with_boxes():
             (boxes[:, :2] >= 0).all() and (boxes[:, 2:] <= 48).all() and (boxes[:, 2:] > boxes[:, :2]).all()
         )
     assert not np.array_equal(frames[0][0], frames[1][0])
+
+
+def test_small_object_set_is_small_and_off_by_default():
+    from viola_envs.random_scenes import SMALL_KINDS, random_object, small_object
+
+    rng = np.random.default_rng(0)
+    for kind in SMALL_KINDS:
+        obj = small_object(kind, f"s_{kind}", rng)
+        assert obj.horizontal_radius <= 0.09, kind  # at most ~25 px across at the tasks' camera distance
+    small = [random_object(f"a{i}", np.random.default_rng(i), small_frac=1.0) for i in range(20)]
+    mixed = [random_object(f"b{i}", np.random.default_rng(i)) for i in range(20)]
+    assert np.median([o.horizontal_radius for o in small]) < np.median([o.horizontal_radius for o in mixed])
+    # small_frac 0 (the default) leaves the original random stream alone: same draws as before the option
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    random_object("c", a)
+    random_object("d", b, small_frac=0.0)
+    assert a.random() == b.random()

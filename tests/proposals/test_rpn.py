@@ -55,3 +55,51 @@ def test_shipped_weights_load_and_propose():
     model = load_pretrained_rpn()
     boxes, scores = model(torch.randint(0, 256, (1, 3, 128, 128), dtype=torch.uint8))
     assert boxes.shape == (1, 20, 4) and scores.shape == (1, 20)
+
+
+def test_two_level_rpn_proposes_small_boxes_and_trains_both_levels(tmp_path):
+    torch.manual_seed(2)
+    model = SimRPN(width=16, channels=32, anchor_sizes=(16, 32), fine_anchor_sizes=(4, 8)).configure(k=10)
+    model.eval()
+    x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    image_list, feats = model._features(x)
+    assert [tuple(f.shape[-2:]) for f in feats.values()] == [(16, 16), (8, 8)]  # strides 4 and 8
+    boxes, scores = model(x)
+    assert boxes.shape == (2, 10, 4) and scores.shape == (2, 10)
+    model.train()
+    targets = [
+        {"boxes": torch.tensor([[10.0, 10.0, 16.0, 15.0]])},
+        {"boxes": torch.tensor([[5.0, 5.0, 40.0, 30.0]])},
+    ]
+    losses = model.losses(x, targets)
+    sum(losses.values()).backward()
+    heads = model.rpn.head
+    assert heads[0].cls_logits.weight.grad.abs().sum() > 0  # the stride-4 head gets the small object
+    assert model.fine.lateral.weight.grad.abs().sum() > 0
+    # the card's model_config rebuilds the same two-level model
+    model.eval()
+    path = tmp_path / "rpn2.pt"
+    torch.save(model.state_dict(), path)
+    (tmp_path / "rpn2.json").write_text(json.dumps({"model_config": model.config}))
+    loaded = load_pretrained_rpn(path).configure(k=10)
+    b1, s1 = loaded(x)
+    b0, s0 = model(x)
+    assert torch.equal(b0, b1) and torch.equal(s0, s1)
+
+
+def test_cached_anchors_match_the_generator_across_batch_sizes():
+    from torchvision.models.detection.image_list import ImageList
+
+    torch.manual_seed(3)
+    model = SimRPN(width=8, channels=16, anchor_sizes=(16, 32), fine_anchor_sizes=(4, 8)).eval()
+    x = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
+    image_list, feats = model._features(x)
+    feats = list(feats.values())
+    cached = model._anchors(image_list, feats)
+    direct = model.rpn.anchor_generator(ImageList(image_list.tensors, image_list.image_sizes), feats)
+    assert len(cached) == 3 and all(torch.equal(a, b) for a, b in zip(cached, direct))
+    b3, s3 = model(x)
+    b1, s1 = model(x[1:2])  # different batch size, same frame size: same anchors, same result
+    assert torch.allclose(b3[1], b1[0]) and torch.allclose(s3[1], s1[0])
+    b32, _ = model(torch.randint(0, 256, (1, 3, 32, 32), dtype=torch.uint8))  # new frame size: rebuilt
+    assert (b32 <= 32).all()

@@ -2,7 +2,8 @@
 
 Two resumable stages under ``--out`` (default ``runs/rpn_pretrain``):
 1. render ``--frames`` frames of :mod:`viola_envs.random_scenes` in chunks (``scenes/chunk_*.npz``; existing
-   chunks are kept), each frame with ground-truth boxes from instance segmentation;
+   chunks are kept), each frame with ground-truth boxes from instance segmentation, plus ``--small-frames``
+   frames whose objects are mostly small / fixture-like (``scenes_small/``, ``small_object_frac``);
 2. train :class:`~viola_rl.proposals.rpn.SimRPN` for ``--steps`` steps (AdamW, cosine schedule, bf16 autocast,
    horizontal flips + colour jitter), checkpointing to ``ckpt.pt`` every ``--ckpt-every`` steps.
 At the end the weights (plain state dict) and a JSON card are written to ``--weights``.
@@ -23,11 +24,13 @@ import numpy as np
 import torch
 from torchvision.transforms.v2 import functional as TF
 
-from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, SimRPN
+from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
 logger = logging.getLogger(__name__)
 
 MAX_BOXES = 40
+#: seed offset of the small-object scene chunks (kept apart from the ``--frames`` chunks' seeds)
+SMALL_SEED_OFFSET = 50_000
 
 
 def _atomic_save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -42,9 +45,18 @@ def _atomic_torch_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def render_scenes(out: Path, frames: int, seed: int, image_size: int, chunk: int = 250) -> list[Path]:
-    """Render (or reuse) ``frames`` random-scene frames in chunks; chunk i uses seed ``seed * 100003 + i``."""
+def render_scenes(
+    out: Path, frames: int, seed: int, image_size: int, chunk: int = 250, small_object_frac: float = 0.0
+) -> list[Path]:
+    """Render (or reuse) ``frames`` random-scene frames in chunks; chunk i uses seed ``seed * 100003 + i``
+    (``+ SMALL_SEED_OFFSET`` when ``small_object_frac`` > 0, which also allows up to 11 objects per frame)."""
     from viola_envs.random_scenes import RandomSceneGenerator, SceneConfig
+
+    if small_object_frac > 0:
+        cfg = SceneConfig(image_size=image_size, small_object_frac=small_object_frac, max_objects=11)
+        base_seed = seed * 100003 + SMALL_SEED_OFFSET
+    else:
+        cfg, base_seed = SceneConfig(image_size=image_size), seed * 100003
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -54,7 +66,7 @@ def render_scenes(out: Path, frames: int, seed: int, image_size: int, chunk: int
         if path.exists():
             continue
         t0 = time.time()
-        gen = RandomSceneGenerator(seed=seed * 100003 + i, config=SceneConfig(image_size=image_size))
+        gen = RandomSceneGenerator(seed=base_seed + i, config=cfg)
         n = min(chunk, frames - i * chunk)
         images = np.zeros((n, image_size, image_size, 3), np.uint8)
         boxes = np.zeros((n, MAX_BOXES, 4), np.float32)
@@ -142,7 +154,41 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
             )
 
 
-def write_weights(model: SimRPN, args: argparse.Namespace, wall_s: float, n_frames: int) -> None:
+def build_model(args: argparse.Namespace) -> SimRPN:
+    """The RPN the arguments describe (two levels unless ``--fine-anchor-sizes`` is given empty)."""
+    return SimRPN(anchor_sizes=tuple(args.anchor_sizes), fine_anchor_sizes=tuple(args.fine_anchor_sizes))
+
+
+def init_from(model: SimRPN, path: Path) -> dict:
+    """Copy every tensor of the state dict at ``path`` whose name and shape match ``model`` (warm start, e.g.
+    the single-level weights into the two-level model); returns the init weights' card plus what was copied."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    own = model.state_dict()
+    if model.fine is not None and not any(k.startswith("fine.") for k in state):
+        # single-level weights: their one head (rpn.head.*) is the two-level model's stride-8 head (rpn.head.1.*)
+        state = {
+            ("rpn.head.1." + k[len("rpn.head.") :] if k.startswith("rpn.head.") else k): v
+            for k, v in state.items()
+        }
+    match = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    if not match:
+        raise ValueError(f"--init {path}: no tensor matches the model; is it a SimRPN state dict?")
+    model.load_state_dict(match, strict=False)
+    fresh = sorted({k.rsplit(".", 2)[0] for k in own if k not in match})
+    logger.info("init from %s: %d/%d tensors copied, fresh: %s", path, len(match), len(own), fresh)
+    card_path = path.with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    return dict(
+        path=str(path),
+        copied_tensors=len(match),
+        fresh_modules=fresh,
+        init_card={k: card.get(k) for k in ("command", "seed", "training_data", "training", "wall_time_s")},
+    )
+
+
+def write_weights(
+    model: SimRPN, args: argparse.Namespace, wall_s: float, n_frames: int, n_small: int = 0
+) -> None:
     path = Path(args.weights)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -157,8 +203,18 @@ def write_weights(model: SimRPN, args: argparse.Namespace, wall_s: float, n_fram
             "(primitives, xml objects: bottle/can/bread/milk/cereal/lemon/nuts/plate, composites: bins, pots, "
             "hollow cylinders, flat plates), random colours/textures/lighting, camera poses near the tasks' "
             "agentview, random Panda arm poses and gripper openings; ground-truth boxes from instance "
-            "segmentation (one per object, the arm, the gripper, the mount, as robosuite splits instances). The tasks' own object layouts were not used."
+            "segmentation (one per object, the arm, the gripper, the mount, as robosuite splits instances). "
+            + (
+                f"Plus {n_small} frames with small_object_frac {args.small_object_frac} (up to 11 objects): "
+                "small cubes and loaves, thin levers, flat buttons, thin plates, small balls and cylinders. "
+                if n_small
+                else ""
+            )
+            + "The tasks' own object layouts were not used."
         ),
+        "frames": n_frames,
+        "small_frames": n_small,
+        "init": getattr(args, "init_info", None),
         "training": dict(
             steps=args.steps,
             batch=args.batch,
@@ -182,11 +238,12 @@ def export_checkpoint(ckpt_path: Path, args: argparse.Namespace) -> int:
         logger.error("no checkpoint at %s: run the pretraining first", ckpt_path)
         return 1
     ck = torch.load(ckpt_path, weights_only=True)
-    model = SimRPN()
+    model = build_model(args)
+    args.init_info = init_from(model, Path(args.init)) if args.init else None
     model.load_state_dict(ck["model"])
     model.eval()
     args.steps_done = int(ck["step"])
-    write_weights(model, args, float("nan"), args.frames)
+    write_weights(model, args, float("nan"), args.frames, args.small_frames)
     return 0
 
 
@@ -197,10 +254,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--weights", default=str(DEFAULT_WEIGHTS), help="where the final state dict + JSON card go"
     )
     p.add_argument("--frames", type=int, default=4000)
+    p.add_argument("--small-frames", type=int, default=1000, help="extra frames of mostly small objects")
+    p.add_argument("--small-object-frac", type=float, default=0.6)
+    p.add_argument("--anchor-sizes", type=int, nargs="+", default=list(COARSE_ANCHOR_SIZES))
+    p.add_argument(
+        "--fine-anchor-sizes",
+        type=int,
+        nargs="*",
+        default=list(FINE_ANCHOR_SIZES),
+        help="stride-4 level anchors; give none for the single stride-8 level of the first weights",
+    )
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--init", default=None, help="warm start: state dict whose matching tensors are copied")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -225,14 +293,23 @@ def main(argv: list[str] | None = None) -> int:
     timing_path = out / "wall_time.json"
     prior = json.loads(timing_path.read_text())["wall_s"] if timing_path.exists() else 0.0
     paths = render_scenes(out / "scenes", args.frames, args.seed, args.image_size)
+    if args.small_frames > 0:
+        paths += render_scenes(
+            out / "scenes_small",
+            args.small_frames,
+            args.seed,
+            args.image_size,
+            small_object_frac=args.small_object_frac,
+        )
     data = load_scenes(paths)
     logger.info("scenes: %d frames, %.1f boxes/frame", data[0].shape[0], float(data[2].float().mean()))
-    model = SimRPN()
+    model = build_model(args)
+    args.init_info = init_from(model, Path(args.init)) if args.init else None
     train(model, data, args, out / "ckpt.pt")
     wall = prior + time.time() - t0
     timing_path.write_text(json.dumps({"wall_s": wall}))
     model.eval()
-    write_weights(model, args, wall, data[0].shape[0])
+    write_weights(model, args, wall, args.frames, args.small_frames)
     return 0
 
 

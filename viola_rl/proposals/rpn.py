@@ -2,7 +2,9 @@
 
 torchvision's ``RegionProposalNetwork`` + ``AnchorGenerator`` over a 7-conv backbone with one feature level at
 stride 8 (16 x 16 for a 128 px frame, native resolution, no upscaling) and anchors sized for table-top objects in
-128 px images. Trained in simulation by :mod:`viola_rl.proposals.pretrain`; the shipped weights live in
+128 px images. With ``fine_anchor_sizes`` set, a second, stride-4 level (32 x 32) is added for the smallest
+objects: the stride-4 trunk features plus the upsampled stride-8 features (a one-step FPN), with its own light
+head and the small anchors, while the stride-8 level keeps ``anchor_sizes``. Trained in simulation by :mod:`viola_rl.proposals.pretrain`; the shipped weights live in
 ``viola_rl/proposals/weights/``.
 """
 
@@ -29,6 +31,9 @@ DEFAULT_CARD = WEIGHTS_DIR / "sim_rpn.json"
 RPN_IMAGE_SIZE = 128
 ANCHOR_SIZES = (8, 14, 22, 34, 52, 80)
 ASPECT_RATIOS = (0.5, 1.0, 2.0)
+#: the two-level configuration the pretraining uses by default: small anchors on stride 4, the rest on stride 8
+FINE_ANCHOR_SIZES = (5, 8, 11, 16)
+COARSE_ANCHOR_SIZES = ANCHOR_SIZES
 
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -60,6 +65,37 @@ class SmallBackbone(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.body((x - self.mean) / self.std)
 
+    def forward_levels(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(stride-4 features (N, 2 * width, H/4, W/4), stride-8 features (N, C, H/8, W/8))."""
+        c4 = self.body[:3]((x - self.mean) / self.std)
+        return c4, self.body[3:](c4)
+
+
+class FineLevel(nn.Module):
+    """Stride-4 feature map: 1x1 lateral of the stride-4 trunk + nearest-upsampled 1x1 of the stride-8 map."""
+
+    def __init__(self, fine_in: int, coarse_in: int, out_channels: int):
+        super().__init__()
+        self.lateral = nn.Conv2d(fine_in, out_channels, 1)
+        self.top_down = nn.Conv2d(coarse_in, out_channels, 1)
+
+    def forward(self, c4: torch.Tensor, c8: torch.Tensor) -> torch.Tensor:
+        up = nn.functional.interpolate(self.top_down(c8), size=c4.shape[-2:], mode="nearest")
+        return self.lateral(c4) + up
+
+
+class LevelHeads(nn.ModuleList):
+    """One ``RPNHead`` per feature level (torchvision's ``RPNHead`` shares one head, which needs equal channel
+    and anchor counts on all levels; the stride-4 level here is narrower, to keep the frame cost low)."""
+
+    def forward(self, features: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        logits, deltas = [], []
+        for head, f in zip(self, features):
+            lg, dl = head([f])
+            logits.append(lg[0])
+            deltas.append(dl[0])
+        return logits, deltas
+
 
 class SimRPN(ProposalModel):
     """Class-agnostic RPN: images (N, 3, H, W) uint8 -> per-image boxes (XYXY pixels) and objectness scores."""
@@ -73,7 +109,9 @@ class SimRPN(ProposalModel):
         pre_nms_top_n: int = 300,
         post_nms_top_n: int = 100,
         nms_thresh: float = 0.7,
+        fine_anchor_sizes: tuple[int, ...] = (),
     ):
+        """``fine_anchor_sizes`` empty: one stride-8 level (the first shipped weights); else two levels."""
         super().__init__()
         self.config = dict(
             width=width,
@@ -85,8 +123,19 @@ class SimRPN(ProposalModel):
             nms_thresh=nms_thresh,
         )
         self.backbone = SmallBackbone(width, channels)
-        anchors = AnchorGenerator(sizes=(tuple(anchor_sizes),), aspect_ratios=(tuple(aspect_ratios),))
-        head = RPNHead(channels, anchors.num_anchors_per_location()[0])
+        ratios = tuple(aspect_ratios)
+        if fine_anchor_sizes:
+            self.config["fine_anchor_sizes"] = list(fine_anchor_sizes)
+            self.fine = FineLevel(2 * width, channels, 2 * width)
+            anchors = AnchorGenerator(
+                sizes=(tuple(fine_anchor_sizes), tuple(anchor_sizes)), aspect_ratios=(ratios,) * 2
+            )
+            n_fine, n_coarse = anchors.num_anchors_per_location()
+            head: nn.Module = LevelHeads([RPNHead(2 * width, n_fine), RPNHead(channels, n_coarse)])
+        else:
+            self.fine = None
+            anchors = AnchorGenerator(sizes=(tuple(anchor_sizes),), aspect_ratios=(ratios,))
+            head = RPNHead(channels, anchors.num_anchors_per_location()[0])
         self.rpn = RegionProposalNetwork(
             anchors,
             head,
@@ -102,13 +151,32 @@ class SimRPN(ProposalModel):
     def _features(self, images: torch.Tensor) -> tuple[ImageList, dict[str, torch.Tensor]]:
         x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
         sizes = [tuple(x.shape[-2:])] * x.shape[0]
-        return ImageList(x, sizes), {"0": self.backbone(x)}
+        if self.fine is None:
+            return ImageList(x, sizes), {"0": self.backbone(x)}
+        c4, c8 = self.backbone.forward_levels(x)
+        return ImageList(x, sizes), {"0": self.fine(c4, c8), "1": c8}
 
     def losses(self, images: torch.Tensor, targets: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         """Training losses (objectness + box regression) for uint8 images and per-image ``{"boxes": (n, 4)}``."""
         image_list, feats = self._features(images)
         _, losses = self.rpn(image_list, feats, targets)
         return losses
+
+    def _anchors(self, image_list: ImageList, feats: list[torch.Tensor]) -> list[torch.Tensor]:
+        """The anchors of every image, computed once per (frame size, feature sizes, dtype, device) and reused:
+        ``AnchorGenerator`` rebuilds the same grids on every call, a sizeable part of a batch-1 frame."""
+        key = (
+            tuple(image_list.tensors.shape[-2:]),
+            tuple(tuple(f.shape[-2:]) for f in feats),
+            feats[0].dtype,
+            feats[0].device,
+        )
+        cache = self.__dict__.setdefault("_anchor_cache", {})
+        if key not in cache:
+            one = ImageList(image_list.tensors[:1], image_list.image_sizes[:1])
+            cache.clear()
+            cache[key] = self.rpn.anchor_generator(one, [f[:1] for f in feats])[0]
+        return [cache[key]] * len(image_list.image_sizes)
 
     @torch.no_grad()
     def raw_proposals(self, images: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -120,7 +188,7 @@ class SimRPN(ProposalModel):
         image_list, feats = self._features(images)
         rpn = self.rpn
         objectness, deltas = rpn.head(list(feats.values()))
-        anchors = rpn.anchor_generator(image_list, list(feats.values()))
+        anchors = self._anchors(image_list, list(feats.values()))
         num_per_level = [o[0].numel() for o in objectness]
         objectness, deltas = concat_box_prediction_layers(objectness, deltas)
         boxes = rpn.box_coder.decode(deltas.detach(), anchors).view(len(anchors), -1, 4)
