@@ -6,7 +6,13 @@ waypoints whose targets are recomputed from the current object poses at every st
 driven toward the current waypoint by a clipped proportional law, so actions are smooth. The waypoint runner
 is this module's own rather than `viola_envs.experts.WaypointFollower` because it needs per-waypoint speed
 caps, completion predicates (the switch flipped) and completion callbacks (recording the grasp offset). A phase that ends
-without its sub-goal (bread not in the pot, pot not on the stove, stove not switched) is retried.
+without its sub-goal (bread not in the pot, pot not on the stove, stove not switched) is retried (`MAX_TRIES` in
+all); bread found outside the pot when any later phase ends is put back (phase 0 again, into the pot wherever it
+stands, `MAX_BREAD_REPLACES` times at most) before the expert resumes the phase it was in.
+
+The pot is lifted straight up from where it was grasped and carried with its bottom `POT_LIFT` above the table:
+held by one handle it tilts by up to ~15 degrees, so a lower carry catches its far side or far handle on the
+stove's edge.
 """
 
 from __future__ import annotations
@@ -26,8 +32,9 @@ OPEN, CLOSED = -1.0, 1.0
 # OSC position: an action of 1 asks for 0.05 m; the gain maps a position error (m) to an action
 GAIN = 12.0
 HOVER = 0.10  # eef height above the table while carrying the bread
-POT_LIFT = 0.075  # pot bottom height above the table (stove top is at 0.04) while carrying the pot
+POT_LIFT = 0.13  # pot bottom height above the table (stove top is at 0.04) while carrying the pot
 MAX_TRIES = 3
+MAX_BREAD_REPLACES = 2  # how often bread that fell out of the pot is put back before giving up
 GRASP_OUT, GRASP_UP = 0.004, 0.004  # handle grasp point relative to the bar centre (world +y, +z)
 
 
@@ -91,6 +98,10 @@ class KitchenExpert:
         self._wp_steps = 0
         self._wp_hold = -1
         self._grip_offset = np.zeros(3)
+        self._lift_xy = np.zeros(2)
+        self._resume: int | None = None
+        self._replaces = 0
+        self._gave_up: int | None = None
         self.done = False
 
     def _phases(self) -> list[tuple[Callable[[], list[Waypoint]], Callable[[], bool]]]:
@@ -137,19 +148,35 @@ class KitchenExpert:
             if self._wp >= len(self._plan):
                 self._plan, self._wp = [], 0
 
+    @property
+    def phase(self) -> int:
+        """Index of the current phase (0 bread, 1 pot to stove, 2 stove on, 3 pot to serving, 4 stove off;
+        5 = finished or given up)."""
+        return self._phase
+
+    @property
+    def gave_up(self) -> int | None:
+        """The phase the expert gave up on after `MAX_TRIES` failed tries (None if it did not)."""
+        return self._gave_up
+
     def _next_plan(self) -> bool:
         """Check the finished phase's sub-goal, then build the next (or retry) plan. False when all done."""
         phases = self._phases()
-        if self._phase >= len(phases):
+        if self.done:
             return False
         if self._tries > 0:
             _, goal = phases[self._phase]
             if goal():
-                self._phase += 1
+                self._phase = (
+                    self._resume if self._phase == 0 and self._resume is not None else self._phase + 1
+                )
+                self._resume = None
                 self._tries = 0
             elif self._tries >= MAX_TRIES:
                 logger.info("kitchen expert: phase %d failed %d times; giving up", self._phase, self._tries)
+                self._gave_up = self._phase
                 self._phase = len(phases)
+        self._check_bread()
         if self._phase >= len(phases):
             self.done = True
             return False
@@ -157,6 +184,16 @@ class KitchenExpert:
         self._plan, self._wp, self._wp_steps, self._wp_hold = make_plan(), 0, 0, -1
         self._tries += 1
         return True
+
+    def _check_bread(self) -> None:
+        """If the bread fell out of the pot after it was put in, go back to phase 0, then resume."""
+        if self._phase == 0 or self._gave_up is not None or self.task.bread_in_pot():
+            return
+        if self._replaces >= MAX_BREAD_REPLACES:
+            return
+        logger.info("kitchen expert: bread out of the pot in phase %d; putting it back", self._phase)
+        self._resume, self._phase, self._tries = self._phase, 0, 0
+        self._replaces += 1
 
     # ------------------------------------------------------------------ geometry
     def _table(self) -> float:
@@ -178,13 +215,21 @@ class KitchenExpert:
             return lambda: t.body_pos("bread") + np.array([0.0, 0.0, dz])
 
         def over_pot(z: float) -> Callable[[], np.ndarray]:
-            return lambda: np.array([*t.body_pos("pot")[:2], z0 + z])
+            # ``z`` is relative to the table for a pot standing on it; the pot may also be on the stove
+            def f() -> np.ndarray:
+                pot = t.body_pos("pot")
+                return np.array([*pot[:2], pot[2] - POT_HALF[2] + z])
+
+            return f
+
+        def lift_z() -> float:
+            return max(z0 + HOVER, t.body_pos("pot")[2] - POT_HALF[2] + HOVER)
 
         return [
             Waypoint(bread(0.08), OPEN, tol=0.015),
             Waypoint(bread(0.003), OPEN, tol=0.008, speed=0.35),
             Waypoint(bread(0.003), CLOSED, tol=1.0, wait=12),
-            Waypoint(lambda: np.array([*self._eef[:2], z0 + HOVER]), CLOSED, tol=0.02, speed=0.5),
+            Waypoint(lambda: np.array([*self._eef[:2], lift_z()]), CLOSED, tol=0.02, speed=0.5),
             Waypoint(over_pot(HOVER), CLOSED, tol=0.012, speed=0.5),
             Waypoint(over_pot(0.05), CLOSED, tol=0.01, speed=0.3),
             Waypoint(over_pot(0.05), OPEN, tol=1.0, wait=10),
@@ -192,7 +237,11 @@ class KitchenExpert:
         ]
 
     def _record_grip(self) -> None:
-        self._grip_offset = self._eef - self.task.body_pos("pot")
+        pot = self.task.body_pos("pot")
+        self._grip_offset = self._eef - pot
+        # the lift goes straight up from where the pot was grasped: a target that followed the pot's current
+        # position would chase a pot that tilts or slides and drag the arm away
+        self._lift_xy = pot[:2].copy()
 
     def _plan_pot(self, support_z: float | None) -> list[Waypoint]:
         """Carry the pot to the stove (``support_z`` = stove top) or to the serving region (None).
@@ -218,7 +267,7 @@ class KitchenExpert:
 
             return f
 
-        here = lambda: t.body_pos("pot")[:2]  # noqa: E731
+        here = lambda: self._lift_xy  # noqa: E731
         return [
             Waypoint(handle(0.08), OPEN, tol=0.015),
             Waypoint(handle(0.0), OPEN, tol=0.006, speed=0.3),

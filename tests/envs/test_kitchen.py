@@ -173,3 +173,23 @@ def test_expert_success_rate(variant, target):
         assert successes / 50 >= target
     finally:
         env.close()
+
+
+def test_expert_puts_fallen_bread_back(env):
+    """Bread that is out of the pot after phase 0 sends the expert back to phase 0, then on to where it was."""
+    obs = env.reset(seed=4)
+    task = env.env
+    expert = KitchenExpert(env, noise=0.0, seed=0)
+    expert._phase, expert._tries = 2, 0  # as if the stove were about to be switched on
+    assert not task.bread_in_pot()
+    expert.act(obs)
+    assert expert.phase == 0 and expert._resume == 2
+    # bread back in the pot: the finished re-placement resumes phase 2
+    pot = task.body_pos("pot")
+    bread = pot + np.array([0.0, 0.0, -POT_HALF[2] + POT_WALL + BREAD_HALF[2] - 0.0005])
+    _set_free_pose(task, "bread", bread, (np.cos(-np.pi / 4), 0.0, 0.0, np.sin(-np.pi / 4)))
+    task.sim.forward()
+    assert task.bread_in_pot()
+    expert._plan = []
+    expert.act(obs)
+    assert expert.phase == 2 and expert._resume is None and expert.gave_up is None
