@@ -33,7 +33,7 @@ from viola_rl.agents.viola import VIOLA
 from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.rollout import evaluate_policy
 from viola_rl.proposals.base import ProposalModule
-from viola_rl.proposals.dataset import propose_dataset
+from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, pretrained_proposals
 
 
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     weights = Path(args.rpn_weights) if args.rpn_weights else DEFAULT_WEIGHTS
     k = cfg.num_proposals
     proposer = pretrained_proposals(cfg.image_size, k, path=weights)  # upsamples frames below 128 px
-    propose_dataset(data, proposer, source="sim_rpn", k=k, progress=True)
+    propose_dataset(data, proposer, source=sim_rpn_source(weights), k=k, progress=True)
     times["propose_s"] = time.perf_counter() - t0
 
     # ---- 3. train VIOLA (or load the model a previous run saved)

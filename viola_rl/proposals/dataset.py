@@ -110,17 +110,31 @@ def _file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
-def model_from_args(args: argparse.Namespace) -> tuple[ProposalModel, str]:
-    """The proposal model and its source string (which names the weights' content hash)."""
+def sim_rpn_source(weights: str | Path | None = None) -> str:
+    """Source string of proposals from sim-RPN weights (default: the shipped ones): it names their content
+    hash, so a dataset proposed with other weights is recomputed rather than skipped."""
+    from viola_rl.proposals.rpn import DEFAULT_WEIGHTS
+
+    return f"sim_rpn:{_file_digest(Path(weights) if weights else DEFAULT_WEIGHTS)}"
+
+
+def _image_size(path: str | Path, image_key: str) -> int:
+    with h5py.File(path, "r") as f:
+        first = next(iter(f["data"].values()))
+        return int(first["obs"][image_key].shape[2])
+
+
+def model_from_args(args: argparse.Namespace, image_size: int) -> tuple[ProposalModel, str]:
+    """The proposal model and its source string (which names the weights' content hash). The sim RPN sees
+    ``image_size`` frames as the agent does at inference (upsampled to its training size when smaller)."""
     if args.checkpoint:
         from viola_rl.proposals.torchvision_ckpt import load_torchvision_checkpoint
 
         path = Path(args.checkpoint)
         return load_torchvision_checkpoint(path, args.arch), f"torchvision:{args.arch}:{_file_digest(path)}"
-    from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, load_pretrained_rpn
+    from viola_rl.proposals.rpn import pretrained_proposals
 
-    path = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
-    return load_pretrained_rpn(path), f"sim_rpn:{_file_digest(path)}"
+    return pretrained_proposals(image_size, args.k, path=args.weights), sim_rpn_source(args.weights)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -144,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.dataset).exists():
         logger.error("dataset not found: %s", args.dataset)
         return 2
-    model, source = model_from_args(args)
+    model, source = model_from_args(args, _image_size(args.dataset, args.image_key))
     propose_dataset(args.dataset, model, source, args.k, args.batch_size, args.image_key, args.progress)
     return 0
 
