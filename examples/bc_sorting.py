@@ -16,7 +16,7 @@ import dataclasses
 import inspect
 import json
 import logging
-import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -26,12 +26,10 @@ import cv2
 import numpy as np
 import torch
 
-import viola_envs
-from viola_envs import initial_states
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
 from viola_rl.data.collect import collect_demos
-from viola_rl.evaluation.rollout import evaluate_policy
+from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, pretrained_proposals
@@ -48,7 +46,7 @@ class Args:
     variant: str = "canonical"
     """task variant to evaluate on"""
     demos: int | None = None
-    """demonstrations to collect (default: the preset's num_demos)"""
+    """demonstrations to collect (default: the preset's num_demos, else 50; the file's split holds out 10 %)"""
     total_steps: int | None = None
     """training steps (default: the preset's)"""
     eval_episodes: int | None = None
@@ -57,8 +55,10 @@ class Args:
     """policy steps per evaluation episode (default: the preset's; None in the paper preset = task horizon)"""
     deterministic: bool = False
     """act with the most probable mixture mode instead of sampling (the paper sampled)"""
+    expert_noise: float = 0.05
+    """std of Gaussian noise on the scripted expert's dxyz actions (wider state coverage than noise-free demos)"""
     workers: int = 2
-    """processes collecting demonstrations"""
+    """processes collecting demonstrations and running evaluation episodes"""
     threads: int = 2
     """torch threads for proposals, training and evaluation"""
     seed: int = 7
@@ -87,7 +87,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
         if f.type in ("bool", bool):
             parser.add_argument(flag, action="store_true", help=docs.get(f.name))
         else:
-            kind = {"str": str, "str | None": str, "int | None": int, "int": int}.get(str(f.type), str)
+            kind = {"str": str, "str | None": str, "int | None": int, "int": int, "float": float}.get(
+                str(f.type), str
+            )
             doc = docs.get(f.name, "")
             doc = doc if "default" in doc else f"{doc} (default: {f.default})"
             parser.add_argument(flag, type=kind, default=f.default, help=doc)
@@ -98,7 +100,10 @@ def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title
     """A small loss-vs-step plot drawn with cv2 (matplotlib is not a dependency)."""
     w, h, m = 640, 400, 50
     img = np.full((h, w, 3), 255, np.uint8)
-    ys = np.asarray(list(losses) + list(ckpt_losses), float)
+    # a running mean makes the noisy per-batch loss readable; the axis follows it, not single-batch spikes
+    win = max(1, min(25, len(losses) // 5))
+    smooth = np.convolve(losses, np.ones(win) / win, mode="valid")
+    ys = np.asarray(list(smooth) + list(ckpt_losses), float)
     lo, hi = (float(ys.min()), float(ys.max())) if ys.size else (0.0, 1.0)
     hi = hi if hi > lo else lo + 1.0
     x_max = max(max(steps, default=1), 1)
@@ -107,9 +112,6 @@ def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title
         return int(m + (w - 2 * m) * s / x_max), int(h - m - (h - 2 * m) * (v - lo) / (hi - lo))
 
     cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
-    # a running mean makes the noisy per-batch loss readable
-    win = max(1, min(25, len(losses) // 5))
-    smooth = np.convolve(losses, np.ones(win) / win, mode="valid")
     pts = np.array([px(s, v) for s, v in zip(steps[len(steps) - len(smooth) :], smooth)], np.int32)
     cv2.polylines(img, [pts], False, (200, 100, 0), 2)
     for s, v in zip(ckpt_steps, ckpt_losses):
@@ -137,14 +139,15 @@ def main(argv: list[str] | None = None) -> int:
         k: v for k, v in {"total_steps": args.total_steps, "eval_horizon": args.eval_horizon}.items() if v
     }
     cfg = get_preset("quick" if args.quick else args.preset, task="sorting", seed=args.seed, **overrides)
-    n_demos = args.demos or cfg.num_demos or 100
+    n_demos = args.demos or cfg.num_demos or 50
     n_eval = args.eval_episodes or cfg.eval_episodes
     times: dict[str, float] = {}
 
     # ---- 1. demonstrations (scripted expert; resumable)
     t0 = time.perf_counter()
-    data = out / f"sorting_{cfg.image_size}px_{n_demos}demos.hdf5"
-    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=cfg.image_size, seed=0)
+    data = out / f"sorting_{cfg.image_size}px_{n_demos}demos_noise{args.expert_noise:g}.hdf5"
+    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=cfg.image_size,
+                  noise=args.expert_noise, seed=0)  # fmt: skip
     times["collect_s"] = time.perf_counter() - t0
 
     # ---- 2. proposals from the shipped sim-pretrained RPN (skips demos that already have them)
@@ -172,23 +175,37 @@ def main(argv: list[str] | None = None) -> int:
     learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
                        out / "learning_curve.png", f"VIOLA Sorting ({'quick' if args.quick else args.preset})")  # fmt: skip
 
-    # ---- 4. evaluate on the fixed Canonical initial states (5 zero-motion steps, then the policy)
+    # ---- 4. evaluate on the fixed Canonical initial states (5 zero-motion steps, then the policy), in
+    # parallel env workers with batched inference; every finished episode is appended to a JSONL file, so an
+    # interrupted evaluation resumes where it stopped
     t0 = time.perf_counter()
-    eval_path = out / "eval.json"
-    key = {"model_mtime": os.path.getmtime(model_path), "episodes": n_eval, "horizon": cfg.eval_horizon,
-           "deterministic": args.deterministic, "variant": args.variant}  # fmt: skip
-    cached = json.loads(eval_path.read_text()) if eval_path.exists() else {}
-    if cached.get("key") == key:
-        result = cached["result"]
-        log.info("reusing %s", eval_path)
-    else:
-        env = viola_envs.make_task("sorting", variant=args.variant, image_size=cfg.image_size)
-        scenes = initial_states.load("sorting", args.variant).run(0)
-        res = evaluate_policy(model, env, n_eval, deterministic=args.deterministic, initial_states=scenes,
-                              horizon=cfg.eval_horizon, video_path=out / "rollout.mp4", progress_bar=True)  # fmt: skip
-        result = res.to_dict()
-        eval_path.write_text(json.dumps({"key": key, "result": result}, indent=2))
+    mode = "det" if args.deterministic else "sampled"
+    results_path = out / f"eval_{args.variant}_h{cfg.eval_horizon}_{mode}.jsonl"
+    header = model_record(model, model_path)
+    if (
+        results_path.exists()
+        and ResultsFile(results_path).header.get("model_sha256") != header["model_sha256"]
+    ):
+        log.info("%s belongs to an older model; starting it over", results_path)
+        results_path.replace(results_path.with_suffix(".stale.jsonl"))
+    summary_eval = evaluate_parallel(
+        model, "sorting", [args.variant], runs=[0], episodes=n_eval, results_path=results_path,
+        num_workers=args.workers, horizon=cfg.eval_horizon, deterministic=args.deterministic, seed=args.seed,
+        model_path=model_path, video_dir=out / "videos", video_episodes=[0], progress_bar=True,
+    )  # fmt: skip
+    episodes = [r for r in ResultsFile(results_path).episodes if r["variant"] == args.variant]
+    result = {
+        "success_rate": summary_eval["variants"][args.variant]["success_mean"],
+        "n_episodes": len(episodes),
+        "mean_episode_length": float(np.mean([r["length"] for r in episodes])),
+        "successes": [bool(r["success"]) for r in episodes],
+    }
+    video = out / "videos" / f"sorting_{args.variant}_run0_ep0.mp4"
+    if video.exists():
+        shutil.copyfile(video, out / "rollout.mp4")
     times["eval_s"] = time.perf_counter() - t0
+    timing = summary_eval["timing"].get(args.variant)
+    eval_steps_per_s = None if timing is None else timing["steps_per_s"]
 
     # ---- 5. report
     summary = {
@@ -208,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         "dataset": str(data),
         "times_s": times,
         "torch_threads": args.threads,
+        "eval_env_steps_per_s": eval_steps_per_s,
+        "eval_results": str(results_path),
     }
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     tag = " (quick smoke run: not meaningful)" if args.quick else ""

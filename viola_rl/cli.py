@@ -37,6 +37,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "eval_main",
         "evaluate a policy on fixed initial states (parallel, resumable)",
     ),
+    "open-loop": (
+        "viola_rl.evaluation.open_loop",
+        "main",
+        "replay demos through a policy: per-dimension action error, gripper accuracy",
+    ),
     "tables": (
         "viola_rl.evaluation.tables",
         "tables_main",

@@ -147,3 +147,36 @@ def test_train_main_cli(dataset, tmp_path, capsys):
     loaded = VIOLA.load(tmp_path / "cli/model.pt")
     assert loaded.config.history == 2 and loaded.config.lr == 1e-3 and loaded.config.total_steps == 2
     assert "saved" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("policy", ["viola", "bc"])
+def test_proprio_norm_standardises_with_training_demo_stats_and_is_saved(dataset, tmp_path, policy):
+    from viola_rl.modules import ProprioNorm
+
+    agent = make_agent(dataset, tmp_path, policy=policy, proprio_norm=True)
+    norms = [m for m in agent.policy.modules() if isinstance(m, ProprioNorm)]
+    assert norms, "proprio_norm=True must put a ProprioNorm in the policy"
+    demos = load_demos(dataset, split=agent.info["names"])
+    joint, grip = demos["robot0_joint_pos"].double(), demos["robot0_gripper_qpos"].double()
+    for norm in norms:
+        torch.testing.assert_close(norm.joint_mean.double(), joint.mean(0), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            norm.gripper_std.double(), grip.std(0, unbiased=False), atol=1e-5, rtol=1e-5
+        )
+    zj, zg = norms[0](joint.float(), grip.float())
+    for z in (zj, zg):  # what the linear projections see: zero mean, unit spread per dimension
+        torch.testing.assert_close(z.mean(0), torch.zeros(z.shape[1]), atol=1e-3, rtol=0)
+        torch.testing.assert_close(z.std(0, unbiased=False), torch.ones(z.shape[1]), atol=1e-3, rtol=0)
+    loaded = VIOLA.load(agent.save(tmp_path / "model.pt"))
+    for a, b in zip(norms, [m for m in loaded.policy.modules() if isinstance(m, ProprioNorm)], strict=True):
+        torch.testing.assert_close(a.gripper_std, b.gripper_std)
+        torch.testing.assert_close(a.joint_mean, b.joint_mean)
+
+
+def test_proprio_norm_off_by_default_and_in_the_paper_preset(dataset, tmp_path):
+    from viola_rl.agents.presets import get_preset
+    from viola_rl.modules import ProprioNorm
+
+    agent = make_agent(dataset, tmp_path)
+    assert not any(isinstance(m, ProprioNorm) for m in agent.policy.modules())
+    assert not get_preset("paper").model.get("proprio_norm", False)

@@ -106,6 +106,24 @@ def test_interrupted_evaluation_resumes_without_loss_or_duplicates(tmp_path, mon
     assert again["timing"] == {} and len(ResultsFile(path).episodes) == 4
 
 
+def test_episode_video_holds_every_frame_not_the_last_one_repeated(tmp_path):
+    """The batched observation is overwritten in place each step; the video must keep copies."""
+    import cv2
+
+    agent = make_agent(None, tmp_path)
+    evaluate_parallel(
+        agent, "sorting", ["canonical"], [0], 1, results_path=tmp_path / "res.jsonl", num_workers=1,
+        horizon=8, video_dir=tmp_path / "videos", video_episodes=[0],
+    )  # fmt: skip
+    cap = cv2.VideoCapture(str(tmp_path / "videos" / "sorting_canonical_run0_ep0.mp4"))
+    frames = []
+    while (got := cap.read())[0]:
+        frames.append(got[1].astype(np.float32))
+    assert len(frames) == 8
+    # an untrained policy's sampled actions move the arm, so consecutive frames differ
+    assert max(np.abs(a - b).mean() for a, b in zip(frames, frames[1:])) > 0.5
+
+
 @pytest.mark.slow
 def test_sigkill_and_resume_with_two_workers(tmp_path):
     """A real kill of `viola-rl eval` with 2 worker processes, then the same command again."""

@@ -150,3 +150,23 @@ def test_proposal_module_is_run_when_proposals_missing() -> None:
     ref = emb(enc, td)
     del td["proposals"]
     torch.testing.assert_close(emb(enc, td), ref)
+
+
+def test_proprio_norm_is_identity_until_set_and_checks_shapes():
+    from viola_rl.modules import ProprioNorm
+
+    norm = ProprioNorm(7, 2)
+    j, g = torch.randn(5, 7), torch.rand(5, 2)
+    out_j, out_g = norm(j, g)
+    torch.testing.assert_close(out_j, j)
+    torch.testing.assert_close(out_g, g)
+    stats = {"joint_mean": torch.ones(7), "joint_std": torch.full((7,), 2.0),
+             "gripper_mean": torch.zeros(2), "gripper_std": torch.zeros(2)}  # fmt: skip
+    norm.set_stats(stats)
+    out_j, out_g = norm(j, g)
+    torch.testing.assert_close(out_j, (j - 1) / 2)
+    torch.testing.assert_close(out_g, g / 1e-3)  # a constant dimension is floored, not divided by zero
+    with pytest.raises(ValueError, match="gripper_std.*expected shape \\(2,\\)"):
+        norm.set_stats({**stats, "gripper_std": torch.ones(3)})
+    with pytest.raises(KeyError, match="joint_std"):
+        norm.set_stats({k: v for k, v in stats.items() if k != "joint_std"})

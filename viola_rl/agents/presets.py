@@ -9,17 +9,23 @@ whole of ``examples/bc_sorting.py`` (collect demos + proposals + train + evaluat
 
 * Training step, batch 16, measured with ``torch.set_num_threads(1)`` in the same conditions (a shared
   machine at load ~10, so absolute times are ~5x the idle ones): 128 px / K 20 / T 10 (paper) 10.7 s;
-  64 px / K 10 / T 5 (this preset) 1.46 s, i.e. 7.3x cheaper. On an idle machine the paper size is ~2.0 s
-  (STACK.md), so this preset is ~0.3 s/step: 2500 steps ~ 12-15 minutes.
-* Evaluation is bound by the simulator: ~55 ms per step for two rendered cameras at any resolution, plus
-  ~25-45 ms per policy step, so 50 episodes cost up to ~30 minutes if every episode runs to the horizon;
-  hence ``eval_horizon=400`` (the scripted Sorting demos measured 319-328 steps; the paper's 1000-step
-  horizon would not fit). Collection (30 demos, 2 workers) and proposals take ~5-7 minutes.
+  64 px / K 10 / T 5 (this preset) 1.46 s, i.e. 7.3x cheaper. Alone on the machine with 2 threads this
+  preset runs 0.30-0.34 s/step: 4000 steps ~ 21-23 minutes.
+* ``lr=1e-3`` and ``proprio_norm=True`` (both off in the paper). Measured on 27 noise-free demos, 1000 steps
+  each, open loop on the demos (``viola_rl.evaluation.open_loop``): the gripper's sign was right on 65-74 % of the
+  steps with lr 1e-4 (with or without normalisation) and with lr 3e-4 without it, 92 % with lr 3e-4 and
+  normalisation, 93 % with lr 1e-3 and normalisation (94 % is the best any rule on the finger opening
+  reaches: the expert switches before the fingers move). The paper's lr needs the paper's ~50 epochs.
+* Evaluation is bound by the simulator: ~20 env steps/s with 2 workers and batched inference, so 50
+  episodes cost ~20 minutes; hence ``eval_horizon=600`` (the noisy scripted Sorting demos take 300-420
+  steps and the policy's successes took 300-550; the paper's 1000-step horizon would not fit).
+  Collection (50 demos with expert noise 0.05, 2 workers) takes ~5 minutes and proposals ~1.2.
 * ``image_size=64``: the two ResNet-18 trunks dominate a step and scale with pixels; the proposal stage
   upsamples to the RPN's 128 px (see the example). ``num_proposals=10``: the paper's recall curve is flat
   after K=10 (69 % vs 77 % at K=40) while attention cost grows with (K + 5) * T tokens. ``history=5``: half
   the window halves the CNN and attention cost per sample and still spans 0.25 s at 20 Hz.
-* ``num_demos=30``: about 9k frames, ~4 passes of batch-16 windows in 2500 steps.
+* ``num_demos=None`` (every training demo of the dataset): the example collects 50, of which the file's
+  split holds out 5; 45 demos are ~15.6k frames, ~20 passes of batch-16 x 5-step windows in 4000 steps.
 * The CNN trunks run under bf16 autocast with channels-last (``PolicyConfig.cnn_autocast``): 2.2x faster
   forward+backward at batch 160 on this CPU (STACK.md). Do not run 2 torch threads on a loaded machine:
   with other processes competing, 2 threads were ~80x slower than 1 here (OpenMP spinning).
@@ -166,13 +172,15 @@ PRESETS: dict[str, TrainConfig] = {
         image_size=64,
         num_proposals=10,
         history=5,
-        num_demos=30,
-        total_steps=2500,
+        num_demos=None,
+        lr=1e-3,
+        total_steps=4000,
         checkpoint_every=250,
         checkpoint_batches=16,
         lr_schedule="cosine",
-        eval_horizon=400,
+        eval_horizon=600,
         eval_episodes=50,
+        model={"proprio_norm": True},
     ),
     # smoke test: the whole pipeline in a few minutes; the success rate means nothing
     "quick": TrainConfig(

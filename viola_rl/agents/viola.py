@@ -47,6 +47,7 @@ from viola_rl.modules import (
     ImageProprioNet,
     ObjectCentricEncoder,
     PolicyConfig,
+    ProprioNorm,
     find_module,
     make_bc_actor,
     make_bc_rnn_actor,
@@ -174,6 +175,8 @@ class VIOLA:
         self.trainer: Trainer | None = None
         self._state: PolicyState | None = None
         self._bind_parts()
+        if self.policy_config.proprio_norm and self.dataset is not None:
+            self._set_proprio_stats()
 
     # ------------------------------------------------------------------ construction helpers
     def _make_policy_config(self, model_hp: dict[str, Any]) -> PolicyConfig:
@@ -214,6 +217,21 @@ class VIOLA:
         self.rnn = find_module(self.policy, BCRNNNet) if self.config.policy == "bc_rnn" else None
         self.bc_net = find_module(self.policy, ImageProprioNet) if self.config.policy == "bc" else None
 
+    def _training_names(self) -> list[str]:
+        names = self.info["names"]
+        return names[: self.config.num_demos] if self.config.num_demos else names
+
+    def _set_proprio_stats(self) -> None:
+        """Fill every :class:`ProprioNorm` of the policy from the training demos (saved with the weights)."""
+        from viola_rl.data.hdf5 import obs_stats
+
+        stats = obs_stats(self.dataset, PROPRIO_KEYS, self._training_names())
+        (jm, js), (gm, gs) = (stats[k] for k in PROPRIO_KEYS)
+        values = {"joint_mean": jm, "joint_std": js, "gripper_mean": gm, "gripper_std": gs}
+        for module in self.policy.modules():
+            if isinstance(module, ProprioNorm):
+                module.set_stats({k: torch.from_numpy(v) for k, v in values.items()})
+
     @property
     def uses_proposals(self) -> bool:
         return self.encoder is not None and self.encoder.uses_proposals
@@ -224,7 +242,7 @@ class VIOLA:
 
         if self.dataset is None:
             raise ValueError("VIOLA.learn() needs a dataset: VIOLA(task, dataset='path/to/demos.hdf5')")
-        names = self.info["names"][: self.config.num_demos] if self.config.num_demos else self.info["names"]
+        names = self._training_names()
         if self.config.num_demos and len(names) < self.config.num_demos:
             log.warning(
                 "dataset has %d training demos, fewer than num_demos=%d", len(names), self.config.num_demos

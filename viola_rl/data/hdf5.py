@@ -52,6 +52,7 @@ __all__ = [
     "info_main",
     "iter_demos",
     "load_demos",
+    "obs_stats",
     "open_dataset",
     "validate",
     "write_shard",
@@ -356,6 +357,31 @@ def _read_demo(
     td = TensorDict(out, batch_size=[t])
     td["step"] = torch.arange(t, dtype=torch.int64)
     return td
+
+
+def obs_stats(
+    path: str | os.PathLike, keys: Sequence[str], names: Sequence[str] | None = None
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per-dimension mean and std of low-dimensional ``obs/<key>`` over every step of ``names`` (default: all).
+
+    Accumulated in float64 one demo at a time, so it never holds the whole dataset in memory.
+    """
+    with open_dataset(path) as f:
+        names = demo_names(f) if names is None else list(names)
+        if not names:
+            raise DatasetError(f"{path}: no demos to compute observation statistics from")
+        out = {}
+        for key in keys:
+            total, sq, n = 0.0, 0.0, 0
+            for name in names:
+                obs = f["data"][name]["obs"]
+                if key not in obs:
+                    raise DatasetError(f"{path}: {name} has no obs/{key} (have {sorted(obs.keys())})")
+                x = obs[key][()].astype(np.float64).reshape(len(obs[key]), -1)
+                total, sq, n = total + x.sum(0), sq + (x * x).sum(0), n + len(x)
+            mean = total / n
+            out[key] = (mean, np.sqrt(np.maximum(sq / n - mean * mean, 0.0)))
+        return out
 
 
 def _default_obs_keys(f: h5py.File, names: Sequence[str]) -> list[str]:

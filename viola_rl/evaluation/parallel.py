@@ -349,7 +349,8 @@ def _actions(policy, cur, workers, state, zero, warmup_steps, deterministic):  #
         action[acting] = torch.as_tensor(np.asarray(act), dtype=torch.float32)[acting]
     for i, w in enumerate(workers):
         if w.frames is not None and acting[i]:
-            w.frames.append(cur["agentview_image"][i].numpy())
+            # copy: `cur` is overwritten in place every step, a view would end up holding the last frame only
+            w.frames.append(cur["agentview_image"][i].numpy().copy())
     return action, state
 
 

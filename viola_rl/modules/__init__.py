@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from viola_rl.modules.encoder import ImageProprioNet, ObjectCentricEncoder, ViolaEncoderNet, grid_boxes
+from viola_rl.modules.encoder import (
+    ImageProprioNet,
+    ObjectCentricEncoder,
+    ProprioNorm,
+    ViolaEncoderNet,
+    grid_boxes,
+)
 from viola_rl.modules.gmm import GMM, GMMHead
 from viola_rl.modules.online import (
     IBRLPolicy,
@@ -44,6 +50,7 @@ __all__ = [
     "GMM",
     "GMMHead",
     "ImageProprioNet",
+    "ProprioNorm",
     "KeypointToken",
     "ObjectCentricEncoder",
     "PolicyConfig",

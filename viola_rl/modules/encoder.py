@@ -18,7 +18,14 @@ from viola_rl.modules.trunks import ResNet18Trunk, SpatialSoftmax
 if TYPE_CHECKING:
     from viola_rl.modules.policies import PolicyConfig
 
-__all__ = ["ObjectCentricEncoder", "ViolaEncoderNet", "ImageProprioNet", "grid_boxes", "OBS_KEYS"]
+__all__ = [
+    "ObjectCentricEncoder",
+    "ViolaEncoderNet",
+    "ImageProprioNet",
+    "ProprioNorm",
+    "grid_boxes",
+    "OBS_KEYS",
+]
 
 AGENTVIEW, EYE, JOINT, GRIPPER, PROPOSALS = (
     "agentview_image",
@@ -38,6 +45,42 @@ def grid_boxes(image_size: int, grid: int) -> torch.Tensor:
     y1, x1 = torch.meshgrid(edges[:-1], edges[:-1], indexing="ij")
     y2, x2 = torch.meshgrid(edges[1:], edges[1:], indexing="ij")
     return torch.stack([x1, y1, x2, y2], dim=-1).reshape(-1, 4)
+
+
+class ProprioNorm(nn.Module):
+    """Standardises joint and gripper positions, ``(x - mean) / std``, with statistics of the training demos.
+
+    The statistics are buffers, so they travel in the policy's state dict (and so in every checkpoint); until
+    :meth:`set_stats` is called it is the identity. Why: the gripper fingers move ~0.02 m between open and
+    closed, a signal a fresh ``Linear`` barely sees next to LayerNorm-ed image tokens, so an un-normalised
+    policy confuses the gripper's mode for thousands of steps (robomimic and LeRobot normalise observations
+    for the same reason; the paper did not, and the ``paper`` preset keeps that).
+    """
+
+    def __init__(self, joint_dim: int, gripper_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("joint_mean", torch.zeros(joint_dim))
+        self.register_buffer("joint_std", torch.ones(joint_dim))
+        self.register_buffer("gripper_mean", torch.zeros(gripper_dim))
+        self.register_buffer("gripper_std", torch.ones(gripper_dim))
+
+    @torch.no_grad()
+    def set_stats(self, stats: dict[str, torch.Tensor], min_std: float = 1e-3) -> None:
+        """``stats``: ``{"joint_mean", "joint_std", "gripper_mean", "gripper_std"}`` (std floored at ``min_std``)."""
+        for name, buf in self.named_buffers():
+            if name not in stats:
+                raise KeyError(f"ProprioNorm.set_stats needs {name!r}; got {sorted(stats)}")
+            value = torch.as_tensor(stats[name], dtype=buf.dtype).reshape(-1)
+            if value.shape != buf.shape:
+                raise ValueError(
+                    f"ProprioNorm {name}: expected shape {tuple(buf.shape)}, got {tuple(value.shape)}"
+                )
+            buf.copy_(value.clamp_min(min_std) if name.endswith("std") else value)
+
+    def forward(self, joint: torch.Tensor, gripper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        joint = (joint.float() - self.joint_mean) / self.joint_std
+        gripper = (gripper.float() - self.gripper_mean) / self.gripper_std
+        return joint, gripper
 
 
 class _CnnRunner(nn.Module):
@@ -95,6 +138,7 @@ class ViolaEncoderNet(nn.Module):
                 128, d, c.image_size, roi_size=c.roi_size, box_noise=c.box_noise, visual=c.region_visual,
                 position=c.region_position, roi_impl=c.roi_impl, feat_stride=8,
             )  # fmt: skip
+        self.proprio_norm = ProprioNorm(c.joint_dim, c.gripper_dim) if c.proprio_norm else None
         self.joint_token = nn.Linear(c.joint_dim, d)
         self.gripper_token = nn.Linear(c.gripper_dim, d)
         init = torch.zeros(d) if c.action_token_init == "zeros" else torch.randn(d)
@@ -131,6 +175,8 @@ class ViolaEncoderNet(nn.Module):
             parts.append(self.regions(feat, self._boxes(proposals, lead, n)))
         eye_feat = self.eye(eye)
         parts.append(self.eye_token(eye_feat.reshape(n, *eye_feat.shape[-3:]))[:, None])
+        if self.proprio_norm is not None:
+            joint, gripper = self.proprio_norm(joint, gripper)
         parts.append(self.joint_token(joint.float().reshape(n, -1))[:, None])
         parts.append(self.gripper_token(gripper.float().reshape(n, -1))[:, None])
         return torch.cat(parts, dim=1).reshape(*lead, self.tokens_per_step, -1)
@@ -255,6 +301,7 @@ class ImageProprioNet(nn.Module):
         self.keypoints = nn.ModuleList([SpatialSoftmax(ch, c.bc_keypoints) for _ in range(2)])
         self.proj = nn.ModuleList([nn.Linear(2 * c.bc_keypoints, c.bc_feature_dim) for _ in range(2)])
         self.out_dim = 2 * c.bc_feature_dim + c.joint_dim + c.gripper_dim
+        self.proprio_norm = ProprioNorm(c.joint_dim, c.gripper_dim) if c.proprio_norm else None
 
     def forward(
         self, agentview: torch.Tensor, eye: torch.Tensor, joint: torch.Tensor, gripper: torch.Tensor
@@ -265,5 +312,7 @@ class ImageProprioNet(nn.Module):
             f = cnn(img)
             feats.append(proj(kp(f.reshape(-1, *f.shape[-3:]))))
         n = feats[0].shape[0]
+        if self.proprio_norm is not None:
+            joint, gripper = self.proprio_norm(joint, gripper)
         feats += [joint.float().reshape(n, -1), gripper.float().reshape(n, -1)]
         return torch.cat(feats, dim=-1).reshape(*lead, self.out_dim)

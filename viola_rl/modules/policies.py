@@ -79,6 +79,9 @@ class PolicyConfig:
     region_position: bool = True
     random_erasing: bool = True
     """Recorded only: the trainer applies random erasing."""
+    proprio_norm: bool = False
+    """Standardise joint/gripper positions with the training demos' statistics (:class:`ProprioNorm`);
+    the paper did not normalise observations."""
     # VIOLA-Patch
     patch_grid: int = 4
     # BC / BC-RNN (robomimic)

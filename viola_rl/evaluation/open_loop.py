@@ -1,0 +1,131 @@
+"""Open-loop check of a trained policy: replay demonstrations through ``predict`` and compare actions.
+
+No simulator: each demo's recorded frames go through the agent's closed-loop path (``predict`` with its
+per-step cache and history, as in a rollout) and the predicted action is compared with the demonstrated one
+at every step. Cheap (seconds per demo) and it catches what a loss curve hides: a policy whose NLL falls
+while its most probable mode still picks the wrong gripper command (an un-normalised gripper signal did
+exactly that here, see :class:`viola_rl.modules.ProprioNorm`).
+
+    viola-rl open-loop MODEL DATASET [--split valid] [--demos 5]
+
+Reports per action dimension the mean squared error and, for the last dimension (the binary gripper of
+OSC_POSITION / OSC_POSE), the fraction of steps with the demonstrated sign. As a reference it reports the
+gripper accuracy of the best threshold rule on the finger opening (what proprioception alone can reach).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["open_loop_errors", "main"]
+
+_OBS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
+
+
+def _finger_rule_accuracy(opening: np.ndarray, grip: np.ndarray) -> float:
+    """Best accuracy of ``sign = close if opening < threshold`` over thresholds (either direction)."""
+    target = grip > 0
+    best = max(target.mean(), 1.0 - target.mean())
+    for th in np.unique(opening):
+        pred = opening < th
+        best = max(best, (pred == target).mean(), (pred != target).mean())
+    return float(best)
+
+
+def open_loop_errors(
+    agent: Any,
+    dataset: str,
+    *,
+    split: str | Sequence[str] | None = "valid",
+    max_demos: int | None = None,
+    deterministic: bool = True,
+) -> dict[str, Any]:
+    """Replay demos of ``dataset`` through ``agent.predict`` and compare with the demonstrated actions.
+
+    ``split``: a mask name of the file (``"train"``, ``"valid"``), explicit demo names, or None for all.
+    Returns ``{"demos": [...per demo...], "mse_per_dim", "gripper_sign_accuracy", "finger_rule_accuracy",
+    "steps"}``; the means are over all steps of all replayed demos.
+    """
+    from viola_rl.data.hdf5 import demo_names, open_dataset
+
+    with open_dataset(dataset) as f:
+        names = demo_names(f, split)[:max_demos] if max_demos else demo_names(f, split)
+        if not names:
+            raise ValueError(f"{dataset}: no demos in split {split!r}")
+        keys = list(_OBS) + (["proposals"] if agent.uses_proposals else [])
+        per_demo, all_err, all_hit, all_open, all_grip = [], [], [], [], []
+        for name in names:
+            g = f["data"][name]
+            missing = [k for k in keys if k not in g["obs"]]
+            if missing:
+                raise KeyError(f"{dataset}/{name}: no obs {missing}; run `viola-rl propose` for proposals")
+            obs = {k: g["obs"][k][()] for k in keys}
+            if "proposals" in obs:
+                obs["proposals"] = obs["proposals"][:, : agent.policy_config.num_proposals]
+            actions = g["actions"][()].astype(np.float32)
+            state = None
+            pred = np.empty_like(actions)
+            for t in range(len(actions)):
+                frame = {k: v[t : t + 1] for k, v in obs.items()}
+                a, state = agent.predict(frame, state=state, episode_start=np.array([t == 0]),
+                                         deterministic=deterministic)  # fmt: skip
+                pred[t] = a[0]
+            err = (pred - actions) ** 2
+            hit = np.sign(pred[:, -1]) == np.sign(actions[:, -1])
+            per_demo.append({"demo": name, "steps": len(actions), "mse_per_dim": err.mean(0).tolist(),
+                             "gripper_sign_accuracy": float(hit.mean())})  # fmt: skip
+            all_err.append(err)
+            all_hit.append(hit)
+            q = obs["robot0_gripper_qpos"].astype(np.float64)
+            all_open.append(np.abs(q[:, 0] - q[:, -1]))
+            all_grip.append(actions[:, -1])
+    err, hit = np.concatenate(all_err), np.concatenate(all_hit)
+    return {
+        "dataset": str(dataset),
+        "split": split if isinstance(split, str) or split is None else list(split),
+        "deterministic": deterministic,
+        "steps": int(len(err)),
+        "mse_per_dim": err.mean(0).tolist(),
+        "gripper_sign_accuracy": float(hit.mean()),
+        "finger_rule_accuracy": _finger_rule_accuracy(np.concatenate(all_open), np.concatenate(all_grip)),
+        "demos": per_demo,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="viola-rl open-loop", description=__doc__.splitlines()[0])
+    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
+    p.add_argument("dataset", help="robomimic HDF5 with obs/proposals")
+    p.add_argument("--split", default="valid", help="mask name (train, valid) or 'all'")
+    p.add_argument("--demos", type=int, default=None, help="replay only the first N demos of the split")
+    p.add_argument("--sampled", action="store_true", help="sample actions instead of the most probable mode")
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--json", default=None, help="also write the result here")
+    a = p.parse_args(argv)
+    import torch
+
+    from viola_rl.agents.viola import VIOLA
+
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    agent = VIOLA.load(a.model)
+    res = open_loop_errors(agent, a.dataset, split=None if a.split == "all" else a.split,
+                           max_demos=a.demos, deterministic=not a.sampled)  # fmt: skip
+    for d in res["demos"]:
+        mse = " ".join(f"{v:.3f}" for v in d["mse_per_dim"])
+        print(
+            f"{d['demo']:>10}  steps {d['steps']:4d}  mse/dim {mse}  gripper sign {d['gripper_sign_accuracy']:.3f}"
+        )
+    mse = " ".join(f"{v:.3f}" for v in res["mse_per_dim"])
+    print(f"{'all':>10}  steps {res['steps']:4d}  mse/dim {mse}  gripper sign {res['gripper_sign_accuracy']:.3f}"
+          f"  (finger-opening rule: {res['finger_rule_accuracy']:.3f})")  # fmt: skip
+    if a.json:
+        from pathlib import Path
+
+        Path(a.json).write_text(json.dumps(res, indent=2))
+    return 0
