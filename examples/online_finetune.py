@@ -45,8 +45,8 @@ class Args:
     """Env steps of fine-tuning per method (about 20-25 min per method on 2 CPU cores)."""
     eval_episodes: int = 20
     """Episodes on fixed Canonical initial states, before and after."""
-    horizon: int = 400
-    """Episode length while collecting and evaluating."""
+    horizon: int = 600
+    """Episode length while collecting and evaluating (the cpu-preset BC policy's successes take 260-600)."""
     methods: str = "ibrl,filtered_bc"
     """Comma-separated methods to run from the same BC checkpoint."""
     quick: bool = False
@@ -116,7 +116,10 @@ def main() -> None:
     states = initial_states.load("sorting", "canonical").states[0, : args.eval_episodes]
     bc = VIOLA.load(args.bc_checkpoint)
     env = viola_envs.make_task("sorting", variant="canonical", image_size=bc.policy_config.image_size)
-    before = evaluate_policy(bc, env, args.eval_episodes, initial_states=states, horizon=args.horizon)
+    # greedy on both sides of the comparison: the BC policy's most probable mode before, and after fine-tuning
+    # IBRL's greedy pick (no exploration noise) / filtered BC's mode
+    before = evaluate_policy(bc, env, args.eval_episodes, initial_states=states, horizon=args.horizon,
+                             deterministic=True)  # fmt: skip
     results = {"args": dataclasses.asdict(args), "bc_before": before.to_dict(), "methods": {}}
 
     # ---- fine-tune each method from the same checkpoint, at the same env-step budget

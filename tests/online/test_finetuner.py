@@ -78,3 +78,20 @@ def test_learn_updates_critic_then_kill_and_resume_restores_buffer(demos, tmp_pa
     ft2.learn(24, progress_bar=False)
     assert ft2.frames == 24 and ft2.updates == 12
     assert len(ft2.replay.online_buffer) >= len(online)
+
+
+@pytest.mark.slow  # ~25 s: two env worker processes
+def test_two_worker_collector_takes_updated_weights(demos):
+    """The MultiSyncCollector path (atomic weight sync): updates run and each batch comes from the workers."""
+    ft = OnlineFinetuner(_bc(), dataset=demos, **{**ONLINE, "num_workers": 2})
+    policy = ft.make_policy(explore=True)
+    collector = ft._make_collector(policy, 32)
+    try:
+        scheme = collector._weight_sync_schemes["policy"]
+        assert scheme.atomic is True, "workers must act with private weight copies"
+    finally:
+        collector.shutdown()
+    updates = []
+    ft.learn(32, progress_bar=False, callback=lambda agent, m: updates.append(agent.updates))
+    assert ft.frames == 32 and ft.updates == 16
+    assert updates == [4, 8, 12, 16]  # 4 batches of 8 frames from the workers, UTD 0.5 after each

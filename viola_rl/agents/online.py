@@ -475,9 +475,15 @@ class OnlineFinetuner:
         ]  # fmt: skip
         if cfg.num_workers == 1:
             return Collector(fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames)
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        # atomic: each worker acts with a private copy of the weights that changes only when learn() calls
+        # update_policy_weights_() after its updates; the default (non-atomic, torchrl 0.15) lets workers read
+        # the weights in place while the optimiser writes them, so one action could mix two versions
         return MultiSyncCollector(
-            fns, policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, num_threads=1
-        )
+            fns, policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, num_threads=1,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        )  # fmt: skip
 
     def learn(
         self,

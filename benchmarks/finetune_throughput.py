@@ -1,0 +1,91 @@
+"""Online fine-tuning throughput: env steps/s of `OnlineFinetuner.learn` (collection + updates), per method.
+
+    MUJOCO_GL=egl python benchmarks/finetune_throughput.py --checkpoint outputs/bc_sorting/cpu/model.pt \
+        --dataset outputs/bc_sorting/cpu/sorting_64px_50demos_noise0.05.hdf5 --frames 1200
+
+For each method (IBRL, filtered BC) a fresh `OnlineFinetuner` starts from the same BC checkpoint with the
+library's defaults (2 collector workers, 100 frames per batch, update-to-data ratio 0.5, batch 256) and
+learns for ``--frames`` env steps on Sorting Canonical. Reported: wall seconds of ``learn`` (collector start
+and demo loading timed separately), env frames/s, optimiser updates/s, episodes finished. Writes
+``results/finetune_throughput.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+
+def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -> dict:
+    from viola_rl.agents.online import OnlineFinetuner
+    from viola_rl.agents.viola import VIOLA
+
+    t0 = time.perf_counter()
+    agent = OnlineFinetuner(VIOLA.load(checkpoint), "sorting", dataset, method=method, horizon=horizon)
+    agent.load_demos()
+    setup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    agent.learn(frames, progress_bar=False)
+    learn_s = time.perf_counter() - t0
+    return {
+        "method": method,
+        "frames": int(agent.frames),
+        "updates": int(agent.updates),
+        "episodes": int(agent.episodes),
+        "setup_s": round(setup_s, 1),
+        "learn_s": round(learn_s, 1),
+        "frames_per_s": round(agent.frames / learn_s, 2),
+        "updates_per_s": round(agent.updates / learn_s, 2),
+        "workers": agent.config.num_workers,
+        "utd": agent.config.utd,
+        "batch_size": agent.config.batch_size,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--frames", type=int, default=1200)
+    p.add_argument("--horizon", type=int, default=600)
+    p.add_argument("--methods", default="ibrl,filtered_bc")
+    p.add_argument("--out", default="results/finetune_throughput")
+    a = p.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    cases = [run(a.checkpoint, a.dataset, m, a.frames, a.horizon) for m in a.methods.split(",")]
+    res = {
+        "command": "python benchmarks/finetune_throughput.py "
+        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k != "out"),
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, torch {torch.__version__}, no GPU",
+        "cases": cases,
+    }
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=2))
+    rows = "\n".join(
+        f"| {c['method']} | {c['frames']} | {c['learn_s']} | **{c['frames_per_s']}** | {c['updates']} | "
+        f"{c['updates_per_s']} | {c['episodes']} |"
+        for c in cases
+    )
+    out.with_suffix(".md").write_text(
+        f"# Online fine-tuning throughput (Sorting Canonical, from the cpu-preset BC checkpoint)\n\n"
+        f"`{res['command']}` on {res['machine']}.\n\n"
+        f"| method | env frames | learn s | env frames/s | updates | updates/s | episodes ended |\n"
+        f"|---|---|---|---|---|---|---|\n{rows}\n\n"
+        f"Collection runs in {cases[0]['workers']} worker processes (TorchRL MultiSyncCollector) while the main "
+        f"process updates (UTD {cases[0]['utd']}, batch {cases[0]['batch_size']}); frames/s counts both.\n"
+    )
+    print(out.with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()
