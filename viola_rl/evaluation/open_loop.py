@@ -18,13 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["open_loop_errors", "main"]
+from viola_rl.modules.encoder import OBS_KEYS
 
-_OBS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
+__all__ = ["open_loop_errors", "main"]
 
 
 def _finger_rule_accuracy(opening: np.ndarray, grip: np.ndarray) -> float:
@@ -57,7 +58,7 @@ def open_loop_errors(
         names = demo_names(f, split)[:max_demos] if max_demos else demo_names(f, split)
         if not names:
             raise ValueError(f"{dataset}: no demos in split {split!r}")
-        keys = list(_OBS) + (["proposals"] if agent.uses_proposals else [])
+        keys = list(OBS_KEYS) + (["proposals"] if agent.uses_proposals else [])
         per_demo, all_err, all_hit, all_open, all_grip = [], [], [], [], []
         for name in names:
             g = f["data"][name]
@@ -125,7 +126,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{'all':>10}  steps {res['steps']:4d}  mse/dim {mse}  gripper sign {res['gripper_sign_accuracy']:.3f}"
           f"  (finger-opening rule: {res['finger_rule_accuracy']:.3f})")  # fmt: skip
     if a.json:
-        from pathlib import Path
-
         Path(a.json).write_text(json.dumps(res, indent=2))
     return 0
