@@ -29,13 +29,17 @@ __all__ = ["open_loop_errors", "main"]
 
 
 def _finger_rule_accuracy(opening: np.ndarray, grip: np.ndarray) -> float:
-    """Best accuracy of ``sign = close if opening < threshold`` over thresholds (either direction)."""
-    target = grip > 0
-    best = max(target.mean(), 1.0 - target.mean())
-    for th in np.unique(opening):
-        pred = opening < th
-        best = max(best, (pred == target).mean(), (pred != target).mean())
-    return float(best)
+    """Best accuracy of ``sign = close if opening < threshold`` over thresholds (either direction).
+
+    One sort and a cumulative count: the rule with threshold ``o[i]`` (sorted) predicts "close" for exactly
+    the first ``i`` steps, so its hits are the closes among them plus the opens after them."""
+    order = np.argsort(opening, kind="stable")
+    o, target = opening[order], (grip > 0)[order]
+    n = len(target)
+    closes_before = np.concatenate([[0], np.cumsum(target)])
+    split = np.flatnonzero(np.r_[True, o[1:] != o[:-1]])  # first index of each distinct opening
+    acc = (closes_before[split] + (n - split) - (closes_before[-1] - closes_before[split])) / n
+    return float(max(acc.max(), (1.0 - acc).max(), target.mean(), 1.0 - target.mean()))
 
 
 def open_loop_errors(
@@ -55,7 +59,7 @@ def open_loop_errors(
     from viola_rl.data.hdf5 import demo_names, open_dataset
 
     with open_dataset(dataset) as f:
-        names = demo_names(f, split)[:max_demos] if max_demos else demo_names(f, split)
+        names = demo_names(f, split)[:max_demos]
         if not names:
             raise ValueError(f"{dataset}: no demos in split {split!r}")
         keys = list(OBS_KEYS) + (["proposals"] if agent.uses_proposals else [])
