@@ -181,10 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     mode = "det" if args.deterministic else "sampled"
     results_path = out / f"eval_{args.variant}_h{cfg.eval_horizon}_{mode}.jsonl"
-    header = model_record(model, model_path)
     if (
         results_path.exists()
-        and ResultsFile(results_path).header.get("model_sha256") != header["model_sha256"]
+        and ResultsFile(results_path).header.get("model_sha256")
+        != model_record(model, model_path)["model_sha256"]
     ):
         log.info("%s belongs to an older model; starting it over", results_path)
         results_path.replace(results_path.with_suffix(".stale.jsonl"))
@@ -193,11 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         num_workers=args.workers, horizon=cfg.eval_horizon, deterministic=args.deterministic, seed=args.seed,
         model_path=model_path, video_dir=out / "videos", video_episodes=[0], progress_bar=True,
     )  # fmt: skip
+    variant_summary = summary_eval["variants"][args.variant]
     episodes = [r for r in ResultsFile(results_path).episodes if r["variant"] == args.variant]
     result = {
-        "success_rate": summary_eval["variants"][args.variant]["success_mean"],
+        "success_rate": variant_summary["success_mean"],
         "n_episodes": len(episodes),
-        "mean_episode_length": float(np.mean([r["length"] for r in episodes])),
+        "mean_episode_length": variant_summary["mean_length"],
         "successes": [bool(r["success"]) for r in episodes],
     }
     video = out / "videos" / f"sorting_{args.variant}_run0_ep0.mp4"
