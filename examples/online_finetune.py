@@ -15,19 +15,20 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
+import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-import viola_envs
-from viola_envs import initial_states
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
-from viola_rl.evaluation.rollout import evaluate_policy
+from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 
 
 @dataclass
@@ -40,14 +41,28 @@ class Args:
     dataset: str = ""
     """the demonstrations with obs/proposals (overrides the one named in --bc-results)."""
     out: str = "outputs/online_finetune"
-    """Output directory (checkpoints, results.json, success_vs_steps.png)."""
-    frames: int = 20_000
-    """Env steps of fine-tuning per method (about 20-25 min per method on 2 CPU cores)."""
-    eval_episodes: int = 20
-    """Episodes on fixed Canonical initial states, before and after."""
+    """Output directory (checkpoints, per-episode results, results.json, success_vs_steps.png); a re-run
+    resumes every stage from what is there."""
+    frames: int = 8_000
+    """Env steps of fine-tuning per method. With 50 evaluation episodes the whole run (3 evaluations, 2
+    fine-tunings) is sized for about 90 min on 2 CPU cores: IBRL collects and updates at about 8 frames/s,
+    filtered BC at about 19 (results/finetune_throughput.md)."""
+    eval_episodes: int = 50
+    """Episodes on fixed Canonical initial states (run 0, scenes 0..N-1), before and after."""
     horizon: int = 600
     """Episode length while collecting and evaluating (the cpu-preset BC policy's successes take 260-600)."""
+    workers: int = 2
+    """Environment worker processes, for collection and for evaluation."""
     methods: str = "ibrl,filtered_bc"
+    actor_pretrain_steps: int = 2000
+    """IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30
+    passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the BC
+    proposal on 83-89 % of the first TD targets; 0 runs IBRL as published."""
+    critic_pretrain_steps: int = 1000
+    """IBRL warm start: critic-only TD steps on demo batches, after the actor's."""
+    greedy: bool = False
+    """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
+    Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
     """Comma-separated methods to run from the same BC checkpoint."""
     quick: bool = False
     """Smoke run: 200 frames, 2 eval episodes, horizon 40."""
@@ -66,26 +81,73 @@ def parse_args() -> Args:
     return args
 
 
-def draw_curve(curves: dict[str, tuple[list[float], list[float]]], path: Path) -> None:
-    """Success rate (moving average over 20 episodes) vs env steps, one colour per method."""
+def draw_curve(results: dict, path: Path) -> None:
+    """Success rate against env steps of fine-tuning, one colour per method: the online episodes' success
+    (moving average over 20 episodes, exploration on) as a line, and the evaluation on the fixed
+    scenes before (step 0) and after as filled dots."""
     h, w, m = 360, 560, 50
     img = np.full((h, w, 3), 255, np.uint8)
     cv2.rectangle(img, (m, 20), (w - 20, h - m), (0, 0, 0), 1)
-    x_max = max([max(x) for x, _ in curves.values() if x] + [1.0])
+    methods = results["methods"]
+    x_max = max([float(v["frames"]) for v in methods.values()] + [1.0])
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return int(m + x / x_max * (w - 20 - m)), int((h - m) - y * (h - m - 20))
+
     colours = [(200, 60, 20), (20, 120, 220), (40, 160, 40)]
-    for i, (name, (x, y)) in enumerate(curves.items()):
-        if len(x) < 2:
-            continue
-        ys = np.convolve(y, np.ones(min(20, len(y))) / min(20, len(y)), mode="valid")
-        xs = np.asarray(x[len(x) - len(ys) :])
-        pts = np.stack([m + xs / x_max * (w - 20 - m), (h - m) - ys * (h - m - 20)], 1).astype(np.int32)
-        cv2.polylines(img, [pts], False, colours[i % 3], 2)
-        cv2.putText(img, name, (m + 10, 40 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 3], 1)
-    cv2.putText(
-        img, f"env steps (max {int(x_max)})", (w // 2 - 80, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1
-    )
+    cv2.circle(img, px(0, results["bc_before"]["success_rate"]), 5, (0, 0, 0), -1)
+    for i, (name, v) in enumerate(methods.items()):
+        c = colours[i % 3]
+        x, y = v["train_curve"]["frames"], v["train_curve"]["success"]
+        if len(x) >= 2:
+            n = min(20, len(y))
+            ys = np.convolve(y, np.ones(n) / n, mode="valid")
+            xs = np.asarray(x[len(x) - len(ys) :])
+            cv2.polylines(img, [np.array([px(a, b) for a, b in zip(xs, ys)], np.int32)], False, c, 2)
+        cv2.circle(img, px(v["frames"], v["after"]["success_rate"]), 5, c, -1)
+        label = f"{name}: {100 * results['bc_before']['success_rate']:.0f}% -> {100 * v['after']['success_rate']:.0f}%"
+        cv2.putText(img, label, (m + 10, 40 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
+    cv2.putText(img, "line: online episodes (avg of 20); dots: fixed-scene eval", (m + 10, h - m - 10),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1)  # fmt: skip
+    cv2.putText(img, f"env steps of fine-tuning (max {int(x_max)})", (w // 2 - 110, h - 15),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)  # fmt: skip
+    for t in (0.0, 0.5, 1.0):
+        cv2.putText(img, f"{t:.1f}", (15, px(0, t)[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 0, 1)
     cv2.putText(img, "success", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)
     cv2.imwrite(str(path), img)
+
+
+def markdown(results: dict) -> str:
+    """The before/after table of one run."""
+    a, b = results["args"], results["bc_before"]
+    rows = [
+        f"# Online fine-tuning on Sorting Canonical ({a['eval_episodes']} fixed scenes, horizon {a['horizon']})",
+        "",
+        f"From `{a['bc_checkpoint']}`; {a['frames']} env steps of fine-tuning per method, {a['workers']} workers;"
+        f" {'greedy' if a['greedy'] else 'sampled'} actions in every evaluation (IBRL: sampled BC proposal vs RL actor"
+        " mean, no exploration noise).",
+        "",
+        "| method | env steps | online episodes (successes) | success before | success after | gain (points) "
+        "| fine-tune env steps/s | eval env steps/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, v in results["methods"].items():
+        fps = v["finetune_frames_per_s"]
+        eps = v["after"]["env_steps_per_s"]
+        rows.append(
+            f"| {name} | {v['frames']} | {v['online_episodes']} ({v['online_successes']}) "
+            f"| {100 * b['success_rate']:.0f}% ({b['n_episodes']} eps) | {100 * v['after']['success_rate']:.0f}% "
+            f"({v['after']['n_episodes']} eps) | {v['gain_points']:+.0f} | {'-' if fps is None else f'{fps:.2f}'} "
+            f"| {'-' if eps is None else f'{eps:.1f}'} |"
+        )
+    rows += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in results["times_s"].items()), ""]
+    return "\n".join(rows)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def bc_starting_point(args: Args) -> tuple[str, str]:
@@ -105,42 +167,114 @@ def bc_starting_point(args: Args) -> tuple[str, str]:
     return args.bc_checkpoint or model, args.dataset or dataset
 
 
+def evaluate(agent, args: Args, results: Path, model_path: str | None = None) -> dict:
+    """Success on the fixed Canonical scenes, resumable (one JSONL line per episode in ``results``).
+
+    The same action mode on both sides of the comparison: sampled by default (the paper's protocol), the BC
+    policy before, and after fine-tuning IBRL's pick between a sampled BC proposal and the RL actor's mean
+    (no exploration noise) and filtered BC's samples; ``--greedy`` takes the mixture mode everywhere."""
+    summary = evaluate_parallel(
+        agent, "sorting", ["canonical"], runs=[0], episodes=args.eval_episodes, results_path=results,
+        num_workers=args.workers, horizon=args.horizon, deterministic=args.greedy, model_path=model_path,
+        progress_bar=True,
+    )  # fmt: skip
+    s = summary["variants"]["canonical"]
+    return {
+        "success_rate": s["success_mean"],
+        "n_episodes": sum(s["episodes_per_run"].values()),
+        "mean_episode_length": s["mean_length"],
+        "results_file": str(results),
+        "env_steps_per_s": summary["timing"].get("canonical", {}).get("steps_per_s"),
+    }
+
+
+def reuse_bc_evaluation(args: Args, target: Path) -> None:
+    """Start from examples/bc_sorting.py's own evaluation of the same checkpoint when it used this protocol
+    (same scenes from 0, sampled, same horizon, same evaluator and seed): it is the 'before' column."""
+    source = Path(args.bc_results).with_name(f"eval_canonical_h{args.horizon}_sampled.jsonl")
+    if target.exists() or args.greedy or not source.exists():
+        return
+    head = ResultsFile(source).header or {}
+    if (
+        head.get("model_sha256")
+        == model_record(VIOLA.load(args.bc_checkpoint), args.bc_checkpoint)["model_sha256"]
+    ):
+        shutil.copyfile(source, target)
+        logging.info("reusing %s as the evaluation before fine-tuning", source)
+
+
 def main() -> None:
     args = parse_args()
     logging.basicConfig(level=logging.INFO)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     args.bc_checkpoint, args.dataset = bc_starting_point(args)
+    tag = f"{'greedy' if args.greedy else 'sampled'}_h{args.horizon}"
+    # stage times add up over re-runs (a resumed stage costs only what is left); speeds of earlier calls are kept
+    previous = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
+    times: dict[str, float] = dict(previous.get("times_s", {}))
 
-    # ---- fixed evaluation scenes and the starting BC policy
-    states = initial_states.load("sorting", "canonical").states[0, : args.eval_episodes]
-    bc = VIOLA.load(args.bc_checkpoint)
-    env = viola_envs.make_task("sorting", variant="canonical", image_size=bc.policy_config.image_size)
-    # greedy on both sides of the comparison: the BC policy's most probable mode before, and after fine-tuning
-    # IBRL's greedy pick (no exploration noise) / filtered BC's mode
-    before = evaluate_policy(bc, env, args.eval_episodes, initial_states=states, horizon=args.horizon,
-                             deterministic=True)  # fmt: skip
-    results = {"args": dataclasses.asdict(args), "bc_before": before.to_dict(), "methods": {}}
+    def timed(stage: str, t0: float) -> None:
+        times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0
 
-    # ---- fine-tune each method from the same checkpoint, at the same env-step budget
-    curves = {}
+    # ---- 1. the starting BC policy on the fixed evaluation scenes
+    reuse_bc_evaluation(args, out / f"before_bc_{tag}.jsonl")
+    t0 = time.perf_counter()
+    before = evaluate(
+        VIOLA.load(args.bc_checkpoint), args, out / f"before_bc_{tag}.jsonl", args.bc_checkpoint
+    )
+    timed("eval_before_s", t0)
+    earlier = previous.get("bc_before", {})
+    before["env_steps_per_s"] = before["env_steps_per_s"] or earlier.get("env_steps_per_s")
+    results = {"args": dataclasses.asdict(args), "bc_before": before, "methods": {}}
+
+    # ---- 2. fine-tune each method from the same checkpoint at the same env-step budget, then evaluate
     for method in args.methods.split(","):
-        agent = OnlineFinetuner(VIOLA.load(args.bc_checkpoint), "sorting", args.dataset, method=method,
-                                horizon=args.horizon)  # fmt: skip
-        agent.learn(args.frames, checkpoint_dir=out / method, checkpoint_every=max(args.frames // 4, 1))
-        agent.save(out / method)
-        after = evaluate_policy(agent, env, args.eval_episodes, initial_states=states, horizon=args.horizon,
-                                deterministic=True)  # fmt: skip
-        results["methods"][method] = {"after": after.to_dict(), "frames": agent.frames, "updates": agent.updates,
-                                      "train_curve": agent.curve}  # fmt: skip
-        curves[method] = (agent.curve["frames"], agent.curve["success"])
+        ckpt = out / method
+        if (ckpt / "online.pt").exists():  # an interrupted or finished run: continue it (buffers included)
+            agent = OnlineFinetuner.load(ckpt)
+        else:
+            agent = OnlineFinetuner(VIOLA.load(args.bc_checkpoint), "sorting", args.dataset, method=method,
+                                    horizon=args.horizon, num_workers=args.workers,
+                                    actor_pretrain_steps=args.actor_pretrain_steps,
+                                    critic_pretrain_steps=args.critic_pretrain_steps)  # fmt: skip
+        if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
+            t0 = time.perf_counter()
+            agent.load_demos()
+            timed(f"load_demos_{method}_s", t0)
+        if agent.pretrain_metrics is None:  # IBRL's warm start on the demos (a no-op for filtered BC)
+            t0 = time.perf_counter()
+            agent.warm_start()
+            timed(f"warm_start_{method}_s", t0)
+        start_frames, t0 = agent.frames, time.perf_counter()
+        agent.learn(args.frames, checkpoint_dir=ckpt, checkpoint_every=max(args.frames // 8, 1))
+        learn_s = time.perf_counter() - t0
+        timed(f"finetune_{method}_s", t0)
+        if agent.frames > start_frames:
+            agent.save(ckpt)
+        t0 = time.perf_counter()
+        after = evaluate(agent, args, out / f"after_{method}_{agent.frames}frames_{tag}.jsonl")
+        timed(f"eval_{method}_s", t0)
+        earlier = previous.get("methods", {}).get(method, {})
+        after["env_steps_per_s"] = after["env_steps_per_s"] or earlier.get("after", {}).get("env_steps_per_s")
+        new = agent.frames - start_frames
+        fps = new / learn_s if new else earlier.get("finetune_frames_per_s")
+        results["methods"][method] = {
+            "after": after, "gain_points": 100 * (after["success_rate"] - before["success_rate"]),
+            "frames": agent.frames, "updates": agent.updates, "online_episodes": agent.episodes,
+            "online_successes": int(sum(agent.curve["success"])), "warm_start": agent.pretrain_metrics,
+            # collection + updates, measured in the call that collected the frames (demo encoding not counted)
+            "finetune_frames_per_s": fps, "train_curve": agent.curve,
+        }  # fmt: skip
+    results["times_s"] = times
 
-    # ---- report
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    draw_curve(curves, out / "success_vs_steps.png")
+    # ---- 3. report
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
+    atomic_write_text(out / "results.md", markdown(results))
+    draw_curve(results, out / "success_vs_steps.png")
     logging.info(
         "before %.2f | %s",
-        before.success_rate,
+        before["success_rate"],
         ", ".join(f"{k} {v['after']['success_rate']:.2f}" for k, v in results["methods"].items()),
     )
 

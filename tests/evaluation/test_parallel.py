@@ -40,6 +40,19 @@ def test_results_file_cuts_torn_line_and_refuses_other_models(tmp_path):
         ResultsFile(path).start({"task": "sorting", "model_sha256": "other"})
 
 
+def test_results_file_keeps_sampled_and_greedy_episodes_apart(tmp_path):
+    """Greedy and sampled actions can score very differently (the cpu Sorting policy: 7 vs 22 of 30 scenes):
+    a file started by one mode refuses the other; files from before the header recorded the mode still open."""
+    path = tmp_path / "r.jsonl"
+    ResultsFile(path).start({"task": "sorting", "model_sha256": "abc", "deterministic": False})
+    ResultsFile(path).start({"task": "sorting", "model_sha256": "abc", "deterministic": False})
+    with pytest.raises(ValueError, match="deterministic"):
+        ResultsFile(path).start({"task": "sorting", "model_sha256": "abc", "deterministic": True})
+    old = tmp_path / "old.jsonl"
+    ResultsFile(old).start({"task": "sorting", "model_sha256": "abc"})
+    ResultsFile(old).start({"task": "sorting", "model_sha256": "abc", "deterministic": True})
+
+
 def test_summary_is_mean_and_std_over_runs():
     eps = [_episode("canonical", 0, e, e < 3) for e in range(4)] + [
         _episode("canonical", 1, e, e < 1) for e in range(4)

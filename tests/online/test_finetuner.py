@@ -95,3 +95,77 @@ def test_two_worker_collector_takes_updated_weights(demos):
     ft.learn(32, progress_bar=False, callback=lambda agent, m: updates.append(agent.updates))
     assert ft.frames == 32 and ft.updates == 16
     assert updates == [4, 8, 12, 16]  # 4 batches of 8 frames from the workers, UTD 0.5 after each
+
+
+def test_parallel_evaluator_scores_a_finetuner_and_keys_results_by_its_weights(demos, tmp_path):
+    """examples/online_finetune.py evaluates fine-tuned agents with the resumable evaluator: the results file
+    records the online configuration, and a change of the RL actor (the BC weights untouched) is a new model,
+    so the results of two fine-tuned models never share a file."""
+    from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
+
+    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    path = tmp_path / "after.jsonl"
+    summary = evaluate_parallel(
+        ft, "sorting", ["canonical"], [0], 2, results_path=path, num_workers=1, horizon=4, deterministic=True
+    )
+    rf = ResultsFile(path)
+    assert [(r["episode"], r["length"]) for r in rf.episodes] == [(0, 4), (1, 4)]
+    assert rf.header["online_config"]["method"] == "ibrl" and rf.header["method"] == "VIOLA-Patch + ibrl"
+    assert summary["variants"]["canonical"]["episodes_per_run"] == {"0": 2}
+    sha = rf.header["model_sha256"]
+    assert model_record(ft)["model_sha256"] == sha  # the same weights hash the same
+    with torch.no_grad():
+        next(ft.actor.parameters()).add_(1.0)
+    assert model_record(ft)["model_sha256"] != sha
+    with pytest.raises(ValueError, match="holds results of model_sha256"):
+        evaluate_parallel(ft, "sorting", ["canonical"], [0], 2, results_path=path, num_workers=1, horizon=4)
+
+
+def test_il_proposal_setting_reaches_the_target_and_the_acting_policy(demos):
+    """``il_proposal`` decides the BC proposal both in the TD target (the loss's module) and when acting."""
+    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    assert ft.config.il_proposal == "sample"
+    assert ft.loss.bc_proposal is ft.bc_proposal and ft.bc_proposal.module.sample
+    assert ft.make_policy().il_sample
+    greedy = OnlineFinetuner(_bc(), dataset=demos, il_proposal="mode", **ONLINE)
+    assert not greedy.bc_proposal.module.sample and not greedy.make_policy().il_sample
+    with pytest.raises(ValueError, match="il_proposal"):
+        OnlineFinetuner(_bc(), dataset=demos, il_proposal="mean", **ONLINE)
+
+
+def test_warm_start_fits_the_actor_to_the_demos_and_runs_once(demos, tmp_path):
+    """IBRL warm start: the RL actor's error on the demo actions falls, the target actor is the fitted actor,
+    the critic moved, the selector scores with the new target critic; a saved and reloaded agent skips it."""
+    ft = OnlineFinetuner(_bc(), dataset=demos, actor_pretrain_steps=150, critic_pretrain_steps=5, lr=1e-3,
+                         actor_dropout=0.0, **{**ONLINE, "hidden": (64, 64)})  # fmt: skip
+    ft.load_demos()
+    demo = ft.demo_buffer[: len(ft.demo_buffer)]
+
+    def actor_mse() -> float:
+        ft.actor.eval()
+        with torch.no_grad():
+            err = (ft.actor.module(demo["viola", "embedding"]) - demo["action"].clamp(-1, 1)).pow(2).sum(-1)
+        ft.actor.train()
+        return float(err.mean())
+
+    before, critic0 = actor_mse(), ft.loss.qvalue_network_params.clone()
+    metrics = ft.warm_start()
+    assert metrics["actor_steps"] == 150 and metrics["critic_steps"] == 5
+    # the synthetic demos' images barely differ, so the best the actor can do is their mean action
+    best_constant = float(demo["action"].clamp(-1, 1).var(0, unbiased=False).sum())
+    assert actor_mse() < min(before, 1.1 * best_constant), (before, best_constant)
+    for k, v in ft.loss.actor_network_params.items(True, True):
+        torch.testing.assert_close(ft.loss.target_actor_network_params[k], v.detach())
+    moved = (ft.loss.qvalue_network_params - critic0).abs().sum().values(True, True)
+    assert sum(float(d.detach()) for d in moved) > 0
+    target_q = ft.loss.target_qvalue_network_params
+    torch.testing.assert_close(
+        ft.selector.critics[0].out.weight, target_q["module", "out", "weight"][0].detach()
+    )
+    ft.save(tmp_path / "ck")
+    again = OnlineFinetuner.load(tmp_path / "ck")
+    assert again.pretrain_metrics == metrics
+    weights = again.loss.actor_network_params.clone()
+    again.warm_start = None  # learn() must not call it again (it would fail here)
+    assert again.pretrain_metrics is not None and again.frames == 0
+    assert (again.loss.actor_network_params == weights).all()

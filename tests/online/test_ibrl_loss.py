@@ -137,3 +137,23 @@ def test_real_networks_update_changes_critic_and_actor():
 def test_bad_bootstrap_name_is_rejected():
     with pytest.raises(ValueError, match="bootstrap"):
         _loss(torch.zeros(A), torch.zeros(A), bootstrap="greedy")
+
+
+def test_gmm_proposal_samples_the_mixture_or_takes_its_mode():
+    """IBRL's BC proposal: ``sample=True`` draws components with the mixture's weights (the way the BC policy
+    acts), ``sample=False`` is always the most probable component's mean."""
+    from viola_rl.modules.gmm import GMM, GMMHead
+    from viola_rl.modules.online import GMMProposal
+
+    head = GMMHead(3, 2, num_modes=2, hidden=(), min_std=1e-4)
+    with torch.no_grad():  # constant output: modes at -0.5 and +0.5 with weights 0.3 / 0.7, tiny std
+        head.out.weight.zero_()
+        head.out.bias.copy_(torch.tensor([-0.55, -0.55, 0.55, 0.55, -20, -20, -20, -20, 0.0, 0.8473]))
+    emb = torch.zeros(4000, 3)
+    mode = GMMProposal(head, sample=False)(emb)
+    torch.testing.assert_close(mode, GMM(*head(emb)).deterministic_sample)
+    assert (mode > 0).all()  # the heavier component's mean (tanh(0.55) = 0.5)
+    drawn = GMMProposal(head, sample=True)(emb)
+    share_positive = float((drawn[:, 0] > 0).float().mean())
+    assert abs(share_positive - 0.7) < 0.03, share_positive
+    assert drawn.abs().max() <= 1.0

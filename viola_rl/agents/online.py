@@ -82,6 +82,14 @@ class OnlineConfig:
     """Gradient updates per env step (IBRL pixel: 0.5)."""
     learning_starts: int = 0
     """Env steps before the first update (the demos are in the buffer from the start)."""
+    actor_pretrain_steps: int = 0
+    """IBRL warm start, before any env step: gradient steps that fit the RL actor to the demo actions (MSE on
+    the stored embeddings, batch ``batch_size``), so a_RL starts near the BC policy instead of at random (as in
+    IBRL's RFT baseline). 0 = IBRL as published: a fresh actor, which the untrained critic then prefers to the
+    BC proposal on most states (measured: a_IL won 11-17 % of the first 800 frames' TD targets on Sorting)."""
+    critic_pretrain_steps: int = 0
+    """IBRL warm start, after the actor's: critic-only TD updates (IBRL targets) on demo batches, so the
+    selector's first scores come from a critic that has seen the demos' returns."""
     batch_size: int = 256
     n_step: int = 3
     gamma: float = 0.99
@@ -96,6 +104,11 @@ class OnlineConfig:
     finetune_encoder: bool = False
     encoder_lr: float = 1e-4
     bootstrap: Literal["ibrl", "ibrl_soft"] = "ibrl"
+    il_proposal: Literal["sample", "mode"] = "sample"
+    """IBRL's BC proposal, for acting and in the TD target: a draw from the BC policy's GMM (the way the BC
+    policy acts, and is evaluated in the paper) or its most probable component's mean (IBRL's deterministic
+    IL policy). ``sample`` by default: the cpu-preset Sorting policy solved 22 of 30 fixed Canonical scenes
+    sampled and 7 of the same 30 with the mode (horizon 600, 2026-12-13)."""
     soft_beta: float = 10.0
     offline_fraction: float = 0.5
     """Share of each batch drawn from the demonstrations."""
@@ -108,9 +121,14 @@ class OnlineConfig:
             raise ValueError(f"method must be 'ibrl' or 'filtered_bc', got {self.method!r}")
         if self.bootstrap not in ("ibrl", "ibrl_soft"):
             raise ValueError(f"bootstrap must be 'ibrl' or 'ibrl_soft', got {self.bootstrap!r}")
+        if self.il_proposal not in ("sample", "mode"):
+            raise ValueError(f"il_proposal must be 'sample' or 'mode', got {self.il_proposal!r}")
         for name in ("num_workers", "frames_per_batch", "batch_size", "n_step", "online_capacity"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"OnlineConfig.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("actor_pretrain_steps", "critic_pretrain_steps"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"OnlineConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if self.utd < 0 or not 0 < self.offline_fraction < 1 or not 0 < self.gamma <= 1:
             raise ValueError(
                 f"need utd >= 0, 0 < offline_fraction < 1, 0 < gamma <= 1; got {self.utd}, "
@@ -263,7 +281,7 @@ class OnlineFinetuner:
         torch.manual_seed(cfg.seed)
         self.actor = make_rl_actor(pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout)
         critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
-        self.bc_proposal = make_bc_proposal(bc_agent.policy)
+        self.bc_proposal = make_bc_proposal(bc_agent.policy, sample=cfg.il_proposal == "sample")
         feature = _WindowEmbedding(self.encoder) if cfg.finetune_encoder else None
         self.loss = IBRLLoss(
             self.actor, critic, self.bc_proposal, bounds=(-1.0, 1.0), policy_noise=cfg.sigma,
@@ -286,8 +304,29 @@ class OnlineFinetuner:
         self.curve: dict[str, list[float]] = {"frames": [], "success": [], "episode_length": []}
         self._make_buffers()
         self._demos_loaded = False
+        self.pretrain_metrics: dict[str, float] | None = None
+        """Set by :meth:`warm_start` (None until it ran); saved in the checkpoint, so it runs once."""
         self._proposal_module = None
         self._eval_policy: IBRLPolicy | None = None
+
+    @property
+    def demos_loaded(self) -> bool:
+        """Whether the demonstrations are in the offline buffer (``learn`` loads them first if not)."""
+        return self._demos_loaded
+
+    @property
+    def policy_config(self) -> Any:
+        """The BC agent's :class:`~viola_rl.modules.policies.PolicyConfig` (image size, history, ...)."""
+        return self.bc.policy_config
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """Every weight that acting reads: the BC policy's (encoder and GMM head) and the IBRL actor and
+        critics (current and target), under ``bc.`` and ``online.``; :func:`viola_rl.evaluation.parallel.
+        model_record` hashes them to tell two fine-tuned models apart."""
+        return {
+            **{f"bc.{k}": v for k, v in self.bc.policy.state_dict().items()},
+            **{f"online.{k}": v for k, v in self.loss.state_dict().items()},
+        }
 
     # -------------------------------------------------------------- construction
     def _make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -351,6 +390,7 @@ class OnlineFinetuner:
         return IBRLPolicy(
             self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
             sigma=self.config.sigma, mode=mode, explore=explore, proposal_module=self.proposal_module,
+            il_sample=self.config.il_proposal == "sample",
         )  # fmt: skip
 
     # -------------------------------------------------------------- data
@@ -439,6 +479,57 @@ class OnlineFinetuner:
         return len(rows)
 
     # -------------------------------------------------------------- updates
+    def warm_start(self) -> dict[str, float]:
+        """IBRL only, once, before any env step: ``actor_pretrain_steps`` MSE steps of the RL actor on the
+        demos, then ``critic_pretrain_steps`` critic-only TD steps on demo batches (see :class:`OnlineConfig`).
+        The target actor is set to the fitted actor; the critic's target follows by Polyak as in training.
+        Returns (and keeps in ``pretrain_metrics``) the last losses and the seconds spent."""
+        import time
+
+        cfg = self.config
+        metrics: dict[str, float] = {"actor_steps": 0.0, "critic_steps": 0.0}
+        if cfg.method != "ibrl" or (cfg.actor_pretrain_steps == 0 and cfg.critic_pretrain_steps == 0):
+            self.pretrain_metrics = metrics
+            return metrics
+        if not len(self.demo_buffer):
+            raise RuntimeError("warm_start() needs the demonstrations: call load_demos() first")
+        if self.store != "embedding":
+            raise NotImplementedError("the warm start reads stored embeddings (finetune_encoder=False)")
+        t0 = time.perf_counter()
+        opt = self.optimizers["actor"]
+        self.actor.train()
+        for _ in range(cfg.actor_pretrain_steps):
+            batch = self.demo_buffer.sample()
+            pred = self.actor.module(batch.get(EMBEDDING_KEY))
+            loss = (pred - batch.get("action").clamp(-1, 1)).pow(2).sum(-1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            metrics["actor_mse"] = float(loss.detach())
+        metrics["actor_steps"] = float(cfg.actor_pretrain_steps)
+        if cfg.actor_pretrain_steps:
+            with (
+                torch.no_grad()
+            ):  # the target actor starts as the fitted actor (Polyak would take ~1/tau steps)
+                self.loss.target_actor_network_params.update_(self.loss.actor_network_params.detach())
+        opt = self.optimizers["critic"]
+        for _ in range(cfg.critic_pretrain_steps):
+            out = self.loss(self.demo_buffer.sample())
+            opt.zero_grad(set_to_none=True)
+            out["loss_qvalue"].backward()
+            opt.step()
+            self.target_updater.step()
+            metrics["critic_loss"] = float(out["loss_qvalue"].detach())
+            metrics["bc_chosen_frac"] = float(out["bc_chosen_frac"].detach().mean())
+        metrics["critic_steps"] = float(cfg.critic_pretrain_steps)
+        for o in self.optimizers.values():  # the critic pass left actor gradients behind
+            o.zero_grad(set_to_none=True)
+        self._sync_selector()
+        metrics["seconds"] = time.perf_counter() - t0
+        self.pretrain_metrics = metrics
+        log.info("IBRL warm start: %s", {k: round(v, 4) for k, v in metrics.items()})
+        return metrics
+
     def update(self) -> dict[str, float]:
         """One gradient update (IBRL: critic + actor + Polyak; filtered BC: one BC step)."""
         if self.config.method == "ibrl":
@@ -503,6 +594,8 @@ class OnlineFinetuner:
 
         if not self._demos_loaded and self.dataset is not None:
             self.load_demos()
+        if self.pretrain_metrics is None:
+            self.warm_start()
         remaining = total_frames - self.frames
         if remaining <= 0:
             return self
@@ -541,18 +634,20 @@ class OnlineFinetuner:
     # -------------------------------------------------------------- acting
     @torch.no_grad()
     def predict(
-        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
     ) -> tuple[np.ndarray, None]:
         """Actions for one or N envs (numpy obs as :meth:`viola_rl.VIOLA.predict` takes them).
 
-        IBRL: the greedy choice between the BC proposal and the RL actor's mean (``deterministic``: no
-        exploration noise). Filtered BC: the BC policy (sampled unless ``deterministic``). The token history
-        is kept internally and restarted where ``episode_start`` is True.
+        IBRL: the critic's choice between the BC proposal and the RL actor's mean (never exploration noise);
+        the BC proposal is a GMM sample (``il_proposal="sample"``) unless ``deterministic``, which takes the
+        most probable component's mean. Filtered BC: the BC policy, sampled unless ``deterministic``. The token
+        history is kept internally and restarted where ``episode_start`` is True.
         """
         if self._eval_policy is None:
             self._eval_policy = self.make_policy(explore=False)
         pol = self._eval_policy
         pol.explore = not deterministic if self.config.method == "filtered_bc" else False
+        pol.il_sample = self.config.il_proposal == "sample" and not deterministic
         td = self.bc.prepare_observation(observation)
         n = td.shape[0]
         starts = torch.ones(n, dtype=torch.bool) if episode_start is None else torch.as_tensor(
@@ -584,6 +679,7 @@ class OnlineFinetuner:
                 "episodes": self.episodes,
                 "update_debt": self._update_debt,
                 "demos_loaded": self._demos_loaded,
+                "pretrain": self.pretrain_metrics,
                 "demo_capacity": self._demo_capacity,
             },  # fmt: skip
             "curve": {k: list(v) for k, v in self.curve.items()},
@@ -638,6 +734,7 @@ class OnlineFinetuner:
         c = state["counters"]
         self.frames, self.updates, self.episodes = int(c["frames"]), int(c["updates"]), int(c["episodes"])
         self._update_debt, self._demos_loaded = float(c["update_debt"]), bool(c["demos_loaded"])
+        self.pretrain_metrics = c.get("pretrain")
         self.curve = {k: list(v) for k, v in state["curve"].items()}
         set_rng_state(state["rng"])
         self._sync_selector()

@@ -102,21 +102,29 @@ def model_record(agent: Any, model_path: str | os.PathLike | None = None, method
     """What the results file records about the policy: policy kind, method label, ablation switches (from the
     policy configuration the checkpoint stores), both configurations and the checkpoint's sha256 (the key that
     keeps two models out of one results file)."""
-    policy_config = dataclasses.asdict(agent.policy_config)
-    train_config = agent.config.to_dict()
+    # an OnlineFinetuner acts with its BC agent's policy (plus its RL actor and critics): the policy kind and
+    # the training configuration are the BC agent's, the online configuration is recorded beside them
+    base = getattr(agent, "bc", agent)
+    policy_config = dataclasses.asdict(base.policy_config)
+    train_config = base.config.to_dict()
     policy = train_config["policy"]
     ablation = {k: bool(policy_config[k]) for k in ABLATION_FLAGS}
     # the trainer erases only for VIOLA and VIOLA-Patch, whatever the (recorded-only) config flag says
     ablation["random_erasing"] = bool(train_config.get("random_erasing", True)) and policy in ERASING_POLICIES
-    if model_path is not None:
+    if model_path is not None and Path(model_path).is_file():
         model_id = _file_sha256(model_path)
-    else:  # an unsaved agent: hash its weights
+    else:  # an unsaved agent, or a fine-tuner's checkpoint directory: hash the weights it acts with
+        weights = agent.weights() if base is not agent else agent.policy.state_dict()
         h = hashlib.sha256()
-        for k, v in sorted(agent.policy.state_dict().items()):
+        for k, v in sorted(weights.items()):
             h.update(k.encode())
             h.update(v.detach().cpu().contiguous().numpy().tobytes())
         model_id = h.hexdigest()
+    online = {} if base is agent else {"online_config": agent.config.to_dict()}
+    if base is not agent and method is None:
+        method = f"{method_label(policy, ablation)} + {agent.config.method}"
     return {
+        **online,
         "model": None if model_path is None else str(model_path),
         "model_sha256": model_id,
         "policy": policy,
@@ -175,7 +183,13 @@ class ResultsFile:
             self.header = {"type": "header", **header}
             self._append(self.header)
             return
-        for key in ("model_sha256", "task"):
+        # files written before the header recorded the action mode lack "deterministic": not checked there
+        keys = (
+            ("model_sha256", "task", "deterministic")
+            if "deterministic" in self.header
+            else ("model_sha256", "task")
+        )
+        for key in keys:
             if self.header.get(key) != header.get(key):
                 raise ValueError(
                     f"{self.path} holds results of {key}={self.header.get(key)!r}, not {header.get(key)!r}; "
@@ -443,7 +457,7 @@ def evaluate_parallel(
     from tqdm.auto import tqdm
 
     results = ResultsFile(results_path)
-    header = {"task": task, **model_record(agent, model_path, method)}
+    header = {"task": task, "deterministic": bool(deterministic), **model_record(agent, model_path, method)}
     results.start(header)
     done = results.done()
     wanted = set(video_episodes)

@@ -7,7 +7,8 @@ modules are small MLPs on top of the shared encoder:
 - :class:`RLActorNet`: MLP with LayerNorm + dropout (0.5, IBRL) after every hidden layer and a tanh output.
 - :class:`QNet`: one critic head, MLP over ``[embedding, action]`` with LayerNorm in every hidden layer.
   TD3/IBRL's two heads are two parameter sets of this one module (TorchRL's ``TD3Loss`` stacks them).
-- :class:`GMMDeterministic`: the BC policy's proposal (most probable mixture mean of its GMM head).
+- :class:`GMMProposal`: the BC policy's proposal from its GMM head: a sample of the mixture, or the most
+  probable component's mean.
 - :class:`IBRLSelector` / :func:`ibrl_select`: argmax over the proposals of ``min`` over the critic heads.
 - :class:`IBRLPolicy`: the acting policy for TorchRL collectors (per-env token history, both proposals,
   exploration noise, selection by the target critic).
@@ -29,7 +30,7 @@ from viola_rl.modules.gmm import GMM, GMMHead
 
 __all__ = [
     "FRAME_TOKENS_KEY",
-    "GMMDeterministic",
+    "GMMProposal",
     "IBRLPolicy",
     "IBRLSelector",
     "QNet",
@@ -89,15 +90,23 @@ class QNet(nn.Module):
         return self.out(self.body(torch.cat([embedding.float(), action.float()], dim=-1)))
 
 
-class GMMDeterministic(nn.Module):
-    """The BC proposal: the most probable component's mean of a :class:`GMMHead` on the embedding."""
+class GMMProposal(nn.Module):
+    """The BC proposal from a :class:`GMMHead` on the embedding, clamped to [-1, 1].
 
-    def __init__(self, head: GMMHead) -> None:
+    ``sample=True``: a draw from the mixture, the way the BC policy acts (the paper's evaluation protocol);
+    ``sample=False``: the most probable component's mean (IBRL's deterministic IL policy). For a GMM policy the
+    two can act very differently: the cpu-preset Sorting policy solved 22 of 30 fixed Canonical scenes sampled
+    and 7 of the same 30 with the mode (see ``OnlineConfig.il_proposal``).
+    """
+
+    def __init__(self, head: GMMHead, sample: bool = False) -> None:
         super().__init__()
         self.head = head
+        self.sample = sample
 
     def forward(self, embedding: torch.Tensor) -> torch.Tensor:
-        return GMM(*self.head(embedding)).deterministic_sample
+        dist = GMM(*self.head(embedding))
+        return (dist.sample() if self.sample else dist.deterministic_sample).clamp(-1, 1)
 
 
 def make_rl_actor(
@@ -118,12 +127,13 @@ def make_critic(embed_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 
     )
 
 
-def make_bc_proposal(bc_actor: nn.Module, out_key: str = "bc_action") -> TensorDictModule:
-    """The BC actor's GMM head (the same module object, not a copy) as ``("viola", "embedding")`` -> ``out_key``."""
+def make_bc_proposal(bc_actor: nn.Module, out_key: str = "bc_action", sample: bool = False) -> TensorDictModule:
+    """The BC actor's GMM head (the same module object, not a copy) as ``("viola", "embedding")`` -> ``out_key``
+    (a mixture sample with ``sample=True``, else the most probable component's mean: :class:`GMMProposal`)."""
     from viola_rl.modules.policies import find_module
 
     return TensorDictModule(
-        GMMDeterministic(find_module(bc_actor, GMMHead)), in_keys=[EMBEDDING_KEY], out_keys=[out_key]
+        GMMProposal(find_module(bc_actor, GMMHead), sample), in_keys=[EMBEDDING_KEY], out_keys=[out_key]
     )
 
 
@@ -174,8 +184,9 @@ class IBRLPolicy(TensorDictModuleBase):
     queue of the last ``history`` steps (cleared where ``is_init`` is True, from TorchRL's ``InitTracker``),
     ``aggregate`` gives the embedding, then:
 
-    - ``mode="ibrl"``: proposals a_IL (BC deterministic) and a_RL (actor mean, plus ``N(0, sigma)`` noise
-      without clipping when ``explore`` is on, then clamped to [-1, 1]); the selector picks one.
+    - ``mode="ibrl"``: proposals a_IL (a sample of the BC GMM with ``il_sample``, else its most probable
+      component's mean) and a_RL (actor mean, plus ``N(0, sigma)`` noise without clipping when ``explore`` is
+      on, then clamped to [-1, 1]); the selector picks one.
     - ``mode="bc"``: the BC GMM head's action (sampled, or its deterministic sample if not ``explore``):
       the acting policy of the filtered-BC baseline.
     - ``mode="rl"``: the RL actor alone (plain TD3 acting).
@@ -197,12 +208,14 @@ class IBRLPolicy(TensorDictModuleBase):
         mode: ActMode = "ibrl",
         explore: bool = True,
         proposal_module: nn.Module | None = None,
+        il_sample: bool = False,
     ) -> None:
         super().__init__()
         if mode not in ("ibrl", "bc", "rl"):
             raise ValueError(f"IBRLPolicy mode must be 'ibrl', 'bc' or 'rl', got {mode!r}")
         self.encoder, self.bc_head, self.rl_actor, self.selector = encoder, bc_head, rl_actor, selector
         self.history, self.sigma, self.mode, self.explore = history, sigma, mode, explore
+        self.il_sample = il_sample
         self.proposal_module = proposal_module
         self.in_keys = list(encoder.in_keys) + ["is_init"]
         self.out_keys = ["action", EMBEDDING_KEY, FRAME_TOKENS_KEY, "chose_bc"]
@@ -235,7 +248,8 @@ class IBRLPolicy(TensorDictModuleBase):
         a_rl = a_rl.clamp(-1, 1)
         if self.mode == "rl":
             return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
-        a_il = GMM(*self.bc_head(embedding)).deterministic_sample
+        dist = GMM(*self.bc_head(embedding))
+        a_il = (dist.sample() if self.il_sample else dist.deterministic_sample).clamp(-1, 1)
         action, idx, _ = self.selector(embedding, torch.stack([a_il, a_rl]))
         return action, idx == 0
 

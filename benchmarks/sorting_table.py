@@ -1,0 +1,184 @@
+"""The Sorting rows of the paper's Table 1 at the ``cpu`` preset: VIOLA, BC-RNN and BC x 4 variants.
+
+    python benchmarks/sorting_table.py                  # resumable: re-run it until every cell has 50 episodes
+    python benchmarks/sorting_table.py --max-cells 2    # stop after two more (method, variant) cells
+
+All three methods learn from the same demonstrations (the 50 noisy-expert demos that ``examples/bc_sorting.py``
+collected, with their shipped-RPN proposals), with the ``cpu`` preset and the same number of gradient steps
+as the VIOLA model (read from its checkpoint). BC and BC-RNN are trained here (``viola-rl train --policy bc |
+bc_rnn --preset cpu``) and resume from their last checkpoint when interrupted. Every cell is evaluated on the
+same stored scenes (run 0, scenes 0..N-1) with sampled actions as in the paper, at one horizon for every cell
+(600 policy steps by default: the ``cpu`` preset's, shorter than TASKS.md's 1000 / 1200, to fit this machine).
+
+Work goes variant-major (every method on Canonical, then Placement, ...), one results JSONL per model in
+``--out``; an episode is appended as it ends, so a killed run loses at most the episodes in flight. After each
+cell the table is rebuilt from whatever is done: ``results/sorting_table_cpu.{md,json,png}`` (the JSON lists
+every cell's episodes, and the commands that reproduce it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+log = logging.getLogger("sorting_table")
+VARIANTS = ("canonical", "placement", "distractor", "camera_jitter")
+METHODS = ("viola", "bc_rnn", "bc")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
+    """Train (or resume training) one baseline with the cpu preset; returns its model file."""
+    from viola_rl.agents.viola import VIOLA
+
+    model_path = out / policy / "model.pt"
+    if model_path.exists():
+        return model_path
+    log.info("training %s for %d steps on %s", policy, steps, dataset)
+    agent = VIOLA("sorting", dataset, "cpu", policy=policy, logger="csv", log_dir=str(out / "runs"),
+                  exp_name=policy)  # fmt: skip
+    t0 = time.perf_counter()
+    agent.learn(steps, progress_bar=True, resume=True)
+    agent.save(model_path)  # VIOLA.save writes atomically
+    timing = {"policy": policy, "steps": steps, "train_s_this_call": time.perf_counter() - t0}
+    _atomic_write(out / policy / "train_time.json", json.dumps(timing, indent=2))
+    return model_path
+
+
+def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, str], steps: int) -> None:
+    from viola_rl.evaluation.parallel import ResultsFile
+    from viola_rl.evaluation.tables import bar_chart, collect, markdown_table
+
+    cells, methods = collect([f for f in files if f.exists()])
+    if not cells:
+        return
+    table = markdown_table(cells, methods)
+    done = {
+        f"{variant}/{method}": sum(s["episodes_per_run"].values())
+        for (_, variant), row in cells.items()
+        for method, s in row.items()
+    }
+    complete = all(n >= args.episodes for n in done.values()) and len(done) == len(VARIANTS) * len(METHODS)
+    cmds = [
+        f"viola-rl train --dataset {args.dataset} --preset cpu --policy {p} --total-steps {steps} "
+        f"--log-dir {args.out}/runs --exp-name {p} --resume --out {args.out}/{p}/model.pt"
+        for p in ("bc_rnn", "bc")
+    ]
+    cmds += [
+        f"viola-rl eval {models[m]} --task sorting --variants {','.join(VARIANTS)} --runs 0 "
+        f"--episodes {args.episodes} --horizon {args.horizon} --results {args.out}/eval_{m}.jsonl"
+        for m in METHODS
+    ]
+    header = [
+        "# Sorting, cpu preset: VIOLA vs BC-RNN vs BC"
+        + ("" if complete else " (PARTIAL: cells still running)"),
+        "",
+        f"Success % (mean over the run(s) of stored scenes; episodes per cell in the JSON). Same {args.dataset} "
+        f"demos, cpu preset, {steps} gradient steps for every method; sampled actions; horizon {args.horizon} "
+        "policy steps in every cell; run 0, scenes 0.."
+        f"{args.episodes - 1}. Made by `python benchmarks/sorting_table.py`; one cell by hand:",
+        "",
+        *[f"    {c}" for c in cmds],
+        "",
+        "Episodes done per cell: " + ", ".join(f"{k} {v}" for k, v in sorted(done.items())),
+        "",
+    ]
+    _atomic_write(Path(args.results + ".md"), "\n".join(header) + table)
+    data = {
+        "complete": complete,
+        "episodes_per_cell": done,
+        "horizon": args.horizon,
+        "train_steps": steps,
+        "dataset": args.dataset,
+        "models": models,
+        "commands": cmds,
+        "cells": {f"{v}/{m}": s for (_, v), row in cells.items() for m, s in row.items()},
+        "episodes": {str(f.name): ResultsFile(f).episodes for f in files if f.exists()},
+    }
+    _atomic_write(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
+    bar_chart(cells, methods, args.results + ".png")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--viola", default="outputs/bc_sorting/cpu/model.pt", help="the VIOLA model (bc_sorting.py)"
+    )
+    p.add_argument("--dataset", default="outputs/bc_sorting/cpu/sorting_64px_50demos_noise0.05.hdf5")
+    p.add_argument(
+        "--viola-results",
+        default="outputs/bc_sorting/cpu/eval_canonical_h600_sampled.jsonl",
+        help="bc_sorting.py's Canonical results of the same model (reused: same scenes and protocol)",
+    )
+    p.add_argument("--out", default="outputs/sorting_table")
+    p.add_argument("--results", default="results/sorting_table_cpu", help="table path without suffix")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--horizon", type=int, default=600)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads while training")
+    p.add_argument("--max-cells", type=int, default=None, help="stop after evaluating this many cells")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import torch
+
+    from viola_rl.agents.viola import VIOLA
+    from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel
+
+    torch.set_num_threads(args.threads)
+    for path in (args.viola, args.dataset):
+        if not Path(path).exists():
+            raise SystemExit(f"{path} not found: run `python examples/bc_sorting.py` first (or pass it)")
+    out = Path(args.out)
+    viola = VIOLA.load(args.viola)
+    steps = int(viola.config.total_steps)
+    models = {"viola": args.viola}
+    for policy in ("bc_rnn", "bc"):
+        models[policy] = str(train_baseline(policy, args.dataset, steps, out))
+    files = {m: out / f"eval_{m}.jsonl" for m in METHODS}
+    seed_file = Path(args.viola_results)
+    if not files["viola"].exists() and seed_file.exists():
+        header = ResultsFile(seed_file).header or {}
+        horizons = {r["horizon"] for r in ResultsFile(seed_file).episodes}
+        if (
+            header.get("model")
+            and Path(header["model"]).resolve() == Path(args.viola).resolve()
+            and horizons <= {args.horizon}
+        ):
+            shutil.copyfile(seed_file, files["viola"])
+            log.info("reusing %s for VIOLA's Canonical cell", seed_file)
+    write_table(list(files.values()), args, models, steps)
+    evaluated = 0
+    for variant in VARIANTS:
+        for method in METHODS:
+            rf = ResultsFile(files[method])
+            have = sum(1 for r in rf.episodes if r["variant"] == variant)
+            if have >= args.episodes:
+                continue
+            if args.max_cells is not None and evaluated >= args.max_cells:
+                log.info("--max-cells %d reached; re-run to continue", args.max_cells)
+                return
+            agent = viola if method == "viola" else VIOLA.load(models[method])
+            evaluate_parallel(
+                agent, "sorting", [variant], runs=[0], episodes=args.episodes, results_path=files[method],
+                num_workers=args.workers, horizon=args.horizon, model_path=models[method], progress_bar=True,
+            )  # fmt: skip
+            evaluated += 1
+            write_table(list(files.values()), args, models, steps)
+    log.info("every cell has %d episodes: %s.md", args.episodes, args.results)
+
+
+if __name__ == "__main__":
+    main()
