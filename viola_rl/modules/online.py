@@ -127,7 +127,9 @@ def make_critic(embed_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 
     )
 
 
-def make_bc_proposal(bc_actor: nn.Module, out_key: str = "bc_action", sample: bool = False) -> TensorDictModule:
+def make_bc_proposal(
+    bc_actor: nn.Module, out_key: str = "bc_action", sample: bool = False
+) -> TensorDictModule:
     """The BC actor's GMM head (the same module object, not a copy) as ``("viola", "embedding")`` -> ``out_key``
     (a mixture sample with ``sample=True``, else the most probable component's mean: :class:`GMMProposal`)."""
     from viola_rl.modules.policies import find_module
