@@ -169,3 +169,23 @@ def test_warm_start_fits_the_actor_to_the_demos_and_runs_once(demos, tmp_path):
     again.warm_start = None  # learn() must not call it again (it would fail here)
     assert again.pretrain_metrics is not None and again.frames == 0
     assert (again.loss.actor_network_params == weights).all()
+
+
+def test_finetuner_proposes_boxes_the_way_the_bc_agent_does():
+    """Online acting must see the proposals the policy was trained on: for 64 px frames the shipped RPN runs
+    on upsampled frames (as ``viola-rl propose`` did for the demos). A bare RPN on the small frames gave other
+    boxes, and the cpu Sorting policy then failed all of its online episodes."""
+    from tensordict import TensorDict
+
+    from viola_rl.proposals.rpn import pretrained_proposals
+
+    torch.manual_seed(0)
+    bc = VIOLA("sorting", None, preset="quick", logger=None, policy="viola", image_size=64, num_proposals=6,
+               embed_dim=16, num_layers=1, num_heads=2, head_dim=8, ff_dim=32, mlp_dims=(32,), history=2)  # fmt: skip
+    ft = OnlineFinetuner(bc, **ONLINE)
+    assert ft.proposal_module is bc.get_proposal_module()
+    frames = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
+    got = ft.proposal_module(TensorDict({"agentview_image": frames}, batch_size=[3])).get("proposals")
+    want, _ = pretrained_proposals(64, 6)(frames)
+    torch.testing.assert_close(got, want)
+    assert got.shape == (3, 6, 4)

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from viola_rl.proposals.recall import admissible, recall_at_k, recall_counts
+from viola_rl.proposals.recall import admissible, recall_at_k, recall_by_slot, recall_counts
 
 
 def test_recall_hand_made_case():
@@ -31,6 +31,12 @@ def test_recall_hand_made_case():
     assert hits.tolist() == [1, 2, 3]
     r = recall_at_k(props, gt, valid, ks=(1, 2, 3))
     assert r == {1: 1 / 3, 2: 2 / 3, 3: 1.0}
+    # per slot at K=2: slot 0 is A in image 0 (missed: its hit is rank 3) and C in image 1 (hit at rank 2);
+    # slot 1 is B, seen once and hit; slot 2 never valid
+    hits, seen = recall_by_slot(props, gt, valid, k=2)
+    assert hits.tolist() == [1, 1, 0] and seen.tolist() == [2, 1, 0]
+    hits, seen = recall_by_slot(props, gt, valid, k=3)
+    assert hits.tolist() == [2, 1, 0]
 
 
 def test_recall_without_ground_truth_is_nan_and_admissible_filter():

@@ -375,13 +375,9 @@ class OnlineFinetuner:
         if not self.encoder.uses_proposals:
             return None
         if self._proposal_module is None:
-            if self.bc.proposal_module is None:
-                from viola_rl.proposals.base import ProposalModule
-                from viola_rl.proposals.rpn import load_pretrained_rpn
-
-                k = self.bc.policy_config.num_proposals
-                self.bc.proposal_module = ProposalModule(load_pretrained_rpn().configure(k=k))
-            self._proposal_module = self.bc.proposal_module
+            # the BC agent's own (for 64 px frames: the RPN on upsampled frames, as for the training demos);
+            # a bare RPN on the small frames proposes other boxes, and the policy then failed every episode
+            self._proposal_module = self.bc.get_proposal_module()
         return self._proposal_module
 
     def make_policy(self, explore: bool = True) -> IBRLPolicy:

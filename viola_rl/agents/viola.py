@@ -329,14 +329,23 @@ class VIOLA:
         """Forget the internal per-environment history (the one used when ``predict`` gets no state)."""
         self._state = None
 
-    def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
+    def get_proposal_module(self) -> torch.nn.Module:
+        """The module that proposes boxes for observations without ``proposals`` (``agentview_image`` in,
+        ``proposals`` out): the one given to the constructor, else the shipped sim RPN configured for this
+        policy's image size and K (frames below the RPN's training size are upsampled for it, as
+        ``viola-rl propose`` does for the training demos). Built once, and shared by whoever acts with this
+        policy (:class:`viola_rl.OnlineFinetuner` too)."""
         if self.proposal_module is None:
             from viola_rl.proposals.base import ProposalModule
             from viola_rl.proposals.rpn import pretrained_proposals
 
             rpn = pretrained_proposals(self.policy_config.image_size, self.policy_config.num_proposals)
             self.proposal_module = ProposalModule(rpn).to(self.device)
-        out = self.proposal_module(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
+        return self.proposal_module
+
+    def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
+        module = self.get_proposal_module()
+        out = module(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
         return out.get("proposals") if isinstance(out, TensorDictBase) else out
 
     def prepare_observation(self, observation: Any) -> TensorDict:

@@ -53,6 +53,35 @@ def recall_counts(
     return hits, total
 
 
+def recall_by_slot(
+    proposals: torch.Tensor, gt_boxes: torch.Tensor, gt_valid: torch.Tensor, k: int = 20, iou: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per ground-truth slot (the env's box instances: an object, a robot link, ...): how often it was recalled
+    by the top ``k`` proposals, and how often it was visible; both (M,) over the frames."""
+    m = gt_boxes.shape[1]
+    hits, seen = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    for props, gts, valid in zip(proposals, gt_boxes, gt_valid):
+        idx = torch.nonzero(valid.bool()).flatten()
+        if idx.numel() == 0:
+            continue
+        found = (box_iou(gts[idx].float(), props[:k].float()) >= iou).any(dim=1)
+        seen[idx.numpy()] += 1
+        hits[idx.numpy()] += found.numpy().astype(np.int64)
+    return hits, seen
+
+
+def instance_names(task: str, variant: str) -> list[str]:
+    """Names of a task's ground-truth box slots (index i of ``render_gt_boxes``; a variant's objects are fixed,
+    only their poses change between episodes)."""
+    import viola_envs
+
+    env = viola_envs.make_task(task, variant, gt_boxes=False, camera_obs=False)
+    try:
+        return env.env.box_instance_names
+    finally:
+        env.close()
+
+
 def admissible(gt_boxes: torch.Tensor, gt_valid: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
     """``gt_valid`` restricted to boxes whose area the proposal filter keeps (16 < area < H*W/4)."""
     h, w = image_size
@@ -147,6 +176,24 @@ def write_report(rows: list[dict], meta: dict, out: Path) -> None:
     md += ["", "## Admissible ground truth only (16 < area < H*W/4 px^2)", ""] + _table(
         rows, "recall_admissible"
     )
+    worst = []
+    for r in rows:
+        inst = r.get("by_instance_k20") or {}
+        ranked = sorted((h / n, name, h, n) for name, (h, n) in inst.items() if n >= 10)
+        worst.append(
+            f"| {r['task']} | {r['variant']} | "
+            + ", ".join(f"{name} {100 * rate:.0f}% ({h}/{n})" for rate, name, h, n in ranked[:5])
+            + " |"
+        )
+    if any(r.get("by_instance_k20") for r in rows):
+        md += [
+            "",
+            "## Least-recalled ground-truth instances at K=20 (visible in >= 10 frames)",
+            "",
+            "| task | variant | instance recall (recalled / visible frames) |",
+            "|---|---|---|",
+            *worst,
+        ]
     md += [
         "",
         "## Paper (a detector pretrained on natural images), all GT",
@@ -199,6 +246,12 @@ def evaluate(model, args: argparse.Namespace) -> tuple[list[dict], list]:
             size = tuple(images.shape[-2:])
             hits, total = recall_counts(props, gt, valid)
             hits_a, total_a = recall_counts(props, gt, admissible(gt, valid, size))
+            slot_hits, slot_seen = recall_by_slot(props, gt, valid, k=20)
+            names = instance_names(task, variant)
+            by_instance = {
+                (names[i] if i < len(names) else f"slot{i}"): [int(slot_hits[i]), int(slot_seen[i])]
+                for i in np.nonzero(slot_seen)[0]
+            }
             rows.append(
                 dict(
                     task=task,
@@ -208,6 +261,7 @@ def evaluate(model, args: argparse.Namespace) -> tuple[list[dict], list]:
                     recall_gt=total,
                     recall_admissible=[h / max(total_a, 1) for h in hits_a.tolist()],
                     recall_admissible_gt=total_a,
+                    by_instance_k20=by_instance,
                 )
             )
             logger.info(
