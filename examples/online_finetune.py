@@ -57,7 +57,7 @@ class Args:
     actor_pretrain_steps: int = 2000
     """IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30
     passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the BC
-    proposal on 83-89 % of the first TD targets; 0 runs IBRL as published."""
+    proposal in 83-89 % of the TD-target picks of the first 400 updates; 0 runs IBRL as published."""
     critic_pretrain_steps: int = 1000
     """IBRL warm start: critic-only TD steps on demo batches, after the actor's."""
     greedy: bool = False

@@ -86,7 +86,7 @@ class OnlineConfig:
     """IBRL warm start, before any env step: gradient steps that fit the RL actor to the demo actions (MSE on
     the stored embeddings, batch ``batch_size``), so a_RL starts near the BC policy instead of at random (as in
     IBRL's RFT baseline). 0 = IBRL as published: a fresh actor, which the untrained critic then prefers to the
-    BC proposal on most states (measured: a_IL won 11-17 % of the first 800 frames' TD targets on Sorting)."""
+    BC proposal on most states (Sorting: a_IL won 11-17 % of the TD-target picks in the first 400 updates)."""
     critic_pretrain_steps: int = 0
     """IBRL warm start, after the actor's: critic-only TD updates (IBRL targets) on demo batches, so the
     selector's first scores come from a critic that has seen the demos' returns."""
