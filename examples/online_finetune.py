@@ -60,6 +60,9 @@ class Args:
     proposal in 83-89 % of the TD-target picks of the first 400 updates; 0 runs IBRL as published."""
     critic_pretrain_steps: int = 1000
     """IBRL warm start: critic-only TD steps on demo batches, after the actor's."""
+    actor_bc_alpha: float = 0.0
+    """IBRL: > 0 regularises the RL actor as TD3+BC does (``-alpha * Q / mean|Q|`` + MSE to demo actions;
+    TD3+BC's alpha is 2.5); 0 keeps IBRL's actor loss."""
     greedy: bool = False
     """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
     Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
@@ -237,7 +240,8 @@ def main() -> None:
             agent = OnlineFinetuner(VIOLA.load(args.bc_checkpoint), "sorting", args.dataset, method=method,
                                     horizon=args.horizon, num_workers=args.workers,
                                     actor_pretrain_steps=args.actor_pretrain_steps,
-                                    critic_pretrain_steps=args.critic_pretrain_steps)  # fmt: skip
+                                    critic_pretrain_steps=args.critic_pretrain_steps,
+                                    actor_bc_alpha=args.actor_bc_alpha or None)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
             t0 = time.perf_counter()
             agent.load_demos()

@@ -189,3 +189,23 @@ def test_finetuner_proposes_boxes_the_way_the_bc_agent_does():
     want, _ = pretrained_proposals(64, 6)(frames)
     torch.testing.assert_close(got, want)
     assert got.shape == (3, 6, 4)
+
+
+def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):
+    """With ``actor_bc_alpha`` the actor's update adds TD3+BC's MSE to the demo actions (on its own demo batch),
+    and the Q term is scaled by 1 / mean|Q|: the same updates leave the actor nearer the demos than IBRL's."""
+    errors = {}
+    for alpha in (None, 0.05):
+        torch.manual_seed(0)
+        ft = OnlineFinetuner(_bc(), dataset=demos, actor_bc_alpha=alpha, lr=1e-3, actor_dropout=0.0,
+                             **{**ONLINE, "hidden": (64, 64)})  # fmt: skip
+        ft.load_demos()
+        metrics = [ft.update() for _ in range(30)]
+        assert ("actor_bc_mse" in metrics[-1]) == (alpha is not None)
+        demo = ft.demo_buffer[: len(ft.demo_buffer)]
+        with torch.no_grad():
+            pred = ft.actor.module(demo["viola", "embedding"])
+        errors[alpha] = float((pred - demo["action"].clamp(-1, 1)).pow(2).mean())
+    assert errors[0.05] < errors[None], errors
+    with pytest.raises(ValueError, match="actor_bc_alpha"):
+        OnlineFinetuner(_bc(), dataset=demos, actor_bc_alpha=0.0, **ONLINE)

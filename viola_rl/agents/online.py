@@ -90,6 +90,12 @@ class OnlineConfig:
     critic_pretrain_steps: int = 0
     """IBRL warm start, after the actor's: critic-only TD updates (IBRL targets) on demo batches, so the
     selector's first scores come from a critic that has seen the demos' returns."""
+    actor_bc_alpha: float | None = None
+    """None: IBRL's actor loss, -min Q. A number: TD3+BC's regularised actor loss (Fujimoto & Gu 2021),
+    ``-alpha * Q / mean|Q| + MSE(actor(s_demo), a_demo)`` (|Q| from this batch, detached; the MSE on a separate
+    demo batch of ``batch_size``, averaged over action dims; TD3+BC uses alpha = 2.5). Without it, on Sorting
+    the actor left the demos within 4000 updates (MSE 0.6-1.9 per dim, gripper sign at chance) while the
+    critic still scored its actions above the BC proposal's, and IBRL then failed every episode."""
     batch_size: int = 256
     n_step: int = 3
     gamma: float = 0.99
@@ -129,6 +135,8 @@ class OnlineConfig:
         for name in ("actor_pretrain_steps", "critic_pretrain_steps"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"OnlineConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.actor_bc_alpha is not None and not self.actor_bc_alpha > 0:
+            raise ValueError(f"OnlineConfig.actor_bc_alpha must be > 0 or None, got {self.actor_bc_alpha!r}")
         if self.utd < 0 or not 0 < self.offline_fraction < 1 or not 0 < self.gamma <= 1:
             raise ValueError(
                 f"need utd >= 0, 0 < offline_fraction < 1, 0 < gamma <= 1; got {self.utd}, "
@@ -531,10 +539,13 @@ class OnlineFinetuner:
         if self.config.method == "ibrl":
             batch = self.replay.sample()
             out = self.loss(batch)
-            total = out["loss_qvalue"] + out["loss_actor"]
             metrics = {
                 k: float(out[k].detach().mean()) for k in ("loss_qvalue", "loss_actor", "bc_chosen_frac")
             }
+            actor_loss = out["loss_actor"]
+            if self.config.actor_bc_alpha is not None:
+                actor_loss, metrics["actor_bc_mse"] = self._td3_bc_actor_loss(actor_loss)
+            total = out["loss_qvalue"] + actor_loss
         else:
             batch = self.success_replay.sample()
             out = self.bc_loss(batch)
@@ -550,6 +561,19 @@ class OnlineFinetuner:
             self._sync_selector()
         self.updates += 1
         return metrics
+
+    def _td3_bc_actor_loss(self, loss_actor: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """TD3+BC: ``alpha * loss_actor / mean|Q|`` + the actor's MSE to the actions of a demo batch.
+
+        ``loss_actor`` is -mean(min Q) over the batch, so its magnitude is mean|Q| when the Q values share a
+        sign (they do with a sparse reward in [0, 1])."""
+        if self.store != "embedding":
+            raise NotImplementedError("actor_bc_alpha reads stored embeddings (finetune_encoder=False)")
+        demo = self.demo_buffer.sample()
+        pred = self.actor.module(demo.get(EMBEDDING_KEY))
+        bc = (pred - demo.get("action").clamp(-1, 1)).pow(2).mean()
+        q_scale = loss_actor.detach().abs().clamp_min(1e-6)
+        return self.config.actor_bc_alpha * loss_actor / q_scale + bc, float(bc.detach())
 
     def _make_collector(self, policy: IBRLPolicy, total_frames: int):
         from torchrl.collectors import Collector, MultiSyncCollector
@@ -777,7 +801,11 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
         if name in types and value is not None:
             t = types[name]
             overrides[name] = (
-                int(value) if t in ("int", "int | None") else float(value) if t == "float" else value
+                int(value)
+                if t in ("int", "int | None")
+                else float(value)
+                if t in ("float", "float | None")
+                else value
             )
     src = Path(args.checkpoint)
     if src.is_dir():
