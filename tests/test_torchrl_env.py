@@ -120,3 +120,28 @@ def test_bad_names_raise(task, variant):
 def test_bad_proprio_key_raises(env):
     with pytest.raises(KeyError, match="robot0_joint_pos"):
         ViolaEnv(env.task_env, proprio_keys=("joint_angles",))
+
+
+def test_warmup_steps_run_after_every_reset_and_keep_the_policy_horizon():
+    """The evaluation protocol's warm-up inside the env (the online collectors use it): after each reset the
+    task has already taken ``warmup_steps`` zero-motion, gripper-open steps, and ``horizon`` policy steps
+    remain before truncation."""
+    env = make_env("sorting", image_size=SIZE, camera_obs=False, seed=3, horizon=4, warmup_steps=3)
+    td = env.reset()
+    assert env.task_env._step == 3 and env.horizon == 7
+    open_fingers = float(td["robot0_gripper_qpos"][0] - td["robot0_gripper_qpos"][1])
+    cold = make_env("sorting", image_size=SIZE, camera_obs=False, seed=3, horizon=4)
+    cold_td = cold.reset()
+    assert cold.task_env._step == 0
+    assert open_fingers > float(cold_td["robot0_gripper_qpos"][0] - cold_td["robot0_gripper_qpos"][1])
+    truncated = []
+    for _ in range(4):
+        td = env.step(td.set("action", torch.zeros(4)))["next"]
+        truncated.append(bool(td["truncated"]))
+    assert truncated == [False, False, False, True]
+    env.reset()
+    assert env.task_env._step == 3  # again after the next reset
+    with pytest.raises(ValueError, match="warmup_steps"):
+        make_env("sorting", image_size=SIZE, camera_obs=False, warmup_steps=-1)
+    env.close()
+    cold.close()

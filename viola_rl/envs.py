@@ -110,6 +110,10 @@ class ViolaEnv(EnvBase):
         device: device of the output tensors.
         seed: seed of the scene sampler (see :meth:`set_seed`); random if ``None``.
         initial_states: fixed scenes that resets walk through in order (see the module docstring).
+        warmup_steps: after every reset, step the task this many times with zero motion and the gripper
+            open before returning the first observation (the paper's evaluation protocol: the scene settles
+            and the gripper opens). They count toward the task's horizon (:func:`make_env` adds them to
+            ``horizon``), never reach the policy and give no reward.
     """
 
     batch_locked = True
@@ -124,8 +128,12 @@ class ViolaEnv(EnvBase):
         device: torch.device | str = "cpu",
         seed: int | None = None,
         initial_states: Any = None,
+        warmup_steps: int = 0,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
+        if int(warmup_steps) < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps!r}")
+        self.warmup_steps = int(warmup_steps)
         self._task = task_env
         self.proprio_keys = tuple(proprio_keys)
         self.object_obs = bool(object_obs)
@@ -236,6 +244,11 @@ class ViolaEnv(EnvBase):
             obs = self._task.reset(initial_state=state, **reset_kwargs)
         else:
             obs = self._task.reset(seed=int(self._rng.integers(2**31 - 1)), **reset_kwargs)
+        if self.warmup_steps:
+            still = np.zeros(self._task.action_dim)
+            still[-1] = -1.0  # gripper open
+            for _ in range(self.warmup_steps):
+                obs = self._task.step(still)[0]
         out = self._read_obs(obs)
         false = self._flag(False)
         for key in ("success", "sim_failure", "done", "terminated", "truncated"):
@@ -277,6 +290,7 @@ def make_env(
     device: torch.device | str = "cpu",
     seed: int | None = None,
     initial_states: Any = None,
+    warmup_steps: int = 0,
     **task_kwargs: Any,
 ) -> ViolaEnv:
     """Builds a :class:`ViolaEnv` for ``task`` (one of ``viola_envs.TASKS``) and ``variant``.
@@ -284,8 +298,14 @@ def make_env(
     ``task_kwargs`` (e.g. ``horizon``) go to :func:`viola_envs.core.make_task`; unknown task or variant
     names raise its ``ValueError``. The function and its arguments are picklable, so
     ``functools.partial(make_env, "sorting", image_size=84)`` is a valid ``create_env_fn`` for
-    :class:`~torchrl.envs.ParallelEnv` and the multi-process collectors.
+    :class:`~torchrl.envs.ParallelEnv` and the multi-process collectors. ``warmup_steps`` (see
+    :class:`ViolaEnv`) are added to the horizon, so an episode still has ``horizon`` policy steps.
     """
+    if warmup_steps:
+        from viola_envs.core import _task_class
+
+        base = task_kwargs.get("horizon") or _task_class(task).HORIZONS[variant]
+        task_kwargs["horizon"] = int(base) + int(warmup_steps)
     task_env = make_task(
         task,
         variant=variant,
@@ -302,4 +322,5 @@ def make_env(
         device=device,
         seed=seed,
         initial_states=initial_states,
+        warmup_steps=warmup_steps,
     )

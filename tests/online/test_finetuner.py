@@ -209,3 +209,17 @@ def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):
     assert errors[0.05] < errors[None], errors
     with pytest.raises(ValueError, match="actor_bc_alpha"):
         OnlineFinetuner(_bc(), dataset=demos, actor_bc_alpha=0.0, **ONLINE)
+
+
+def test_collector_envs_warm_up_like_the_evaluator():
+    """Online episodes start the way evaluation episodes do (5 zero-motion steps, gripper open)."""
+    from viola_rl.agents.online import make_collector_env
+    from viola_rl.evaluation.rollout import WARMUP_STEPS
+
+    env = make_collector_env("sorting", "canonical", 32, 10, 0, ("robot0_joint_pos", "robot0_gripper_qpos"))
+    try:
+        env.reset()
+        assert env.base_env.warmup_steps == WARMUP_STEPS == 5
+        assert env.base_env.task_env._step == WARMUP_STEPS and env.base_env.horizon == 10 + WARMUP_STEPS
+    finally:
+        env.close()

@@ -153,14 +153,18 @@ class OnlineConfig:
 def make_collector_env(
     task: str, variant: str, image_size: int, horizon: int | None, seed: int, proprio_keys: Sequence[str]
 ):
-    """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history).
-    Module-level so ``functools.partial`` of it pickles into collector workers."""
+    """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history), with the
+    evaluation protocol's warm-up after every reset (5 zero-motion steps, gripper open: without it the cpu
+    Sorting policy solved 0 of 3 scenes that it solved 2 of with it). Module-level so ``functools.partial``
+    of it pickles into collector workers."""
     from torchrl.envs import InitTracker, TransformedEnv
 
     from viola_rl.envs import make_env
+    from viola_rl.evaluation.rollout import WARMUP_STEPS
 
     kwargs = {} if horizon is None else {"horizon": horizon}
-    env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed, **kwargs)
+    env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed,
+                   warmup_steps=WARMUP_STEPS, **kwargs)  # fmt: skip
     return TransformedEnv(env, InitTracker())
 
 
