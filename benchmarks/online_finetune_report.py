@@ -83,7 +83,9 @@ def main() -> None:
             table[label] = {k: v[k] for k in v if k != "train_curve"} | {"run": folder}
     lines += ["", "Stage times (s), per run:", ""]
     for folder, r in runs.items():
-        lines.append(f"- `{folder}`: " + ", ".join(f"{k} {t:.0f}" for k, t in r["times_s"].items()))
+        # a stage that ran in an earlier, killed call of the example has no time here (~0 s: only resumed)
+        timed = {k: t for k, t in r["times_s"].items() if t >= 1}
+        lines.append(f"- `{folder}`: " + ", ".join(f"{k} {t:.0f}" for k, t in timed.items()))
     cmds = [f"python examples/online_finetune.py --out {folder}" + "".join(
         f" --{k.replace('_', '-')} {v}" for k, v in r["args"].items()
         if k in ("methods", "actor_bc_alpha") and v not in (0, 0.0, "ibrl,filtered_bc"))

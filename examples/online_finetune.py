@@ -102,14 +102,12 @@ def draw_curve(results: dict, path: Path) -> None:
     for i, (name, v) in enumerate(methods.items()):
         c = colours[i % 3]
         x, y = v["train_curve"]["frames"], v["train_curve"]["success"]
-        if len(x) >= 2:
-            n = min(20, len(y))
-            ys = np.convolve(y, np.ones(n) / n, mode="valid")
-            xs = np.asarray(x[len(x) - len(ys) :])
-            cv2.polylines(img, [np.array([px(a, b) for a, b in zip(xs, ys)], np.int32)], False, c, 2)
+        if len(x) >= 2:  # trailing mean over the last (up to) 20 episodes
+            ys = [float(np.mean(y[max(0, i - 19) : i + 1])) for i in range(len(y))]
+            cv2.polylines(img, [np.array([px(a, b) for a, b in zip(x, ys)], np.int32)], False, c, 2)
         cv2.circle(img, px(v["frames"], v["after"]["success_rate"]), 5, c, -1)
         label = f"{name}: {100 * results['bc_before']['success_rate']:.0f}% -> {100 * v['after']['success_rate']:.0f}%"
-        cv2.putText(img, label, (m + 10, 40 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
+        cv2.putText(img, label, (m + 10, h - m - 60 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
     cv2.putText(img, "line: online episodes (avg of 20); dots: fixed-scene eval", (m + 10, h - m - 10),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1)  # fmt: skip
     cv2.putText(img, f"env steps of fine-tuning (max {int(x_max)})", (w // 2 - 110, h - 15),
@@ -215,10 +213,14 @@ def main() -> None:
     tag = f"{'greedy' if args.greedy else 'sampled'}_h{args.horizon}"
     # stage times add up over re-runs (a resumed stage costs only what is left); speeds of earlier calls are kept
     previous = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
-    times: dict[str, float] = dict(previous.get("times_s", {}))
+    # (kept in stage_times.json as each stage ends, so a killed call's finished stages keep their times)
+    stage_file = out / "stage_times.json"
+    times: dict[str, float] = json.loads(stage_file.read_text()) if stage_file.exists() else {}
+    times = {**previous.get("times_s", {}), **times}
 
     def timed(stage: str, t0: float) -> None:
         times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0
+        atomic_write_text(stage_file, json.dumps(times, indent=2))
 
     # ---- 1. the starting BC policy on the fixed evaluation scenes
     reuse_bc_evaluation(args, out / f"before_bc_{tag}.jsonl")
