@@ -189,17 +189,14 @@ def evaluate(agent, args: Args, results: Path, model_path: str | None = None) ->
     }
 
 
-def reuse_bc_evaluation(args: Args, target: Path) -> None:
+def reuse_bc_evaluation(args: Args, bc: VIOLA, target: Path) -> None:
     """Start from examples/bc_sorting.py's own evaluation of the same checkpoint when it used this protocol
     (same scenes from 0, sampled, same horizon, same evaluator and seed): it is the 'before' column."""
     source = Path(args.bc_results).with_name(f"eval_canonical_h{args.horizon}_sampled.jsonl")
     if target.exists() or args.greedy or not source.exists():
         return
     head = ResultsFile(source).header or {}
-    if (
-        head.get("model_sha256")
-        == model_record(VIOLA.load(args.bc_checkpoint), args.bc_checkpoint)["model_sha256"]
-    ):
+    if head.get("model_sha256") == model_record(bc, args.bc_checkpoint)["model_sha256"]:
         shutil.copyfile(source, target)
         logging.info("reusing %s as the evaluation before fine-tuning", source)
 
@@ -218,16 +215,18 @@ def main() -> None:
     times: dict[str, float] = json.loads(stage_file.read_text()) if stage_file.exists() else {}
     times = {**previous.get("times_s", {}), **times}
 
-    def timed(stage: str, t0: float) -> None:
-        times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0
+    def timed(stage: str, t0: float) -> float:
+        """Add the seconds since ``t0`` to ``stage``; returns them."""
+        seconds = time.perf_counter() - t0
+        times[stage] = times.get(stage, 0.0) + seconds
         atomic_write_text(stage_file, json.dumps(times, indent=2))
+        return seconds
 
     # ---- 1. the starting BC policy on the fixed evaluation scenes
-    reuse_bc_evaluation(args, out / f"before_bc_{tag}.jsonl")
+    bc = VIOLA.load(args.bc_checkpoint)
+    reuse_bc_evaluation(args, bc, out / f"before_bc_{tag}.jsonl")
     t0 = time.perf_counter()
-    before = evaluate(
-        VIOLA.load(args.bc_checkpoint), args, out / f"before_bc_{tag}.jsonl", args.bc_checkpoint
-    )
+    before = evaluate(bc, args, out / f"before_bc_{tag}.jsonl", args.bc_checkpoint)
     timed("eval_before_s", t0)
     earlier = previous.get("bc_before", {})
     before["env_steps_per_s"] = before["env_steps_per_s"] or earlier.get("env_steps_per_s")
@@ -254,8 +253,7 @@ def main() -> None:
             timed(f"warm_start_{method}_s", t0)
         start_frames, t0 = agent.frames, time.perf_counter()
         agent.learn(args.frames, checkpoint_dir=ckpt, checkpoint_every=max(args.frames // 8, 1))
-        learn_s = time.perf_counter() - t0
-        timed(f"finetune_{method}_s", t0)
+        learn_s = timed(f"finetune_{method}_s", t0)
         if agent.frames > start_frames:
             agent.save(ckpt)
         t0 = time.perf_counter()

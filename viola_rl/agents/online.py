@@ -507,18 +507,15 @@ class OnlineFinetuner:
         opt = self.optimizers["actor"]
         self.actor.train()
         for _ in range(cfg.actor_pretrain_steps):
-            batch = self.demo_buffer.sample()
-            pred = self.actor.module(batch.get(EMBEDDING_KEY))
-            loss = (pred - batch.get("action").clamp(-1, 1)).pow(2).sum(-1).mean()
+            loss = self._actor_demo_sq_error("the warm start").sum(-1).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             metrics["actor_mse"] = float(loss.detach())
         metrics["actor_steps"] = float(cfg.actor_pretrain_steps)
         if cfg.actor_pretrain_steps:
-            with (
-                torch.no_grad()
-            ):  # the target actor starts as the fitted actor (Polyak would take ~1/tau steps)
+            # the target actor starts as the fitted actor (Polyak would take ~1/tau steps)
+            with torch.no_grad():
                 self.loss.target_actor_network_params.update_(self.loss.actor_network_params.detach())
         opt = self.optimizers["critic"]
         for _ in range(cfg.critic_pretrain_steps):
@@ -566,16 +563,19 @@ class OnlineFinetuner:
         self.updates += 1
         return metrics
 
+    def _actor_demo_sq_error(self, who: str) -> torch.Tensor:
+        """(batch_size, A) squared error of the RL actor on a fresh demo batch (stored embeddings)."""
+        if self.store != "embedding":
+            raise NotImplementedError(f"{who} reads stored embeddings (finetune_encoder=False)")
+        demo = self.demo_buffer.sample()
+        return (self.actor.module(demo.get(EMBEDDING_KEY)) - demo.get("action").clamp(-1, 1)).pow(2)
+
     def _td3_bc_actor_loss(self, loss_actor: torch.Tensor) -> tuple[torch.Tensor, float]:
         """TD3+BC: ``alpha * loss_actor / mean|Q|`` + the actor's MSE to the actions of a demo batch.
 
         ``loss_actor`` is -mean(min Q) over the batch, so its magnitude is mean|Q| when the Q values share a
         sign (they do with a sparse reward in [0, 1])."""
-        if self.store != "embedding":
-            raise NotImplementedError("actor_bc_alpha reads stored embeddings (finetune_encoder=False)")
-        demo = self.demo_buffer.sample()
-        pred = self.actor.module(demo.get(EMBEDDING_KEY))
-        bc = (pred - demo.get("action").clamp(-1, 1)).pow(2).mean()
+        bc = self._actor_demo_sq_error("actor_bc_alpha").mean()
         q_scale = loss_actor.detach().abs().clamp_min(1e-6)
         return self.config.actor_bc_alpha * loss_actor / q_scale + bc, float(bc.detach())
 

@@ -111,9 +111,9 @@ def model_record(agent: Any, model_path: str | os.PathLike | None = None, method
     ablation = {k: bool(policy_config[k]) for k in ABLATION_FLAGS}
     # the trainer erases only for VIOLA and VIOLA-Patch, whatever the (recorded-only) config flag says
     ablation["random_erasing"] = bool(train_config.get("random_erasing", True)) and policy in ERASING_POLICIES
-    if model_path is not None and Path(model_path).is_file():
+    if model_path is not None:
         model_id = _file_sha256(model_path)
-    else:  # an unsaved agent, or a fine-tuner's checkpoint directory: hash the weights it acts with
+    else:  # an unsaved agent, or a fine-tuner (its checkpoint is a folder): hash the weights it acts with
         weights = agent.weights() if base is not agent else agent.policy.state_dict()
         h = hashlib.sha256()
         for k, v in sorted(weights.items()):

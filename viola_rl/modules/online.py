@@ -105,8 +105,14 @@ class GMMProposal(nn.Module):
         self.sample = sample
 
     def forward(self, embedding: torch.Tensor) -> torch.Tensor:
-        dist = GMM(*self.head(embedding))
-        return (dist.sample() if self.sample else dist.deterministic_sample).clamp(-1, 1)
+        return gmm_action(self.head, embedding, self.sample)
+
+
+def gmm_action(head: GMMHead, embedding: torch.Tensor, sample: bool) -> torch.Tensor:
+    """A BC action from ``head`` on ``embedding``: a mixture sample, or the most probable component's mean;
+    clamped to the action bounds [-1, 1]."""
+    dist = GMM(*head(embedding))
+    return (dist.sample() if sample else dist.deterministic_sample).clamp(-1, 1)
 
 
 def make_rl_actor(
@@ -241,17 +247,15 @@ class IBRLPolicy(TensorDictModuleBase):
     def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action (B, A), chose_bc (B,)) for embeddings (B, D)."""
         if self.mode == "bc":
-            dist = GMM(*self.bc_head(embedding))
-            action = dist.sample() if self.explore else dist.deterministic_sample
-            return action.clamp(-1, 1), torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
+            action = gmm_action(self.bc_head, embedding, self.explore)
+            return action, torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
         a_rl = self.rl_actor(embedding)
         if self.explore and self.sigma > 0:
             a_rl = a_rl + self.sigma * torch.randn_like(a_rl)
         a_rl = a_rl.clamp(-1, 1)
         if self.mode == "rl":
             return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
-        dist = GMM(*self.bc_head(embedding))
-        a_il = (dist.sample() if self.il_sample else dist.deterministic_sample).clamp(-1, 1)
+        a_il = gmm_action(self.bc_head, embedding, self.il_sample)
         action, idx, _ = self.selector(embedding, torch.stack([a_il, a_rl]))
         return action, idx == 0
 
