@@ -4,7 +4,10 @@
         --out results/online_finetune_sorting
 
 Each argument is an ``--out`` folder of the example (its ``results.json``); a method that appears in several
-runs is labelled with the run's non-default IBRL settings. Writes ``<out>.json`` (every run's results, curves
+runs is labelled with the run's non-default IBRL settings. A folder without ``results.json`` (a run whose
+evaluation was cut short) is read from what it left: each method's checkpoint (``<method>/online.pt`` and its
+``config.json``), the per-episode evaluation files and ``stage_times.json``; its row says how many of the
+evaluation episodes are done. Writes ``<out>.json`` (every run's results, curves
 included), ``<out>.md`` (before/after per method, env steps, speeds, stage times) and copies the first run's
 ``success_vs_steps.png`` to ``<out>.png``.
 """
@@ -19,9 +22,16 @@ from pathlib import Path
 
 
 def _label(method: str, args: dict) -> str:
+    """``method`` plus its non-default IBRL settings (``args``: the example's arguments or an OnlineConfig)."""
     if method != "ibrl":
         return method
     extra = []
+    if args.get("residual_scale"):
+        extra.append(f"residual actor, scale {args['residual_scale']}")
+    if args.get("bootstrap", "ibrl") != "ibrl":
+        extra.append(f"{args['bootstrap']} selection")
+    if args.get("cql_alpha"):
+        extra.append(f"Cal-QL critic, alpha {args['cql_alpha']}")
     if args.get("actor_bc_alpha"):
         extra.append(f"TD3+BC actor, alpha {args['actor_bc_alpha']}")
     if args.get("actor_pretrain_steps") or args.get("critic_pretrain_steps"):
@@ -31,11 +41,83 @@ def _label(method: str, args: dict) -> str:
     return "ibrl" + (f" ({'; '.join(extra)})" if extra else "")
 
 
+def _command(folder: str, run: dict) -> str:
+    """The example's command line that (re)produces ``run`` (and resumes it where it was cut)."""
+    a = run["args"]
+    opts = {}
+    if a.get("partial"):  # rebuilt from an OnlineConfig: the example's names for its settings
+        opts["methods"] = ",".join(run["methods"])
+        for k in ("actor_pretrain_steps", "critic_pretrain_steps"):
+            if a.get(k) not in (None, {"actor_pretrain_steps": 2000, "critic_pretrain_steps": 1000}[k]):
+                opts[k] = a[k]
+    else:
+        opts = {k: a[k] for k in ("methods", "actor_pretrain_steps", "critic_pretrain_steps") if k in a}
+        opts = {k: v for k, v in opts.items() if v not in ("ibrl,filtered_bc", 2000, 1000)}
+    for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
+        if a.get(k):
+            opts[k] = a[k]
+    if a.get("bootstrap", "ibrl") != "ibrl":
+        opts["bootstrap"] = a["bootstrap"]
+    return f"python examples/online_finetune.py --out {folder}" + "".join(
+        f" --{k.replace('_', '-')} {v}" for k, v in opts.items()
+    )
+
+
 def _write(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def _episodes(path: Path) -> list[dict]:
+    lines = path.read_text().splitlines()[1:]  # line 0: the header
+    return [e for e in map(json.loads, filter(None, lines)) if e.get("type") == "episode"]
+
+
+def _rate(episodes: list[dict]) -> dict:
+    n = len(episodes)
+    return {"success_rate": sum(bool(e["success"]) for e in episodes) / n if n else 0.0, "n_episodes": n}
+
+
+def partial_run(folder: Path, eval_episodes: int) -> dict:
+    """A results.json-shaped record of a run whose evaluation did not finish (see the module doc)."""
+    import torch
+
+    befores = sorted(folder.glob("before_bc_*.jsonl"))
+    if not befores:
+        raise SystemExit(f"{folder}: no results.json and no before_bc_*.jsonl: not a run of the example")
+    tag = befores[0].stem.removeprefix("before_bc_")
+    times = (
+        json.loads((folder / "stage_times.json").read_text())
+        if (folder / "stage_times.json").exists()
+        else {}
+    )
+    methods, config = {}, {}
+    for ckpt in sorted(folder.glob("*/online.pt")):
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        config = state["config"]
+        method, frames = config["method"], int(state["counters"]["frames"])
+        after_path = folder / f"after_{method}_{frames}frames_{tag}.jsonl"
+        after_eps = _episodes(after_path) if after_path.exists() else []
+        after = _rate(after_eps)
+        seconds = times.get(f"finetune_{method}_s")
+        methods[method] = {
+            "after": after, "frames": frames, "updates": int(state["counters"]["updates"]),
+            "online_episodes": int(state["counters"]["episodes"]),
+            "online_successes": int(sum(state["curve"]["success"])), "warm_start": state["counters"]["pretrain"],
+            "finetune_frames_per_s": frames / seconds if seconds else None, "train_curve": state["curve"],
+            "config": config, "partial": after["n_episodes"] < eval_episodes, "_episodes": after_eps,
+        }  # fmt: skip
+    before_eps = _episodes(befores[0])
+    before = _rate(before_eps)
+    for v in methods.values():  # an unfinished evaluation is compared with BC on the same scenes
+        done = {(e["run"], e["episode"]) for e in v.pop("_episodes")}
+        same = _rate([e for e in before_eps if (e["run"], e["episode"]) in done])
+        v["bc_on_same_scenes"] = same
+        v["gain_points"] = 100 * (v["after"]["success_rate"] - same["success_rate"])
+    args = {**config, "eval_episodes": eval_episodes, "partial": True}
+    return {"args": args, "bc_before": before, "methods": methods, "times_s": times}
 
 
 def main() -> None:
@@ -47,10 +129,13 @@ def main() -> None:
     runs = {}
     for folder in args.runs:
         path = Path(folder) / "results.json"
-        if not path.exists():
-            raise SystemExit(f"{path} not found: run examples/online_finetune.py --out {folder} first")
-        runs[folder] = json.loads(path.read_text())
-    befores = {json.dumps(r["bc_before"]["success_rate"]) for r in runs.values()}
+        if path.exists():
+            runs[folder] = json.loads(path.read_text())
+        elif runs:  # judged against the finished runs' evaluation size
+            runs[folder] = partial_run(Path(folder), next(iter(runs.values()))["args"]["eval_episodes"])
+        else:
+            raise SystemExit(f"{path} not found: the first run must be a finished one (it sets the protocol)")
+    befores = {json.dumps(round(r["bc_before"]["success_rate"], 6)) for r in runs.values()}
     if len(befores) != 1:
         raise SystemExit(f"the runs start from different evaluations (before = {befores}); not one table")
     first = next(iter(runs.values()))
@@ -73,11 +158,19 @@ def main() -> None:
     table = {}
     for folder, r in runs.items():
         for method, v in r["methods"].items():
-            label = _label(method, r["args"])
+            label = _label(method, v.get("config", r["args"]))
             fps = v.get("finetune_frames_per_s")
+            n = v["after"]["n_episodes"]
+            eps = f"{n} eps"
+            if v.get("partial"):
+                same = v["bc_on_same_scenes"]
+                eps = (
+                    f"first {n} of {r['args']['eval_episodes']} eps, unfinished; BC solved "
+                    f"{round(same['success_rate'] * same['n_episodes'])} of these {n}; gain vs them"
+                )
             lines.append(
                 f"| {label} | {v['frames']} | {v['online_episodes']} ({v['online_successes']}) "
-                f"| **{100 * v['after']['success_rate']:.0f} %** ({v['after']['n_episodes']} eps) "
+                f"| **{100 * v['after']['success_rate']:.0f} %** ({eps}) "
                 f"| {v['gain_points']:+.0f} | {'-' if fps is None else f'{fps:.2f}'} | `{folder}` |"
             )
             table[label] = {k: v[k] for k in v if k != "train_curve"} | {"run": folder}
@@ -85,11 +178,10 @@ def main() -> None:
     for folder, r in runs.items():
         # a stage that ran in an earlier, killed call of the example has no time here (~0 s: only resumed)
         timed = {k: t for k, t in r["times_s"].items() if t >= 1}
+        if not timed:
+            continue
         lines.append(f"- `{folder}`: " + ", ".join(f"{k} {t:.0f}" for k, t in timed.items()))
-    cmds = [f"python examples/online_finetune.py --out {folder}" + "".join(
-        f" --{k.replace('_', '-')} {v}" for k, v in r["args"].items()
-        if k in ("methods", "actor_bc_alpha") and v not in (0, 0.0, "ibrl,filtered_bc"))
-        for folder, r in runs.items()]  # fmt: skip
+    cmds = [_command(folder, r) for folder, r in runs.items()]
     lines += ["", "Commands:", "", *[f"    {c}" for c in cmds]]
     if args.note:
         lines += ["", args.note]

@@ -63,6 +63,14 @@ class Args:
     actor_bc_alpha: float = 0.0
     """IBRL: > 0 regularises the RL actor as TD3+BC does (``-alpha * Q / mean|Q|`` + MSE to demo actions;
     TD3+BC's alpha is 2.5); 0 keeps IBRL's actor loss."""
+    residual_scale: float = 0.0
+    """IBRL: > 0 makes the RL actor a residual correction of the BC proposal, of at most this much per action
+    dimension (zero at the start, so fine-tuning starts from the BC policy itself); 0 keeps IBRL's own actor."""
+    bootstrap: str = "ibrl"
+    """IBRL: how acting and the TD target pick the action: "ibrl" (the critic's choice between the BC and RL
+    proposals), "ibrl_soft", or "td3" (the RL proposal alone; with --residual-scale, residual RL)."""
+    cql_alpha: float = 0.0
+    """IBRL: > 0 adds a conservative (Cal-QL) term of this weight to the critic loss; 0 keeps IBRL's critic."""
     greedy: bool = False
     """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
     Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
@@ -242,7 +250,9 @@ def main() -> None:
                                     horizon=args.horizon, num_workers=args.workers,
                                     actor_pretrain_steps=args.actor_pretrain_steps,
                                     critic_pretrain_steps=args.critic_pretrain_steps,
-                                    actor_bc_alpha=args.actor_bc_alpha or None)  # fmt: skip
+                                    actor_bc_alpha=args.actor_bc_alpha or None,
+                                    residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
+                                    cql_alpha=args.cql_alpha)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
             t0 = time.perf_counter()
             agent.load_demos()

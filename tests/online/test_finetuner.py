@@ -223,3 +223,53 @@ def test_collector_envs_warm_up_like_the_evaluator():
         assert env.base_env.task_env._step == WARMUP_STEPS and env.base_env.horizon == 10 + WARMUP_STEPS
     finally:
         env.close()
+
+
+def test_residual_finetuner_starts_as_the_bc_policy_and_learns_a_bounded_correction(demos):
+    """``residual_scale`` + ``bootstrap="td3"``: residual RL on the BC policy. Before any update its action is
+    the BC policy's own sample; updates (with the TD3+BC term) change the correction, which stays in bounds."""
+    ft = OnlineFinetuner(_bc(), dataset=demos, residual_scale=0.2, bootstrap="td3", actor_bc_alpha=2.5,
+                         lr=1e-3, **ONLINE)  # fmt: skip
+    policy = ft.make_policy(explore=False)
+    assert policy.mode == "rl" and ft.loss.residual
+    ft.load_demos()
+    emb = ft.demo_buffer[:8]["viola", "embedding"]
+    policy.il_sample = True
+    torch.manual_seed(3)
+    acted, chose_bc = policy.act(emb)
+    torch.manual_seed(3)
+    torch.testing.assert_close(acted, ft.bc_proposal(ft.demo_buffer[:8].select("viola"))["bc_action"])
+    assert not chose_bc.any()
+    out_w = ft.actor.module.out.weight.detach().clone()
+    metrics = [ft.update() for _ in range(5)]
+    assert "actor_bc_mse" in metrics[-1] and not torch.equal(out_w, ft.actor.module.out.weight)
+    base = torch.rand(8, 4) * 2 - 1
+    with torch.no_grad():
+        corrected = ft.actor.module(emb, base)
+    assert (corrected - base).abs().max() <= 0.2 + 1e-6
+    with pytest.raises(ValueError, match="residual_scale"):
+        OnlineFinetuner(_bc(), dataset=demos, residual_scale=3.0, **ONLINE)
+
+
+def test_episode_transitions_store_the_discounted_return_that_followed_each_step():
+    from viola_rl.agents.online import episode_transitions
+
+    enc = find_module(_bc().policy, ObjectCentricEncoder)
+    tokens = torch.randn(4, 5, 16)  # (L + 1, N_tok, D); stored as token windows, not encoded
+    kw = dict(encoder=enc, history=3, n_step=2, gamma=0.9, store="tokens")
+    td = episode_transitions(
+        tokens, torch.zeros(3, 4), torch.tensor([0.0, 0.0, 1.0]), True, mc_return=True, **kw
+    )
+    torch.testing.assert_close(td["mc_return"].reshape(-1), torch.tensor([0.81, 0.9, 1.0]))
+    assert (
+        "mc_return" not in episode_transitions(tokens, torch.zeros(3, 4), torch.zeros(3), False, **kw).keys()
+    )
+
+
+def test_cql_finetuner_stores_returns_with_the_demos_and_reports_the_penalty(demos):
+    ft = OnlineFinetuner(_bc(), dataset=demos, cql_alpha=0.5, residual_scale=0.1, **ONLINE)
+    ft.load_demos()
+    returns = ft.demo_buffer[: len(ft.demo_buffer)]["mc_return"].reshape(-1)
+    assert returns.max() == 1.0 and 0 < returns.min() < 1  # every demo ends in success: gamma ** steps to go
+    metrics = ft.update()
+    assert "cql_penalty" in metrics and metrics["cql_penalty"] != 0.0

@@ -9,7 +9,15 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from viola_rl.modules.encoder import EMBEDDING_KEY
-from viola_rl.modules.online import IBRLSelector, QNet, RLActorNet, make_critic, make_rl_actor
+from viola_rl.modules.online import (
+    IBRLSelector,
+    QNet,
+    ResidualActorNet,
+    RLActorNet,
+    is_residual,
+    make_critic,
+    make_rl_actor,
+)
 from viola_rl.objectives.ibrl import IBRLLoss
 
 D, A, B = 8, 3, 6
@@ -157,3 +165,128 @@ def test_gmm_proposal_samples_the_mixture_or_takes_its_mode():
     share_positive = float((drawn[:, 0] > 0).float().mean())
     assert abs(share_positive - 0.7) < 0.03, share_positive
     assert drawn.abs().max() <= 1.0
+
+
+def _residual_loss(center: torch.Tensor, bc_value: torch.Tensor, scale: float, bootstrap: str) -> IBRLLoss:
+    """A residual actor whose output layer pushes its correction to +scale on every dimension."""
+    actor = make_rl_actor(D, A, (16,), dropout=0.0, residual_scale=scale)
+    nn.init.zeros_(actor.module.out.weight)
+    nn.init.constant_(actor.module.out.bias, 20.0)  # tanh(20) = 1: correction = +scale exactly (float32)
+    critic = TensorDictModule(
+        _BowlCritic(center), in_keys=[EMBEDDING_KEY, "action"], out_keys=["state_action_value"]
+    )
+    bc = TensorDictModule(_ConstantAction(bc_value), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"])
+    loss = IBRLLoss(actor, critic, bc, bounds=(-1.0, 1.0), policy_noise=0.0, bootstrap=bootstrap)
+    loss.make_value_estimator(gamma=GAMMA)
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        params["module", "center"].data.copy_(center.expand(2, -1))
+    return loss
+
+
+def test_residual_actor_starts_as_the_bc_proposal_and_stays_within_its_scale():
+    torch.manual_seed(0)
+    actor = make_rl_actor(D, A, (32, 32), dropout=0.0, residual_scale=0.2)
+    assert isinstance(actor.module, ResidualActorNet) and is_residual(actor)
+    assert actor.in_keys == [EMBEDDING_KEY, "bc_action"] and not is_residual(make_rl_actor(D, A, (8,)))
+    emb, base = torch.randn(B, D), torch.rand(B, A) * 1.6 - 0.8
+    torch.testing.assert_close(actor.module(emb, base), base)  # zero-initialised output layer
+    nn.init.normal_(actor.module.out.weight, std=10.0)  # any weights: |a - base| <= scale, a in [-1, 1]
+    out = actor.module(emb, base)
+    assert (out - base).abs().max() <= 0.2 + 1e-6 and not torch.allclose(out, base)
+    edge = actor.module(emb, torch.ones(B, A))
+    assert edge.max() <= 1.0
+    with pytest.raises(ValueError, match="scale"):
+        ResidualActorNet(D, A, scale=0.0)
+
+
+def test_residual_targets_correct_the_same_bc_draw_that_ibrl_compares_them_with():
+    """At s' the two IBRL candidates are a_IL(s') and a_IL(s') + correction (not the correction alone)."""
+    bc_value, scale = torch.tensor([0.5, -0.5, 0.1]), 0.2
+    # the bowl's peak at a_IL + scale: the corrected proposal wins with Q = 5
+    loss = _residual_loss(bc_value + scale, bc_value, scale, "ibrl")
+    out = loss(_batch())
+    assert float(out["bc_chosen_frac"]) == 0.0
+    torch.testing.assert_close(out["target_value"], torch.full((B,), GAMMA**3 * 5.0))
+    # the peak at a_IL: the uncorrected BC proposal wins (Q = 5) over the corrected one (5 - A * scale^2)
+    out = _residual_loss(bc_value, bc_value, scale, "ibrl")(_batch())
+    assert float(out["bc_chosen_frac"]) == 1.0
+    torch.testing.assert_close(out["target_value"], torch.full((B,), GAMMA**3 * 5.0))
+    # TD3-style residual RL bootstraps from the corrected proposal only
+    out = _residual_loss(bc_value, bc_value, scale, "td3")(_batch())
+    torch.testing.assert_close(out["target_value"], torch.full((B,), GAMMA**3 * (5.0 - A * scale**2)))
+    assert "bc_action" not in loss.in_keys and ("next", "bc_action") not in loss.in_keys
+
+
+def test_residual_actor_loss_moves_the_correction_toward_the_critics_peak():
+    bc_value, scale = torch.zeros(A), 0.5
+    center = torch.tensor([0.3, -0.3, 0.3])
+    actor = make_rl_actor(D, A, (32,), dropout=0.0, residual_scale=scale)
+    critic = TensorDictModule(
+        _BowlCritic(center), in_keys=[EMBEDDING_KEY, "action"], out_keys=["state_action_value"]
+    )
+    bc = TensorDictModule(_ConstantAction(bc_value), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"])
+    loss = IBRLLoss(actor, critic, bc, bounds=(-1.0, 1.0), policy_noise=0.0)
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        params["module", "center"].data.copy_(center.expand(2, -1))
+    opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-2)
+    td = _batch()
+    for _ in range(150):
+        out = loss(td)
+        opt.zero_grad()
+        out["loss_actor"].backward()
+        opt.step()
+    with loss.actor_network_params.to_module(actor):
+        got = actor(td.select(EMBEDDING_KEY).set("bc_action", bc_value.expand(B, A)))["action"]
+    torch.testing.assert_close(got, center.expand(B, A), atol=0.03, rtol=0)
+
+
+def test_cql_term_is_the_soft_max_over_other_actions_minus_the_data_value_and_calibrates_to_mc_return():
+    center = torch.zeros(A)
+    loss = _loss(center, torch.zeros(A))
+    loss.cql_alpha, loss.cql_actions = 1.0, 8
+    td = _batch()
+    q_data = loss._q_all(td, loss.qvalue_network_params)  # (2 heads, B): 5 - |a - 0|^2
+    # Cal-QL: with a return of 10 achieved from every state, every out-of-data value is raised to 10
+    td.set("mc_return", torch.full((B, 1), 10.0))
+    torch.testing.assert_close(loss.cql_penalty(td, q_data), (10.0 - q_data).sum(0))
+    # without the bound: stored actions at the bowl's peak score above any other action (penalty < 0), actions
+    # far from it below the soft maximum of random ones (penalty > 0)
+    del td["mc_return"]
+    td["action"] = torch.zeros(B, A)
+    assert (loss.cql_penalty(td, loss._q_all(td, loss.qvalue_network_params)) < 0).all()
+    td["action"] = torch.ones(B, A)
+    assert (loss.cql_penalty(td, loss._q_all(td, loss.qvalue_network_params)) > 0).all()
+    assert "mc_return" in loss.in_keys
+    with pytest.raises(ValueError, match="cql_alpha"):
+        IBRLLoss(_zero_actor(), make_critic(D, A, (8,)), bounds=(-1.0, 1.0), bootstrap="td3", cql_alpha=-1.0)
+
+
+def test_cql_training_keeps_untried_actions_below_the_data_actions():
+    """The same TD updates with and without the conservative term: with it, the critic scores uniform random
+    actions lower relative to the stored ones."""
+    gaps = {}
+    for alpha in (0.0, 1.0):
+        torch.manual_seed(0)
+        actor, critic = make_rl_actor(D, A, (32,), dropout=0.0), make_critic(D, A, (64, 64))
+        bc = TensorDictModule(
+            _ConstantAction(torch.zeros(A)), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"]
+        )
+        loss = IBRLLoss(actor, critic, bc, bounds=(-1.0, 1.0), cql_alpha=alpha)
+        loss.make_value_estimator(gamma=GAMMA)
+        opt = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
+        td = _batch()
+        td["next", "reward"][:] = 0.5
+        td["action"] = torch.full((B, A), 0.5)
+        for _ in range(200):
+            out = loss(td)
+            opt.zero_grad()
+            out["loss_qvalue"].backward()
+            opt.step()
+        with torch.no_grad():
+            q_data = loss._q_all(td, loss.qvalue_network_params).mean()
+            rand = td.expand(64, B).clone()
+            rand["action"] = torch.rand(64, B, A) * 2 - 1
+            q_rand = loss._q_all(rand, loss.qvalue_network_params).mean()
+        gaps[alpha] = float(q_data - q_rand)
+        assert (float(out["cql_penalty"]) != 0.0) == (alpha > 0)
+    assert gaps[1.0] > gaps[0.0] + 0.1, gaps

@@ -109,13 +109,30 @@ class OnlineConfig:
     """Adam learning rate of the actor, the critics and (filtered BC) the BC head."""
     finetune_encoder: bool = False
     encoder_lr: float = 1e-4
-    bootstrap: Literal["ibrl", "ibrl_soft"] = "ibrl"
+    bootstrap: Literal["ibrl", "ibrl_soft", "td3"] = "ibrl"
+    """How the acting policy and the TD target pick the action: IBRL's greedy choice by the critic between the
+    BC proposal and the RL actor's (``"ibrl"``), soft IBRL's softmax(soft_beta * Q) draw (``"ibrl_soft"``), or
+    the RL actor alone (``"td3"``; with ``residual_scale`` this is residual RL on top of the BC policy)."""
+    residual_scale: float | None = None
+    """None: the RL actor proposes an action of its own (IBRL). A number in (0, 2]: the RL actor is a residual
+    correction of the BC proposal, ``a_IL + residual_scale * tanh(MLP([s, a_IL]))``, zero at the start (see
+    :class:`~viola_rl.modules.online.ResidualActorNet`); it keeps the BC policy's sampling, which a
+    deterministic actor loses."""
     il_proposal: Literal["sample", "mode"] = "sample"
     """IBRL's BC proposal, for acting and in the TD target: a draw from the BC policy's GMM (the way the BC
     policy acts, and is evaluated in the paper) or its most probable component's mean (IBRL's deterministic
     IL policy). ``sample`` by default: the cpu-preset Sorting policy solved 22 of 30 fixed Canonical scenes
     sampled and 7 of the same 30 with the mode (horizon 600, 2026-12-13)."""
     soft_beta: float = 10.0
+    cql_alpha: float = 0.0
+    """Weight of a conservative critic term (CQL-style: the soft maximum of Q over ``cql_actions`` uniform and as
+    many RL-actor actions, minus Q of the stored action); 0 = IBRL as published. Aimed at what sank IBRL on
+    Sorting: the critic scored actions the data never took (the actor's drift to the action bounds) above the
+    demos' own."""
+    cql_actions: int = 4
+    cql_calibrated: bool = True
+    """With ``cql_alpha``: Cal-QL's lower bound, the out-of-data values in that term are raised to at least the
+    state's Monte-Carlo return (stored with every transition as ``mc_return``)."""
     offline_fraction: float = 0.5
     """Share of each batch drawn from the demonstrations."""
     online_capacity: int = 200_000
@@ -125,11 +142,25 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if self.method not in ("ibrl", "filtered_bc"):
             raise ValueError(f"method must be 'ibrl' or 'filtered_bc', got {self.method!r}")
-        if self.bootstrap not in ("ibrl", "ibrl_soft"):
-            raise ValueError(f"bootstrap must be 'ibrl' or 'ibrl_soft', got {self.bootstrap!r}")
+        if self.bootstrap not in ("ibrl", "ibrl_soft", "td3"):
+            raise ValueError(f"bootstrap must be 'ibrl', 'ibrl_soft' or 'td3', got {self.bootstrap!r}")
+        if self.residual_scale is not None and not 0 < self.residual_scale <= 2:
+            raise ValueError(
+                f"OnlineConfig.residual_scale must be in (0, 2] (actions lie in [-1, 1]) or None, "
+                f"got {self.residual_scale!r}"
+            )
         if self.il_proposal not in ("sample", "mode"):
             raise ValueError(f"il_proposal must be 'sample' or 'mode', got {self.il_proposal!r}")
-        for name in ("num_workers", "frames_per_batch", "batch_size", "n_step", "online_capacity"):
+        if self.cql_alpha < 0:
+            raise ValueError(f"OnlineConfig.cql_alpha must be >= 0, got {self.cql_alpha!r}")
+        for name in (
+            "num_workers",
+            "frames_per_batch",
+            "batch_size",
+            "n_step",
+            "online_capacity",
+            "cql_actions",
+        ):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"OnlineConfig.{name} must be positive, got {getattr(self, name)!r}")
         for name in ("actor_pretrain_steps", "critic_pretrain_steps"):
@@ -197,6 +228,7 @@ def episode_transitions(
     n_step: int = 3,
     gamma: float = 0.99,
     store: Literal["embedding", "tokens"] = "embedding",
+    mc_return: bool = False,
 ) -> TensorDict:
     """n-step transitions (L,) of one complete episode.
 
@@ -209,7 +241,8 @@ def episode_transitions(
     Step t gets ``("next", "reward")`` = sum_{j<k} gamma^j r_{t+j} with k = min(n, L - t), the features of
     observation t + k under ``"next"``, ``steps_to_next_obs`` = k (the loss discounts by gamma^k) and
     ``("next", "terminated")`` = terminated and t + k == L. (Own code rather than ``MultiStepTransform``:
-    the episode is complete here, and its features need the whole episode anyway.)
+    the episode is complete here, and its features need the whole episode anyway.) With ``mc_return`` step t
+    also gets ``mc_return`` = sum_{j>=t} gamma^(j-t) r_j, the discounted return that followed it (Cal-QL).
     """
     length = actions.shape[0]
     if tokens.shape[0] != length + 1 or rewards.reshape(-1).shape[0] != length:
@@ -231,6 +264,10 @@ def episode_transitions(
         obs = {WINDOW_KEY: w[:length], WINDOW_MASK_KEY: mask[:length]}
         next_obs = {WINDOW_KEY: w[nxt], WINDOW_MASK_KEY: mask[nxt]}
     td = TensorDict({**obs, "action": actions.float(), "steps_to_next_obs": k[:, None]}, [length])
+    if mc_return:
+        disc = gamma ** torch.arange(length, dtype=torch.float64)
+        togo = (rewards.reshape(-1).double() * disc).flip(0).cumsum(0).flip(0) / disc
+        td.set("mc_return", togo.float()[:, None])
     td["next"] = TensorDict(
         {
             **next_obs,
@@ -291,13 +328,16 @@ class OnlineFinetuner:
         pc = bc_agent.policy_config
         self.history, self.store = pc.history, ("tokens" if cfg.finetune_encoder else "embedding")
         torch.manual_seed(cfg.seed)
-        self.actor = make_rl_actor(pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout)
+        self.actor = make_rl_actor(
+            pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout, residual_scale=cfg.residual_scale
+        )
         critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
         self.bc_proposal = make_bc_proposal(bc_agent.policy, sample=cfg.il_proposal == "sample")
         feature = _WindowEmbedding(self.encoder) if cfg.finetune_encoder else None
         self.loss = IBRLLoss(
             self.actor, critic, self.bc_proposal, bounds=(-1.0, 1.0), policy_noise=cfg.sigma,
             noise_clip=cfg.noise_clip, bootstrap=cfg.bootstrap, soft_beta=cfg.soft_beta, feature_network=feature,
+            cql_alpha=cfg.cql_alpha, cql_actions=cfg.cql_actions,
         )  # fmt: skip
         self.loss.make_value_estimator(gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
@@ -394,7 +434,7 @@ class OnlineFinetuner:
 
     def make_policy(self, explore: bool = True) -> IBRLPolicy:
         """The acting policy (shares every module with this agent)."""
-        mode = "ibrl" if self.config.method == "ibrl" else "bc"
+        mode = "bc" if self.config.method != "ibrl" else "rl" if self.config.bootstrap == "td3" else "ibrl"
         return IBRLPolicy(
             self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
             sigma=self.config.sigma, mode=mode, explore=explore, proposal_module=self.proposal_module,
@@ -449,6 +489,7 @@ class OnlineFinetuner:
         return episode_transitions(
             tokens, actions, rewards, terminated, encoder=self.encoder, history=self.history,
             n_step=cfg.n_step, gamma=cfg.gamma, store=self.store,
+            mc_return=cfg.cql_alpha > 0 and cfg.cql_calibrated,
         )  # fmt: skip
 
     def _finish_episode(self, steps: TensorDictBase) -> None:
@@ -541,7 +582,9 @@ class OnlineFinetuner:
             batch = self.replay.sample()
             out = self.loss(batch)
             metrics = {
-                k: float(out[k].detach().mean()) for k in ("loss_qvalue", "loss_actor", "bc_chosen_frac")
+                k: float(out[k].detach().mean())
+                for k in ("loss_qvalue", "loss_actor", "bc_chosen_frac", "cql_penalty")
+                if k != "cql_penalty" or self.config.cql_alpha > 0
             }
             actor_loss = out["loss_actor"]
             if self.config.actor_bc_alpha is not None:
@@ -568,7 +611,14 @@ class OnlineFinetuner:
         if self.store != "embedding":
             raise NotImplementedError(f"{who} reads stored embeddings (finetune_encoder=False)")
         demo = self.demo_buffer.sample()
-        return (self.actor.module(demo.get(EMBEDDING_KEY)) - demo.get("action").clamp(-1, 1)).pow(2)
+        emb = demo.get(EMBEDDING_KEY)
+        if self.loss.residual:  # the corrected draw of the BC policy
+            with torch.no_grad():
+                base = self.bc_proposal(demo.select(EMBEDDING_KEY)).get("bc_action").clamp(-1, 1)
+            pred = self.actor.module(emb, base)
+        else:
+            pred = self.actor.module(emb)
+        return (pred - demo.get("action").clamp(-1, 1)).pow(2)
 
     def _td3_bc_actor_loss(self, loss_actor: torch.Tensor) -> tuple[torch.Tensor, float]:
         """TD3+BC: ``alpha * loss_actor / mean|Q|`` + the actor's MSE to the actions of a demo batch.

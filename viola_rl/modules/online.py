@@ -5,6 +5,8 @@ All of them read VIOLA's per-step embedding ``("viola", "embedding")`` (..., D) 
 modules are small MLPs on top of the shared encoder:
 
 - :class:`RLActorNet`: MLP with LayerNorm + dropout (0.5, IBRL) after every hidden layer and a tanh output.
+- :class:`ResidualActorNet`: the same MLP over ``[embedding, a_IL]``, adding a bounded correction to the BC
+  proposal (residual RL), zero at initialisation so the fine-tuned policy starts as the BC policy.
 - :class:`QNet`: one critic head, MLP over ``[embedding, action]`` with LayerNorm in every hidden layer.
   TD3/IBRL's two heads are two parameter sets of this one module (TorchRL's ``TD3Loss`` stacks them).
 - :class:`GMMProposal`: the BC policy's proposal from its GMM head: a sample of the mixture, or the most
@@ -35,8 +37,10 @@ __all__ = [
     "IBRLSelector",
     "QNet",
     "RLActorNet",
+    "ResidualActorNet",
     "critic_heads_like",
     "ibrl_select",
+    "is_residual",
     "make_bc_proposal",
     "make_critic",
     "make_rl_actor",
@@ -78,6 +82,50 @@ class RLActorNet(nn.Module):
         return torch.tanh(self.out(self.body(embedding.float())))
 
 
+class ResidualActorNet(nn.Module):
+    """Residual RL actor: a correction of at most ``scale`` per action dimension added to the BC proposal.
+
+    ``forward(embedding (..., D), base (..., A))`` -> ``clamp(base + scale * tanh(MLP([embedding, base])), -1, 1)``
+    with the MLP of :class:`RLActorNet`. The output layer starts at zero, so the actor starts as the BC policy
+    itself and the critic only ever ranks small corrections of the BC policy's own (sampled, multi-modal)
+    actions; a deterministic actor fitted to the demos acts like the GMM's mode, which on Sorting solved 7 of
+    30 scenes where sampling solved 22.
+    """
+
+    residual = True
+
+    def __init__(
+        self,
+        in_dim: int,
+        action_dim: int,
+        hidden: Sequence[int] = (1024, 1024),
+        dropout: float = 0.5,
+        scale: float = 0.2,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"ResidualActorNet dropout must be in [0, 1), got {dropout!r}")
+        if not 0.0 < scale <= 2.0:
+            raise ValueError(
+                f"ResidualActorNet scale must be in (0, 2] (actions lie in [-1, 1]), got {scale!r}"
+            )
+        self.scale = float(scale)
+        self.body = _mlp(in_dim + action_dim, hidden, dropout)
+        self.out = nn.Linear(hidden[-1] if hidden else in_dim + action_dim, action_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, embedding: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+        base = base.float()
+        delta = torch.tanh(self.out(self.body(torch.cat([embedding.float(), base], dim=-1))))
+        return (base + self.scale * delta).clamp(-1, 1)
+
+
+def is_residual(actor: nn.Module) -> bool:
+    """Whether ``actor`` (a net or a TensorDictModule around one) corrects the BC proposal."""
+    return bool(getattr(getattr(actor, "module", actor), "residual", False))
+
+
 class QNet(nn.Module):
     """One critic head: ``[embedding, action]`` -> ``[Linear, LayerNorm, ReLU] x len(hidden)`` -> Q (..., 1)."""
 
@@ -116,11 +164,23 @@ def gmm_action(head: GMMHead, embedding: torch.Tensor, sample: bool) -> torch.Te
 
 
 def make_rl_actor(
-    embed_dim: int, action_dim: int, hidden: Sequence[int] = (1024, 1024), dropout: float = 0.5
+    embed_dim: int,
+    action_dim: int,
+    hidden: Sequence[int] = (1024, 1024),
+    dropout: float = 0.5,
+    residual_scale: float | None = None,
+    bc_action_key: str = "bc_action",
 ) -> TensorDictModule:
-    """The RL actor as a TensorDictModule: ``("viola", "embedding")`` -> ``action`` (as ``TD3Loss`` expects)."""
+    """The RL actor as a TensorDictModule: ``("viola", "embedding")`` -> ``action`` (as ``TD3Loss`` expects);
+    with ``residual_scale``, a :class:`ResidualActorNet` that also reads the BC proposal at ``bc_action_key``."""
+    if residual_scale is None:
+        return TensorDictModule(
+            RLActorNet(embed_dim, action_dim, hidden, dropout), in_keys=[EMBEDDING_KEY], out_keys=["action"]
+        )
     return TensorDictModule(
-        RLActorNet(embed_dim, action_dim, hidden, dropout), in_keys=[EMBEDDING_KEY], out_keys=["action"]
+        ResidualActorNet(embed_dim, action_dim, hidden, dropout, residual_scale),
+        in_keys=[EMBEDDING_KEY, bc_action_key],
+        out_keys=["action"],
     )
 
 
@@ -194,10 +254,11 @@ class IBRLPolicy(TensorDictModuleBase):
 
     - ``mode="ibrl"``: proposals a_IL (a sample of the BC GMM with ``il_sample``, else its most probable
       component's mean) and a_RL (actor mean, plus ``N(0, sigma)`` noise without clipping when ``explore`` is
-      on, then clamped to [-1, 1]); the selector picks one.
+      on, then clamped to [-1, 1]); the selector picks one. A residual actor (:class:`ResidualActorNet`)
+      computes a_RL as a correction of this same a_IL.
     - ``mode="bc"``: the BC GMM head's action (sampled, or its deterministic sample if not ``explore``):
       the acting policy of the filtered-BC baseline.
-    - ``mode="rl"``: the RL actor alone (plain TD3 acting).
+    - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
 
     ``proposal_module`` (``agentview_image`` -> ``proposals``) runs when the observations lack proposals.
     Writes ``action``, ``("viola", "embedding")``, ``("viola", "frame_tokens")`` and ``chose_bc`` (bool (1,)).
@@ -249,13 +310,16 @@ class IBRLPolicy(TensorDictModuleBase):
         if self.mode == "bc":
             action = gmm_action(self.bc_head, embedding, self.explore)
             return action, torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
-        a_rl = self.rl_actor(embedding)
+        residual = is_residual(self.rl_actor)
+        a_il = (
+            gmm_action(self.bc_head, embedding, self.il_sample) if residual or self.mode == "ibrl" else None
+        )
+        a_rl = self.rl_actor(embedding, a_il) if residual else self.rl_actor(embedding)
         if self.explore and self.sigma > 0:
             a_rl = a_rl + self.sigma * torch.randn_like(a_rl)
         a_rl = a_rl.clamp(-1, 1)
         if self.mode == "rl":
             return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
-        a_il = gmm_action(self.bc_head, embedding, self.il_sample)
         action, idx, _ = self.selector(embedding, torch.stack([a_il, a_rl]))
         return action, idx == 0
 

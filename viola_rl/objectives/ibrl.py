@@ -11,6 +11,16 @@ the vmapped critic evaluation, ``set_keys`` and the TD(0) value estimator (which
 - ``actor_loss``: ``-mean min_heads Q(s, actor(s) + clipped noise)`` (IBRL/DrQ-v2 use the min over heads and
   the noisy action; TD3Loss uses head 0 and the mean action).
 
+A residual actor (one whose ``in_keys`` include ``bc_action``, e.g. ``make_rl_actor(..., residual_scale=0.2)``)
+corrects the BC proposal: the loss draws a_IL(s) (actor loss) and a_IL(s') (target) from ``bc_proposal`` and
+the actor reads it, so at s' the two IBRL candidates are a_IL(s') and its correction.
+
+Optionally (``cql_alpha > 0``) the critic loss adds a conservative term in the manner of CQL (Kumar et al. 2020)
+and Cal-QL (Nakamoto et al. 2023): ``alpha * (logmeanexp_j Q(s, a_j) - Q(s, a_data))`` over ``cql_actions``
+uniform actions and as many noisy RL-actor actions, per head, so that actions the data never took are not
+scored above the ones it did; with ``("mc_return")`` in the batch (Cal-QL) the out-of-data values are first
+raised to at least the state's Monte-Carlo return, so the penalty never pushes Q below what was achieved.
+
 Optionally a ``feature_network`` (e.g. the encoder's temporal transformer over cached per-step tokens)
 computes ``("viola", "embedding")`` first: the critic loss trains it, the actor loss sees it detached, and
 the next state's features come from the same (online) network without gradient (IBRL has no target
@@ -19,6 +29,7 @@ encoder).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -66,6 +77,8 @@ class IBRLLoss(TD3Loss):
         soft_beta: temperature of ``"ibrl_soft"`` (IBRL 10).
         feature_network: optional TensorDictModule writing ``("viola", "embedding")`` from stored features,
             applied to the root (with gradient) and to ``"next"`` (without).
+        cql_alpha: weight of the conservative critic term (0: off, IBRL as published).
+        cql_actions: uniform actions per state in that term (and as many RL-actor actions).
 
     Input keys (flat batch [B]): ``("viola", "embedding")`` (or the feature network's inputs), ``action``,
     ``("next", "viola", "embedding")``, ``("next", "reward")`` (the n-step return), ``("next", "done")``,
@@ -80,10 +93,11 @@ class IBRLLoss(TD3Loss):
 
         bc_action: NestedKey = "bc_action"
         steps_to_next_obs: NestedKey = "steps_to_next_obs"
+        mc_return: NestedKey = "mc_return"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = [*TD3Loss.out_keys, "bc_chosen_frac"]
+    out_keys = [*TD3Loss.out_keys, "bc_chosen_frac", "cql_penalty"]
 
     def __init__(
         self,
@@ -100,7 +114,11 @@ class IBRLLoss(TD3Loss):
         bootstrap: Literal["ibrl", "ibrl_soft", "td3"] = "ibrl",
         soft_beta: float = 10.0,
         feature_network: TensorDictModuleBase | None = None,
+        cql_alpha: float = 0.0,
+        cql_actions: int = 4,
     ) -> None:
+        if cql_alpha < 0 or cql_actions < 1:
+            raise ValueError(f"need cql_alpha >= 0 and cql_actions >= 1, got {cql_alpha!r}, {cql_actions!r}")
         if bootstrap not in ("ibrl", "ibrl_soft", "td3"):
             raise ValueError(f"bootstrap must be 'ibrl', 'ibrl_soft' or 'td3', got {bootstrap!r}")
         if bootstrap != "td3" and bc_proposal is None:
@@ -114,6 +132,10 @@ class IBRLLoss(TD3Loss):
         self.bc_proposal = bc_proposal
         self.feature_network = feature_network
         self.bootstrap, self.soft_beta = bootstrap, soft_beta
+        self.residual = self.tensor_keys.bc_action in actor_network.in_keys
+        self.cql_alpha, self.cql_actions = float(cql_alpha), int(cql_actions)
+        if self.residual and bc_proposal is None:
+            raise ValueError("a residual actor (it reads `bc_action`) needs the bc_proposal module")
 
     def _noisy(self, action: torch.Tensor) -> torch.Tensor:
         noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
@@ -139,8 +161,18 @@ class IBRLLoss(TD3Loss):
             td.set("next", self.feature_network(td.get("next").copy()))
         return td
 
+    @torch.no_grad()
+    def _with_bc_action(self, td: TensorDictBase) -> TensorDictBase:
+        """``td`` with the BC proposal (a fresh draw, clamped to the bounds) at ``bc_action``."""
+        td = self.bc_proposal(td)
+        key = self.tensor_keys.bc_action
+        td.set(key, td.get(key).clamp(self.min_action, self.max_action))
+        return td
+
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         td = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        if self.residual:
+            td = self._with_bc_action(td)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             td = self.actor_network(td)
         td.set(self.tensor_keys.action, self._noisy(td.get(self.tensor_keys.action)))
@@ -153,21 +185,48 @@ class IBRLLoss(TD3Loss):
     def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """(V(s') (B,), chose_bc (B,) bool): min-head target Q of the bootstrap action chosen at s'."""
         next_td = step_mdp(tensordict, keep_other=False).select(*self.actor_network.in_keys, strict=False)
+        il_td = None
+        if self.residual or self.bootstrap != "td3":
+            # one draw of a_IL(s'): the IBRL candidate, and the base that a residual actor corrects
+            il_td = self._with_bc_action(next_td.copy())
+            if self.residual:
+                next_td.set(self.tensor_keys.bc_action, il_td.get(self.tensor_keys.bc_action))
         with self.target_actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             rl_td = self.actor_network(next_td.copy())
         rl_td.set(self.tensor_keys.action, self._noisy(rl_td.get(self.tensor_keys.action)))
         v_rl = self._q_all(rl_td, self.target_qvalue_network_params).min(0).values
         if self.bootstrap == "td3":
             return v_rl, torch.zeros_like(v_rl, dtype=torch.bool)
-        il_td = self.bc_proposal(next_td.copy())
-        il_td.set(
-            self.tensor_keys.action,
-            il_td.get(self.tensor_keys.bc_action).clamp(self.min_action, self.max_action),
-        )
+        il_td.set(self.tensor_keys.action, il_td.get(self.tensor_keys.bc_action))
         v_il = self._q_all(il_td, self.target_qvalue_network_params).min(0).values
         scores = torch.stack([v_il, v_rl])  # (2, B): index 0 = IL proposal
         idx = ibrl_select(scores, None if self.bootstrap == "ibrl" else self.soft_beta)
         return scores.gather(0, idx[None]).squeeze(0), idx == 0
+
+    def cql_penalty(self, td: TensorDictBase, q_data: torch.Tensor) -> torch.Tensor:
+        """(B,) conservative term, summed over heads: ``logmeanexp_j Q(s, a_j) - Q(s, a_data)`` over
+        ``cql_actions`` uniform actions and as many noisy actions of the current RL actor (no gradient to the
+        actor); the out-of-data Q values are raised to at least ``mc_return`` where the batch has it."""
+        n, batch = self.cql_actions, td.batch_size
+        obs = td.select(*self.actor_network.in_keys, strict=False)
+        with torch.no_grad():
+            pol = obs.detach().expand(n, *batch).clone()
+            if self.residual:
+                pol = self._with_bc_action(pol)
+            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                pol = self.actor_network(pol)
+            a_pol = self._noisy(pol.get(self.tensor_keys.action))
+        a_data = td.get(self.tensor_keys.action)
+        a_rand = torch.rand(n, *a_data.shape, device=a_data.device) * (self.max_action - self.min_action)
+        actions = torch.cat([a_rand + self.min_action, a_pol])  # (2n, B, A)
+        ood = td.select(*self.qvalue_network.in_keys, strict=False).expand(2 * n, *batch).clone()
+        ood.set(self.tensor_keys.action, actions)
+        q_ood = self._q_all(ood, self.qvalue_network_params)  # (heads, 2n, B)
+        mc = td.get(self.tensor_keys.mc_return, None)
+        if mc is not None:  # Cal-QL: never push a value below the return that was achieved from the state
+            q_ood = torch.maximum(q_ood, mc.reshape(1, 1, -1).to(q_ood.dtype))
+        soft_max = torch.logsumexp(q_ood, dim=1) - math.log(2 * n)  # (heads, B)
+        return (soft_max - q_data).sum(0)
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         weights = self._maybe_get_priority_weight(tensordict)
@@ -177,12 +236,18 @@ class IBRLLoss(TD3Loss):
         current = self._q_all(td, self.qvalue_network_params)
         target = self.value_estimator.value_estimate(td).squeeze(-1)
         loss = distance_loss(current, target.expand_as(current), loss_function=self.loss_function).sum(0)
+        cql = torch.zeros((), device=current.device)
+        if self.cql_alpha > 0:
+            penalty = self.cql_penalty(td, current)
+            loss = loss + self.cql_alpha * penalty
+            cql = penalty.detach().mean()
         metadata = {
             "td_error": (current - target).pow(2).detach(),
             "next_state_value": next_value.detach(),
             "pred_value": current.detach(),
             "target_value": target.detach(),
             "bc_chosen_frac": chose_bc.float().mean(),
+            "cql_penalty": cql,
         }
         loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
         self._clear_weakrefs(tensordict, *_PARAMS)
@@ -204,11 +269,16 @@ class IBRLLoss(TD3Loss):
     @property
     def in_keys(self) -> list[NestedKey]:
         keys = set(super().in_keys) | {self.tensor_keys.steps_to_next_obs}
+        if self.cql_alpha > 0:
+            keys.add(self.tensor_keys.mc_return)
         if self.feature_network is not None:
             keys |= set(self.feature_network.in_keys) | {
                 ("next", *_tup(k)) for k in self.feature_network.in_keys
             }
             keys -= {EMBEDDING_KEY, ("next", *EMBEDDING_KEY)}
+        if self.residual:  # the loss draws the BC proposal itself
+            bc = _tup(self.tensor_keys.bc_action)
+            keys -= {self.tensor_keys.bc_action, bc, ("next", *bc)}
         return list(keys)
 
     @in_keys.setter
