@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from viola_rl.evaluation import parallel
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, method_label, model_record, summarize
@@ -162,3 +163,35 @@ def test_sigkill_and_resume_with_two_workers(tmp_path):
     episodes = [r["episode"] for r in ResultsFile(res).episodes]
     assert sorted(episodes) == list(range(6))
     assert np.all([r["length"] == 4 for r in ResultsFile(res).episodes])
+
+
+def test_env_workers_propose_the_boxes_the_agent_would_and_the_policy_process_then_proposes_none(
+    tmp_path, monkeypatch
+):
+    agent = make_agent(None, tmp_path)
+    module, k = parallel.worker_proposals(agent)
+    assert module is agent.get_proposal_module() and k == agent.policy_config.num_proposals
+    scenes = parallel._scenes("sorting", "canonical", [0], 1)
+    env = parallel._env_fn("sorting", "canonical", agent.policy_config.image_size, 10, scenes, module, k)()
+    try:
+        td = env.reset()
+        for _ in range(2):  # after the reset and after a step
+            assert td["proposals"].shape == (k, 4) and "proposals" in env.observation_spec.keys()
+            own = agent._proposals_for(td["agentview_image"][None])[0]
+            assert torch.equal(td["proposals"], own)
+            td = env.rand_step(td)["next"]
+        from torchrl.envs.utils import check_env_specs
+
+        check_env_specs(env)  # the declared proposal specs match what the transform writes
+    finally:
+        env.close()
+    calls = []
+    own_proposals = agent._proposals_for
+    monkeypatch.setattr(agent, "_proposals_for", lambda img: calls.append(len(img)) or own_proposals(img))
+    kw = dict(num_workers=1, horizon=HORIZON)
+    evaluate_parallel(agent, "sorting", ["canonical"], [0], 1, results_path=tmp_path / "a.jsonl",
+                      proposals_in_workers=True, **kw)  # fmt: skip
+    assert calls == []
+    evaluate_parallel(agent, "sorting", ["canonical"], [0], 1, results_path=tmp_path / "b.jsonl", **kw)
+    assert len(calls) == HORIZON  # one batch per policy step, in this process
+    assert parallel.worker_proposals(parallel.RandomPolicy(4)) is None

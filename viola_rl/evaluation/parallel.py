@@ -279,7 +279,7 @@ class _Worker:
 
 
 def _obs(td: TensorDictBase) -> TensorDictBase:
-    return td.select(*OBS_KEYS).clone()
+    return td.select(*OBS_KEYS, "proposals", strict=False).clone()
 
 
 def run_episodes(
@@ -405,7 +405,27 @@ def _scenes(task: str, variant: str, runs: Sequence[int], episodes: int | Sequen
     ]
 
 
-def _env_fn(task: str, variant: str, image_size: int, horizon: int, queue: list[EpisodeSpec]) -> Callable:
+def _env_with_proposals(make: Callable, proposal_module: torch.nn.Module, k: int) -> Any:
+    """``make()`` with :class:`viola_rl.envs.ProposalTransform` running ``proposal_module`` on every frame."""
+    from torchrl.envs import TransformedEnv
+
+    from viola_rl.envs import ProposalTransform
+
+    torch.set_num_threads(1)
+    return TransformedEnv(make(), ProposalTransform(proposal_module, k))
+
+
+def _env_fn(
+    task: str,
+    variant: str,
+    image_size: int,
+    horizon: int,
+    queue: list[EpisodeSpec],
+    proposal_module: torch.nn.Module | None = None,
+    num_proposals: int | None = None,
+) -> Callable:
+    """The worker's env factory; with ``proposal_module`` the worker also proposes the boxes of every frame (so
+    the proposal network runs in the env workers, one frame each, instead of in the policy's process)."""
     from viola_envs.initial_states import InitialStates
     from viola_rl.envs import make_env
 
@@ -416,10 +436,26 @@ def _env_fn(task: str, variant: str, image_size: int, horizon: int, queue: list[
         np.array([[s.episode_index for s in queue]], dtype=np.int64),
         np.zeros((1, len(queue)), dtype=np.int64),
     )
-    return functools.partial(
+    make = functools.partial(
         make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
         horizon=horizon,
     )  # fmt: skip
+    if proposal_module is None:
+        return make
+    if num_proposals is None:
+        raise ValueError("_env_fn: proposal_module needs num_proposals (K)")
+    return functools.partial(_env_with_proposals, make, proposal_module, int(num_proposals))
+
+
+def worker_proposals(agent: Any) -> tuple[torch.nn.Module, int] | None:
+    """(proposal module, K) for the env workers to run, or None when ``agent`` reads no proposals.
+
+    The module is the agent's own (``get_proposal_module()``: the shipped RPN on upsampled frames unless the
+    agent was given another), so the boxes are the ones the agent would propose itself."""
+    base = getattr(agent, "bc", agent)
+    if not getattr(base, "uses_proposals", False) or not hasattr(base, "get_proposal_module"):
+        return None
+    return base.get_proposal_module(), int(base.policy_config.num_proposals)
 
 
 def task_horizon(task: str, variant: str) -> int:
@@ -446,13 +482,18 @@ def evaluate_parallel(
     video_dir: str | os.PathLike | None = None,
     video_episodes: Sequence[int] = (),
     progress_bar: bool = False,
+    proposals_in_workers: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (a :class:`viola_rl.VIOLA`) on the stored scenes; resumable (see the module doc).
 
     ``episodes``: the first N scenes of each run, or explicit scene ids. ``horizon``: policy steps (default:
     TASKS.md's per variant). ``video_episodes``: scene ids whose agentview frames go to
-    ``video_dir/<task>_<variant>_run<r>_ep<e>.mp4``. Returns :func:`summarize` of the whole results file,
-    plus ``timing`` per variant for what this call ran.
+    ``video_dir/<task>_<variant>_run<r>_ep<e>.mp4``. ``proposals_in_workers``: a policy that reads object
+    proposals gets them from its own proposal module run inside each env worker (see :func:`worker_proposals`)
+    rather than in this process between env steps. Off by default: on the 2-core machine it changed nothing
+    (21.5 against 21.3 env steps/s, ``results/eval_throughput.md``: the env workers already fill both cores),
+    and it moves the proposal network off the policy's device. Returns :func:`summarize` of the whole results file, plus
+    ``timing`` per variant for what this call ran.
     """
     from tqdm.auto import tqdm
 
@@ -469,7 +510,11 @@ def evaluate_parallel(
             continue
         h = task_horizon(task, variant) if horizon is None else int(horizon)
         queues = _deal(todo, num_workers)
-        fns = [_env_fn(task, variant, agent.policy_config.image_size, h + WARMUP_STEPS, q) for q in queues]
+        props = worker_proposals(agent) if proposals_in_workers else None
+        fns = [
+            _env_fn(task, variant, agent.policy_config.image_size, h + WARMUP_STEPS, q, *(props or ()))
+            for q in queues
+        ]
         torch.manual_seed(seed + 1000 * list(variants).index(variant) + len(done))
 
         def on_episode(spec: EpisodeSpec, rec: dict, variant: str = variant, h: int = h) -> None:
