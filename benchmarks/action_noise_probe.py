@@ -43,12 +43,10 @@ class NoisyActions:
 
 
 def _successes(path: Path, scenes: set[int]) -> dict[int, bool]:
-    out = {}
-    for line in path.read_text().splitlines()[1:]:  # line 0 is the header
-        ep = json.loads(line)
-        if ep.get("episode") in scenes and ep.get("run", 0) == 0:
-            out[int(ep["episode"])] = bool(ep["success"])
-    return out
+    from viola_rl.evaluation.parallel import ResultsFile
+
+    return {int(e["episode"]): bool(e["success"]) for e in ResultsFile(path).episodes
+            if e["episode"] in scenes and e["run"] == 0}  # fmt: skip
 
 
 def main() -> None:

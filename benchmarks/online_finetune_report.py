@@ -71,8 +71,9 @@ def _write(path: Path, text: str) -> None:
 
 
 def _episodes(path: Path) -> list[dict]:
-    lines = path.read_text().splitlines()[1:]  # line 0: the header
-    return [e for e in map(json.loads, filter(None, lines)) if e.get("type") == "episode"]
+    from viola_rl.evaluation.parallel import ResultsFile
+
+    return ResultsFile(path).episodes
 
 
 def _rate(episodes: list[dict]) -> dict:

@@ -42,6 +42,7 @@ Rendering dominates the step time on CPU: use ``camera_obs=False`` where images 
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -353,8 +354,6 @@ class ProposalTransform(ModuleTransform):
         boxes_key: str = "proposals",
         scores_key: str = "proposal_scores",
     ) -> None:
-        import functools
-
         if int(k) < 1:
             raise ValueError(f"ProposalTransform needs k >= 1 proposals, got {k!r}")
         super().__init__(

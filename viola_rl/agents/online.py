@@ -581,11 +581,9 @@ class OnlineFinetuner:
         if self.config.method == "ibrl":
             batch = self.replay.sample()
             out = self.loss(batch)
-            metrics = {
-                k: float(out[k].detach().mean())
-                for k in ("loss_qvalue", "loss_actor", "bc_chosen_frac", "cql_penalty")
-                if k != "cql_penalty" or self.config.cql_alpha > 0
-            }
+            keys = ("loss_qvalue", "loss_actor", "bc_chosen_frac")
+            keys += ("cql_penalty",) if self.config.cql_alpha > 0 else ()
+            metrics = {k: float(out[k].detach().mean()) for k in keys}
             actor_loss = out["loss_actor"]
             if self.config.actor_bc_alpha is not None:
                 actor_loss, metrics["actor_bc_mse"] = self._td3_bc_actor_loss(actor_loss)
@@ -612,9 +610,8 @@ class OnlineFinetuner:
             raise NotImplementedError(f"{who} reads stored embeddings (finetune_encoder=False)")
         demo = self.demo_buffer.sample()
         emb = demo.get(EMBEDDING_KEY)
-        if self.loss.residual:  # the corrected draw of the BC policy
-            with torch.no_grad():
-                base = self.bc_proposal(demo.select(EMBEDDING_KEY)).get("bc_action").clamp(-1, 1)
+        if self.loss.residual:  # the corrected draw of the BC policy (drawn the way the loss draws it)
+            base = self.loss._with_bc_action(demo.select(EMBEDDING_KEY)).get(self.loss.tensor_keys.bc_action)
             pred = self.actor.module(emb, base)
         else:
             pred = self.actor.module(emb)

@@ -411,7 +411,6 @@ def _env_with_proposals(make: Callable, proposal_module: torch.nn.Module, k: int
 
     from viola_rl.envs import ProposalTransform
 
-    torch.set_num_threads(1)
     return TransformedEnv(make(), ProposalTransform(proposal_module, k))
 
 
@@ -492,8 +491,8 @@ def evaluate_parallel(
     proposals gets them from its own proposal module run inside each env worker (see :func:`worker_proposals`)
     rather than in this process between env steps. Off by default: on the 2-core machine it changed nothing
     (21.5 against 21.3 env steps/s, ``results/eval_throughput.md``: the env workers already fill both cores),
-    and it moves the proposal network off the policy's device. Returns :func:`summarize` of the whole results file, plus
-    ``timing`` per variant for what this call ran.
+    and it moves the proposal network off the policy's device. Returns :func:`summarize` of the whole results
+    file, plus ``timing`` per variant for what this call ran.
     """
     from tqdm.auto import tqdm
 
@@ -503,6 +502,7 @@ def evaluate_parallel(
     done = results.done()
     wanted = set(video_episodes)
     timing: dict[str, dict] = {}
+    props = worker_proposals(agent) if proposals_in_workers else None
     for variant in variants:
         todo = [s for s in _scenes(task, variant, runs, episodes) if (variant, s.run, s.episode) not in done]
         if not todo:
@@ -510,7 +510,6 @@ def evaluate_parallel(
             continue
         h = task_horizon(task, variant) if horizon is None else int(horizon)
         queues = _deal(todo, num_workers)
-        props = worker_proposals(agent) if proposals_in_workers else None
         fns = [
             _env_fn(task, variant, agent.policy_config.image_size, h + WARMUP_STEPS, q, *(props or ()))
             for q in queues
