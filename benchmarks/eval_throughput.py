@@ -1,17 +1,20 @@
 """Evaluation throughput: env steps/s of the parallel evaluator with policy inference vs. env-only.
 
-    MUJOCO_GL=egl python benchmarks/eval_throughput.py --workers 2 --episodes 4 --horizon 40
+    MUJOCO_GL=egl python benchmarks/eval_throughput.py --workers 2 --episodes 8 --horizon 100
 
 Every case runs the same loop (:func:`viola_rl.evaluation.parallel.run_episodes`: ParallelEnv workers, the
 paper's warm-up, per-worker resets) on the same stored Sorting scenes. "Env only" replaces the policy by uniform
-random actions (no inference). The policy cases query an untrained VIOLA of the ``cpu`` preset's size (64 px,
-K=10, history 5), batched over the workers, with the proposals it acts with everywhere else
-(``VIOLA.get_proposal_module()``: the shipped sim RPN on frames upsampled to its 128 px training size):
-once computed in the policy process (``evaluate_parallel``'s default) and once inside the env workers
-(``proposals_in_workers=True``, :class:`viola_rl.envs.ProposalTransform`). Until 2026-12-14 this benchmark used a bare RPN on the
-64 px frames, which costs less than the upsampled path that evaluation runs. Steps/s counts every env step
-(warm-up included) over the loop time; env construction is excluded and reported separately. Writes
-``results/eval_throughput.json`` and ``.md``.
+random actions (no inference): the render-bound limit. The policy cases query an untrained VIOLA of the ``cpu``
+preset's size (64 px, K=10, history 5; an untrained policy never succeeds, so every case plays the same number
+of steps), batched over the workers, with the proposals it acts with everywhere else
+(``VIOLA.get_proposal_module()``: the shipped sim RPN on frames upsampled to its 128 px training size).
+
+Cases: ``evaluate_parallel``'s defaults (the parent blocks on the worker pipes, the policy uses every core);
+one inference thread; the proposal network inside the env workers (``proposals_in_workers=True``); and the
+evaluator as it was until 2026-12-14 (TorchRL's shared-memory buffers, whose parent busy-polls the workers,
+and one inference thread), with the env-only rate under that same busy-polling parent. Steps/s counts every
+env step (warm-up included) over the loop time; env construction is excluded. The policy column is the mean
+wall time of one batched ``predict`` call inside the loop. Writes ``results/eval_throughput.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -32,7 +35,16 @@ log = logging.getLogger("eval_throughput")
 
 
 def _case(
-    policy, task: str, variant: str, workers: int, episodes: int, horizon: int, size: int, props=None
+    policy,
+    task: str,
+    variant: str,
+    workers: int,
+    episodes: int,
+    horizon: int,
+    size: int,
+    props=None,
+    threads: int | None = None,
+    spin_wait: bool | None = None,
 ) -> dict:
     from viola_rl.evaluation.parallel import WARMUP_STEPS, _deal, _env_fn, _scenes, run_episodes
 
@@ -40,9 +52,28 @@ def _case(
     queues = _deal(specs, workers)
     fns = [_env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ())) for q in queues]
     records: list[dict] = []
-    timing = run_episodes(policy, fns, queues, horizon=horizon, on_episode=lambda s, r: records.append(r))
+    timed = _Timed(policy)
+    used_threads = torch.get_num_threads() if threads is None else threads
+    timing = run_episodes(timed, fns, queues, horizon=horizon, on_episode=lambda s, r: records.append(r),
+                          inference_threads=threads, spin_wait=spin_wait)  # fmt: skip
     timing["episodes"] = len(records)
+    timing["policy_ms_per_batched_step"] = 1000 * timed.seconds / max(timed.calls, 1)
+    timing["inference_threads"] = used_threads
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in timing.items()}
+
+
+class _Timed:
+    """Wraps a policy's ``predict`` to time it (one batched call per env step of the workers)."""
+
+    def __init__(self, policy) -> None:
+        self.policy, self.seconds, self.calls = policy, 0.0, 0
+
+    def predict(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = self.policy.predict(*args, **kwargs)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return out
 
 
 def main() -> None:
@@ -65,22 +96,34 @@ def main() -> None:
     agent.get_proposal_module()  # what evaluation proposes with (shipped RPN, upsampled frames)
     size = agent.policy_config.image_size
     load0 = os.getloadavg()
-    env_only = _case(RandomPolicy(agent.policy_config.action_dim), args.task, args.variant, args.workers,
-                     args.episodes, args.horizon, size)  # fmt: skip
-    # what evaluate_parallel does by default: proposals in the policy process
-    with_policy = _case(agent, args.task, args.variant, args.workers, args.episodes, args.horizon, size)
-    # evaluate_parallel(proposals_in_workers=True): the proposal network runs in the env workers
-    in_workers = _case(agent, args.task, args.variant, args.workers, args.episodes, args.horizon, size,
-                       worker_proposals(agent))  # fmt: skip
-    ratio = with_policy["steps_per_s"] / env_only["steps_per_s"]
+    rand = RandomPolicy(agent.policy_config.action_dim)
+    cases = {  # name: (policy, label, extra _case kwargs)
+        "env_only": (rand, "env only (random actions)", {}),
+        "env_only_spin_wait": (rand, "env only, TorchRL's spin-waiting parent (use_buffers=True)", {"spin_wait": True}),
+        "viola": (agent, f"VIOLA ({args.preset} size): evaluate_parallel's defaults", {}),
+        "viola_1_thread": (agent, "VIOLA, 1 inference thread", {"threads": 1}),
+        "viola_proposals_in_workers": (agent, "VIOLA, proposals in the env workers", {"props": worker_proposals(agent)}),
+        "viola_before": (agent, "VIOLA, as evaluated until 2026-12-14 (spin-wait, 1 thread)",
+                         {"spin_wait": True, "threads": 1}),
+    }  # fmt: skip
+    threads0 = torch.get_num_threads()
+    measured = {}
+    for name, (policy, _label, kw) in cases.items():
+        torch.set_num_threads(threads0)  # run_episodes sets the process's threads; start each case equal
+        measured[name] = _case(policy, args.task, args.variant, args.workers, args.episodes, args.horizon, size,
+                               **kw)  # fmt: skip
+        log.info("%s: %.2f env steps/s", name, measured[name]["steps_per_s"])
+    env_rate = measured["env_only"]["steps_per_s"]
+    ratio = measured["viola"]["steps_per_s"] / env_rate
     result = {
         "task": args.task, "variant": args.variant, "workers": args.workers, "episodes": args.episodes,
         "horizon": args.horizon, "image_size": size, "num_proposals": k, "history": agent.policy_config.history,
-        "preset": args.preset, "env_only": env_only, "with_policy": with_policy,
-        "with_policy_proposals_in_workers": in_workers, "ratio": round(ratio, 3),
-        "ratio_proposals_in_workers": round(in_workers["steps_per_s"] / env_only["steps_per_s"], 3),
-        "target_ratio": 0.8, "meets_target": ratio >= 0.8,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": torch.get_num_threads(),
+        "preset": args.preset, "cases": measured, "labels": {n: c[1] for n, c in cases.items()},
+        "ratio": round(ratio, 3), "target_ratio": 0.8, "meets_target": ratio >= 0.8,
+        "ratio_before_vs_spin_env_only": round(
+            measured["viola_before"]["steps_per_s"] / measured["env_only_spin_wait"]["steps_per_s"], 3),
+        "speedup_vs_before": round(measured["viola"]["steps_per_s"] / measured["viola_before"]["steps_per_s"], 3),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": threads0,
                     "loadavg_start": load0, "loadavg_end": os.getloadavg()},
         "note": args.note or "CPU shared with other processes; see loadavg",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -93,16 +136,16 @@ def main() -> None:
     md = [
         f"# Evaluation throughput ({args.task}/{args.variant}, {args.workers} workers, {size} px)",
         "",
-        "| case | env steps | seconds | env steps/s | env build s |",
-        "|---|---:|---:|---:|---:|",
-        *[f"| {name} | {c['env_steps']} | {c['seconds']} | {c['steps_per_s']} | {c['build_s']} |"
-          for name, c in (("env only (random actions)", env_only),
-                          (f"VIOLA ({args.preset} size), proposals in the policy process (default)", with_policy),
-                          (f"VIOLA ({args.preset} size), proposals in the env workers", in_workers))],
+        "| case | env steps | seconds | env steps/s | policy ms / batched step | threads |",
+        "|---|---:|---:|---:|---:|---:|",
+        *[f"| {cases[n][1]} | {c['env_steps']} | {c['seconds']} | {c['steps_per_s']} | "
+          f"{c['policy_ms_per_batched_step'] if cases[n][0] is agent else '-'} | {c['inference_threads']} |"
+          for n, c in measured.items()],
         "",
-        f"Ratio with policy (default evaluator) / env only: **{ratio:.2f}** (target >= 0.80: "
-        f"{'met' if ratio >= 0.8 else 'NOT met'}); with the proposals in the env workers: "
-        f"{result['ratio_proposals_in_workers']:.2f}.",
+        f"Ratio with policy (evaluate_parallel's defaults) / env only: **{ratio:.2f}** (target >= 0.80: "
+        f"{'met' if ratio >= 0.8 else 'NOT met'}). Against the evaluator as it was before this change: "
+        f"{result['speedup_vs_before']:.2f}x the env steps/s (its own ratio against its own env-only rate: "
+        f"{result['ratio_before_vs_spin_env_only']:.2f}).",
         f"Machine: {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
         f"({result['note']}).",
         "",
@@ -112,8 +155,8 @@ def main() -> None:
     tmp = out.with_name(f".{out.name}.md.tmp")
     tmp.write_text("\n".join(md) + "\n")
     os.replace(tmp, out.with_suffix(".md"))
-    log.info("env only %.2f steps/s, with policy %.2f steps/s, ratio %.2f", env_only["steps_per_s"],
-             with_policy["steps_per_s"], ratio)  # fmt: skip
+    log.info("env only %.2f steps/s, with policy %.2f steps/s, ratio %.2f", env_rate,
+             measured["viola"]["steps_per_s"], ratio)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -62,7 +62,7 @@ def test_two_level_rpn_proposes_small_boxes_and_trains_both_levels(tmp_path):
     model = SimRPN(width=16, channels=32, anchor_sizes=(16, 32), fine_anchor_sizes=(4, 8)).configure(k=10)
     model.eval()
     x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
-    image_list, feats = model._features(x)
+    image_list, feats, _ = model._features(x)
     assert [tuple(f.shape[-2:]) for f in feats.values()] == [(16, 16), (8, 8)]  # strides 4 and 8
     boxes, scores = model(x)
     assert boxes.shape == (2, 10, 4) and scores.shape == (2, 10)
@@ -93,7 +93,7 @@ def test_cached_anchors_match_the_generator_across_batch_sizes():
     torch.manual_seed(3)
     model = SimRPN(width=8, channels=16, anchor_sizes=(16, 32), fine_anchor_sizes=(4, 8)).eval()
     x = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
-    image_list, feats = model._features(x)
+    image_list, feats, _ = model._features(x)
     feats = list(feats.values())
     cached = model._anchors(image_list, feats)
     direct = model.rpn.anchor_generator(ImageList(image_list.tensors, image_list.image_sizes), feats)

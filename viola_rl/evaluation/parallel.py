@@ -256,16 +256,28 @@ def _deal(specs: Sequence[EpisodeSpec], n: int) -> list[list[EpisodeSpec]]:
     return [list(specs[i::n]) for i in range(min(n, len(specs)))]
 
 
-def _make_batched_env(env_fns: list[Callable], threads: int):
+def spin_wait_default(num_workers: int) -> bool:
+    """Whether ``ParallelEnv`` should use its shared-memory buffers, whose parent process busy-polls the
+    workers' done flags while they step (torchrl >= 0.12; cheaper than a syscall when the parent has a core
+    of its own). With no core to spare the poll competes with the workers it waits for: on the 2-core
+    machine with 2 workers it cut env-only throughput from 49.8 to 34.8 env steps/s
+    (``results/eval_throughput.md``). So: only when there are more CPUs than workers."""
+    return (os.cpu_count() or 1) > num_workers
+
+
+def _make_batched_env(env_fns: list[Callable], threads: int, spin_wait: bool | None = None):
     from torchrl.envs import ParallelEnv, SerialEnv
 
     # metadata_from_workers: the workers' envs report their specs, so the main process builds no extra env
     # (each worker's create_env_fn differs by its scene list, which would otherwise mean one build per worker)
     if len(env_fns) == 1:
         return SerialEnv(1, env_fns)  # (SerialEnv has no metadata_from_workers: one extra build)
+    # use_buffers=False: results come back through the pipes and the parent blocks on them (select) instead of
+    # spinning; the observations are small (two 64-128 px frames), so the copies cost little
+    use_buffers = spin_wait_default(len(env_fns)) if spin_wait is None else spin_wait
     return ParallelEnv(
         len(env_fns), env_fns, num_threads=threads, num_sub_threads=1, mp_start_method="spawn",
-        metadata_from_workers=True,
+        metadata_from_workers=True, use_buffers=use_buffers,
     )  # fmt: skip
 
 
@@ -294,16 +306,22 @@ def run_episodes(
     video_episodes: Callable[[EpisodeSpec], bool] | None = None,
     on_video: Callable[[EpisodeSpec, list[np.ndarray]], None] | None = None,
     progress: Any = None,
-    inference_threads: int = 1,
+    inference_threads: int | None = None,
+    spin_wait: bool | None = None,
 ) -> dict[str, float]:
     """Play every worker's queue of scenes in lock step; ``env_fns[i]`` must build an env whose successive
     resets walk ``queues[i]`` in order. ``on_episode(spec, record)`` is called as each episode ends. Returns
-    timing: env steps (warm-up included), loop seconds (env construction excluded) and steps/s."""
+    timing: env steps (warm-up included), loop seconds (env construction excluded) and steps/s.
+
+    ``inference_threads``: torch threads of this process (default: its current count, i.e. every core). The
+    workers wait while the policy runs, so the policy can use every core: 23 ms per batched VIOLA step with 2
+    threads against 31 ms with 1 on the 2-core machine. Lower it when other jobs share the machine: OpenMP
+    threads that must share a core with other busy processes slow down by an order of magnitude or more.
+    ``spin_wait``: see :func:`spin_wait_default`."""
     t_build = time.perf_counter()
-    env = _make_batched_env(env_fns, inference_threads)
-    # one inference thread by default: with the env workers on the other cores, more OpenMP threads contend
-    # (measured on 2 busy cores: 1.05 s per batched VIOLA step with 2 threads, 0.019 s with 1)
-    torch.set_num_threads(inference_threads)
+    threads = torch.get_num_threads() if inference_threads is None else int(inference_threads)
+    env = _make_batched_env(env_fns, threads, spin_wait)
+    torch.set_num_threads(threads)
     n = len(env_fns)
     workers = [_Worker(list(q)) for q in queues]
     zero = torch.zeros(n, env.action_spec.shape[-1])
@@ -482,6 +500,7 @@ def evaluate_parallel(
     video_episodes: Sequence[int] = (),
     progress_bar: bool = False,
     proposals_in_workers: bool = False,
+    inference_threads: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (a :class:`viola_rl.VIOLA`) on the stored scenes; resumable (see the module doc).
 
@@ -489,9 +508,10 @@ def evaluate_parallel(
     TASKS.md's per variant). ``video_episodes``: scene ids whose agentview frames go to
     ``video_dir/<task>_<variant>_run<r>_ep<e>.mp4``. ``proposals_in_workers``: a policy that reads object
     proposals gets them from its own proposal module run inside each env worker (see :func:`worker_proposals`)
-    rather than in this process between env steps. Off by default: on the 2-core machine it changed nothing
-    (21.5 against 21.3 env steps/s, ``results/eval_throughput.md``: the env workers already fill both cores),
-    and it moves the proposal network off the policy's device. Returns :func:`summarize` of the whole results
+    rather than in this process between env steps. Off by default: on the 2-core machine it was slower
+    (21.8 against 26.5 env steps/s, ``results/eval_throughput.md``: the env workers already fill both cores),
+    and it moves the proposal network off the policy's device. ``inference_threads``: see :func:`run_episodes`.
+    Returns :func:`summarize` of the whole results
     file, plus ``timing`` per variant for what this call ran.
     """
     from tqdm.auto import tqdm
@@ -530,7 +550,7 @@ def evaluate_parallel(
             timing[variant] = run_episodes(
                 agent, fns, queues, horizon=h, on_episode=on_episode, deterministic=deterministic,
                 video_episodes=(lambda s: s.episode in wanted) if video_dir and wanted else None,
-                on_video=on_video, progress=bar,
+                on_video=on_video, progress=bar, inference_threads=inference_threads,
             )  # fmt: skip
         log.info(
             "%s/%s: %.1f env steps/s with %d workers", task, variant, timing[variant]["steps_per_s"], len(fns)
@@ -572,6 +592,10 @@ def _parser() -> argparse.ArgumentParser:
         "--episode-ids", default=None, help="explicit scene ids instead of --episodes, e.g. 0-9,20"
     )
     p.add_argument("--workers", type=int, default=2, help="environment worker processes")
+    p.add_argument(
+        "--inference-threads", type=int, default=None,
+        help="torch threads for the policy (default: all cores; lower it beside other jobs)",
+    )  # fmt: skip
     p.add_argument("--horizon", type=int, default=None, help="policy steps (default: TASKS.md per variant)")
     p.add_argument("--deterministic", action="store_true", help="most probable mode's mean (paper: sampled)")
     p.add_argument("--seed", type=int, default=0, help="seed of the action sampling")
@@ -601,6 +625,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         results_path=results, num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic,
         seed=args.seed, model_path=args.model, method=args.method, video_dir=args.video_dir,
         video_episodes=_ints(args.video_episodes), progress_bar=not args.no_progress,
+        inference_threads=args.inference_threads,
     )  # fmt: skip
     print(f"{summary.get('method', '?')} on {task} ({results}):")
     for variant, s in summary["variants"].items():

@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from viola_rl.modules.fusion import InferenceCopy
 from viola_rl.modules.temporal import TemporalCode
 from viola_rl.modules.tokens import KeypointToken, RegionTokens
 from viola_rl.modules.transformer import TemporalTransformer
@@ -92,6 +93,8 @@ class _CnnRunner(nn.Module):
         self.channels_last, self.autocast = channels_last, autocast
         if channels_last:
             self.trunk.to(memory_format=torch.channels_last)
+        # acting (eval mode, no gradients) runs a copy with BatchNorm folded into the convs: same outputs
+        self._inference = InferenceCopy(channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.shape[-3:] != (3, self.image_size, self.image_size):
@@ -109,8 +112,10 @@ class _CnnRunner(nn.Module):
             if self.autocast
             else contextlib.nullcontext()
         )
+        acting = not self.training and not torch.is_grad_enabled()
+        trunk = self._inference(self.trunk) if acting else self.trunk
         with ctx:
-            feat = self.trunk(x)
+            feat = trunk(x)
         # keep the trunk's memory format: a contiguous (NCHW) gradient arriving at a channels_last bf16 conv
         # makes its backward take a slow path (measured 10x slower on CPU)
         return feat.float().reshape(*lead, *feat.shape[1:])

@@ -20,6 +20,7 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead, concat_box_prediction_layers
 
+from viola_rl.modules.fusion import InferenceCopy
 from viola_rl.proposals.base import ProposalModel, ResizedProposals
 
 logger = logging.getLogger(__name__)
@@ -148,17 +149,34 @@ class SimRPN(ProposalModel):
             nms_thresh=nms_thresh,
         )
 
-    def _features(self, images: torch.Tensor) -> tuple[ImageList, dict[str, torch.Tensor]]:
+    def _nets(self) -> tuple[SmallBackbone, FineLevel | None, nn.Module]:
+        """(backbone, fine level, head): the trained modules, or when proposing (eval mode, no gradients) their
+        :class:`~viola_rl.modules.fusion.InferenceCopy` (BatchNorm folded, channels-last; same boxes)."""
+        if self.training or torch.is_grad_enabled():
+            return self.backbone, self.fine, self.rpn.head
+        parts = nn.ModuleDict({"backbone": self.backbone, "head": self.rpn.head})
+        if self.fine is not None:
+            parts["fine"] = self.fine
+        fast = self.__dict__.setdefault("_inference", InferenceCopy())(parts)
+        return fast["backbone"], fast["fine"] if self.fine is not None else None, fast["head"]
+
+    def _features(self, images: torch.Tensor) -> tuple[ImageList, dict[str, torch.Tensor], nn.Module]:
+        """(image list, feature maps by level, the head to run on them)."""
         x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
         sizes = [tuple(x.shape[-2:])] * x.shape[0]
-        if self.fine is None:
-            return ImageList(x, sizes), {"0": self.backbone(x)}
-        c4, c8 = self.backbone.forward_levels(x)
-        return ImageList(x, sizes), {"0": self.fine(c4, c8), "1": c8}
+        backbone, fine, head = self._nets()
+        if backbone is not self.backbone:
+            x_in = x.contiguous(memory_format=torch.channels_last)
+        else:
+            x_in = x
+        if fine is None:
+            return ImageList(x, sizes), {"0": backbone(x_in)}, head
+        c4, c8 = backbone.forward_levels(x_in)
+        return ImageList(x, sizes), {"0": fine(c4, c8), "1": c8}, head
 
     def losses(self, images: torch.Tensor, targets: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         """Training losses (objectness + box regression) for uint8 images and per-image ``{"boxes": (n, 4)}``."""
-        image_list, feats = self._features(images)
+        image_list, feats, _ = self._features(images)
         _, losses = self.rpn(image_list, feats, targets)
         return losses
 
@@ -185,9 +203,9 @@ class SimRPN(ProposalModel):
         torchvision's ``RegionProposalNetwork.forward`` returns boxes without scores, so the same pieces are
         called here in the same order (head, anchors, decode, ``filter_proposals``).
         """
-        image_list, feats = self._features(images)
+        image_list, feats, head = self._features(images)
         rpn = self.rpn
-        objectness, deltas = rpn.head(list(feats.values()))
+        objectness, deltas = head(list(feats.values()))
         anchors = self._anchors(image_list, list(feats.values()))
         num_per_level = [o[0].numel() for o in objectness]
         objectness, deltas = concat_box_prediction_layers(objectness, deltas)
