@@ -1,6 +1,6 @@
 """Evaluation throughput: env steps/s of the parallel evaluator with policy inference vs. env-only.
 
-    MUJOCO_GL=egl python benchmarks/eval_throughput.py --workers 2 --episodes 8 --horizon 100
+    MUJOCO_GL=egl python benchmarks/eval_throughput.py --workers 2 --episodes 8 --horizon 100 --repeats 2
 
 Every case runs the same loop (:func:`viola_rl.evaluation.parallel.run_episodes`: ParallelEnv workers, the
 paper's warm-up, per-worker resets) on the same stored Sorting scenes. "Env only" replaces the policy by uniform
@@ -83,6 +83,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--horizon", type=int, default=40)
+    p.add_argument("--repeats", type=int, default=2, help="rounds over all cases, in alternating order")
     p.add_argument("--preset", default="cpu", help="agent preset whose model sizes are benchmarked")
     p.add_argument("--out", default="results/eval_throughput")
     p.add_argument("--note", default="", help="free text stored with the results (e.g. machine load)")
@@ -107,12 +108,23 @@ def main() -> None:
                          {"spin_wait": True, "threads": 1}),
     }  # fmt: skip
     threads0 = torch.get_num_threads()
+    rounds: dict[str, list[dict]] = {name: [] for name in cases}
+    for r in range(args.repeats):  # alternate the order: the first cases of a process run measurably slower
+        for name in list(cases) if r % 2 == 0 else list(cases)[::-1]:
+            policy, _label, kw = cases[name]
+            torch.set_num_threads(threads0)  # run_episodes sets the process's threads; start each case equal
+            rounds[name].append(_case(policy, args.task, args.variant, args.workers, args.episodes, args.horizon,
+                                      size, **kw))  # fmt: skip
+            log.info("round %d %s: %.2f env steps/s", r, name, rounds[name][-1]["steps_per_s"])
     measured = {}
-    for name, (policy, _label, kw) in cases.items():
-        torch.set_num_threads(threads0)  # run_episodes sets the process's threads; start each case equal
-        measured[name] = _case(policy, args.task, args.variant, args.workers, args.episodes, args.horizon, size,
-                               **kw)  # fmt: skip
-        log.info("%s: %.2f env steps/s", name, measured[name]["steps_per_s"])
+    for name, runs in rounds.items():  # totals over the rounds: steps/s = all steps / all seconds
+        steps, secs = sum(x["env_steps"] for x in runs), sum(x["seconds"] for x in runs)
+        policy_ms = sum(x["policy_ms_per_batched_step"] for x in runs) / len(runs)
+        measured[name] = {
+            "env_steps": steps, "seconds": round(secs, 3), "steps_per_s": round(steps / secs, 3),
+            "policy_ms_per_batched_step": round(policy_ms, 3), "inference_threads": runs[0]["inference_threads"],
+            "steps_per_s_per_round": [x["steps_per_s"] for x in runs],
+        }  # fmt: skip
     env_rate = measured["env_only"]["steps_per_s"]
     ratio = measured["viola"]["steps_per_s"] / env_rate
     result = {
@@ -136,9 +148,10 @@ def main() -> None:
     md = [
         f"# Evaluation throughput ({args.task}/{args.variant}, {args.workers} workers, {size} px)",
         "",
-        "| case | env steps | seconds | env steps/s | policy ms / batched step | threads |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| case | env steps | seconds | env steps/s | per round | policy ms / batched step | threads |",
+        "|---|---:|---:|---:|---|---:|---:|",
         *[f"| {cases[n][1]} | {c['env_steps']} | {c['seconds']} | {c['steps_per_s']} | "
+          f"{' / '.join(f'{v:.1f}' for v in c['steps_per_s_per_round'])} | "
           f"{c['policy_ms_per_batched_step'] if cases[n][0] is agent else '-'} | {c['inference_threads']} |"
           for n, c in measured.items()],
         "",
@@ -149,8 +162,10 @@ def main() -> None:
         f"Machine: {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
         f"({result['note']}).",
         "",
+        f"Each case ran {args.repeats} times, the rounds in alternating order; steps/s is over all rounds.",
+        "",
         "Command: `python benchmarks/eval_throughput.py "
-        f"--workers {args.workers} --episodes {args.episodes} --horizon {args.horizon}`",
+        f"--workers {args.workers} --episodes {args.episodes} --horizon {args.horizon} --repeats {args.repeats}`",
     ]  # fmt: skip
     tmp = out.with_name(f".{out.name}.md.tmp")
     tmp.write_text("\n".join(md) + "\n")

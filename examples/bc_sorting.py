@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import torch
 
@@ -32,7 +33,7 @@ from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
-from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, pretrained_proposals
+from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
 
 
 @dataclass
@@ -150,9 +151,15 @@ def main(argv: list[str] | None = None) -> int:
                   noise=args.expert_noise, seed=0)  # fmt: skip
     times["collect_s"] = time.perf_counter() - t0
 
-    # ---- 2. proposals from the shipped sim-pretrained RPN (skips demos that already have them)
+    # ---- 2. proposals from the shipped sim-pretrained RPN (skips demos that already have them). A dataset
+    # proposed by an earlier run keeps the weights it was proposed with (older shipped versions stay in the
+    # package), so a model trained on it is evaluated with the boxes it learned from
     t0 = time.perf_counter()
-    weights = Path(args.rpn_weights) if args.rpn_weights else DEFAULT_WEIGHTS
+    with h5py.File(data, "r") as f:
+        earlier = f["data"].attrs.get("proposal_source")
+    earlier = earlier.decode() if isinstance(earlier, bytes) else earlier
+    earlier_weights = find_sim_rpn_weights(str(earlier)) if earlier is not None else None
+    weights = Path(args.rpn_weights) if args.rpn_weights else (earlier_weights or DEFAULT_WEIGHTS)
     k = cfg.num_proposals
     proposer = pretrained_proposals(cfg.image_size, k, path=weights)  # upsamples frames below 128 px
     propose_dataset(data, proposer, source=sim_rpn_source(weights), k=k, progress=True)

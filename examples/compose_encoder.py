@@ -130,7 +130,10 @@ def make_encoder(args: Args) -> tuple[ObjectCentricEncoder, nn.Module | None]:
         encoder = None
     if encoder is None or encoder.uses_proposals:
         try:  # prefer the shipped sim-pretrained RPN
-            proposals = default_proposal_module(cfg.image_size, cfg.num_proposals)
+            # with a checkpoint: the weights that proposed its training demos
+            proposals = default_proposal_module(
+                cfg.image_size, cfg.num_proposals, args.encoder_checkpoint or None
+            )
         except FileNotFoundError:
             if encoder is not None:
                 raise

@@ -13,7 +13,15 @@ The robosuite tasks themselves live in the ``viola_envs`` package (the repositor
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Any
+
+# Headless rendering by default, set before anything imports MuJoCo: MuJoCo picks its GL backend at import, and
+# ``import torchrl.envs`` already imports it (torchrl's own MuJoCo envs), so viola_envs' own default would come
+# too late whenever TorchRL is imported first (the failure is a GLFW "DISPLAY missing" error, then gladLoadGL).
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 __version__ = "0.1.0"
 

@@ -180,3 +180,54 @@ def test_proprio_norm_off_by_default_and_in_the_paper_preset(dataset, tmp_path):
     agent = make_agent(dataset, tmp_path)
     assert not any(isinstance(m, ProprioNorm) for m in agent.policy.modules())
     assert not get_preset("paper").model.get("proprio_norm", False)
+
+
+def test_acting_proposes_with_the_weights_the_demos_were_proposed_with(tmp_path, caplog, monkeypatch):
+    """A dataset proposed with other sim-RPN weights: the agent records that source, keeps it through save /
+    load (and reads it from the dataset for checkpoints that predate the field), and acts with those weights."""
+    from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, SimRPN, find_sim_rpn_weights, weights_digest
+
+    torch.manual_seed(5)
+    other = tmp_path / "weights" / "older_rpn.pt"
+    other.parent.mkdir()
+    torch.save(SimRPN(width=8, channels=16).state_dict(), other)
+    (other.with_suffix(".json")).write_text('{"model_config": {"width": 8, "channels": 16}}')
+    data = tmp_path / "proposed.hdf5"
+    make_dataset(data)
+    source = f"sim_rpn:{weights_digest(other)}"
+    with h5py.File(data, "a") as f:
+        f["data"].attrs["proposal_source"] = source
+    assert find_sim_rpn_weights(source, [other.parent]) == other
+    assert find_sim_rpn_weights(f"sim_rpn:{weights_digest(DEFAULT_WEIGHTS)}") is not None  # shipped: found
+    assert find_sim_rpn_weights("torchvision:fasterrcnn:0123") is None
+
+    agent = make_agent(data, tmp_path)
+    assert agent.proposal_source == source
+    loaded = VIOLA.load(agent.save(tmp_path / "m.pt"))
+    assert loaded.proposal_source == source
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    payload.pop("proposal_source")  # a checkpoint from before the field: the dataset still names the source
+    torch.save(payload, tmp_path / "old.pt")
+    assert VIOLA.load(tmp_path / "old.pt").proposal_source == source
+
+    import viola_rl.proposals.rpn as rpn_mod
+
+    real = rpn_mod.find_sim_rpn_weights
+    monkeypatch.setattr(
+        rpn_mod, "find_sim_rpn_weights", lambda s, search=(): real(s, [other.parent])
+    )  # shipped
+    module = loaded.get_proposal_module()
+    rpn = module.proposal_model.model if hasattr(module.proposal_model, "model") else module.proposal_model
+    assert rpn.config["width"] == 8  # the older weights, not the shipped default
+    ref = torch.load(other, weights_only=True)
+    assert all(torch.equal(v, ref[k]) for k, v in rpn.state_dict().items())
+    from viola_rl.modules.compose import default_proposal_module
+
+    composed = default_proposal_module(SIZE, K, tmp_path / "m.pt").proposal_model  # encoder composition too
+    assert (composed.model if hasattr(composed, "model") else composed).config["width"] == 8
+
+    unknown = make_agent(data, tmp_path)
+    unknown.proposal_source = "sim_rpn:000000000000"
+    with caplog.at_level("WARNING"):
+        unknown.get_proposal_module()
+    assert "none of the shipped RPN weights" in caplog.text

@@ -3,7 +3,7 @@
 import torch
 from torch import nn
 
-from viola_rl.modules.fusion import InferenceCopy, fold_batchnorm
+from viola_rl.fusion import InferenceCopy, fold_batchnorm
 from viola_rl.modules.trunks import ResNet18Trunk
 from viola_rl.proposals.rpn import SimRPN
 
@@ -42,7 +42,9 @@ def test_inference_copy_follows_weight_changes_and_stays_out_of_the_state_dict()
     assert second is not first
     with torch.no_grad():
         assert torch.allclose(second(x), net(x), atol=1e-5)
-    net.load_state_dict({k: v + 1 for k, v in net.state_dict().items() if v.is_floating_point()}, strict=False)
+    net.load_state_dict(
+        {k: v + 1 for k, v in net.state_dict().items() if v.is_floating_point()}, strict=False
+    )
     with torch.no_grad():
         assert torch.allclose(cache(net)(x), net(x), atol=1e-5)
 

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from viola_rl.proposals.pretrain import build_parser, init_from
+from viola_rl.proposals.pretrain import _zoom, augment, build_parser, init_from
 from viola_rl.proposals.rpn import SimRPN
 
 
@@ -38,3 +38,40 @@ def test_parser_defaults_are_two_level_and_single_level_is_reachable():
     assert args.fine_anchor_sizes and min(args.fine_anchor_sizes) < min(args.anchor_sizes)
     one = build_parser().parse_args(["--fine-anchor-sizes"])
     assert one.fine_anchor_sizes == []
+
+
+def test_zoom_crop_boxes_follow_the_pixels_and_cut_objects_keep_their_visible_part():
+    img = torch.zeros(3, 128, 128, dtype=torch.uint8)
+    img[:, 80:100, 70:90] = 255  # object A, inside the crop below
+    img[:, 60:70, 20:40] = 255  # object B, half cut by the crop's left edge
+    boxes = torch.tensor(
+        [
+            [70.0, 80.0, 90.0, 100.0],
+            [20.0, 60.0, 40.0, 70.0],
+            [0.0, 0.0, 10.0, 10.0],  # out of view
+            [90.0, 100.0, 110.0, 120.0],  # only a 4 x 4 px corner in view (4%): still its visible part
+            [93.5, 30.0, 100.0, 50.0],  # a half-pixel column in view (1 px after the zoom): dropped
+        ]
+    )
+    # crop side 64 (zoom 0.5, r0 = 1) at x0 = 30, y0 = 40: pixels and boxes scale by 2
+    out, kept = _zoom(img, boxes, 0.5, torch.tensor([1.0, 30 / 65, 40 / 65]))
+    assert out.shape == img.shape
+    expected = torch.tensor(
+        [
+            [80.0, 80.0, 120.0, 120.0],  # (70 - 30, 80 - 40, ...) * 2
+            [0.0, 40.0, 20.0, 60.0],  # only x 30..40 of B stays in view
+            [120.0, 120.0, 128.0, 128.0],
+        ]
+    )
+    assert kept.shape == (3, 4) and torch.allclose(kept, expected)
+    assert (
+        out[:, 85:115, 85:115].min() == 255 and out[:, 45:55, 2:18].min() == 255
+    )  # the pixels moved with them
+
+
+def test_zoom_augmentation_off_leaves_the_random_stream_unchanged():
+    imgs = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    boxes = [torch.tensor([[2.0, 2.0, 20.0, 20.0]])] * 3
+    a, ba = augment(imgs, boxes, torch.Generator().manual_seed(1))
+    b, bb = augment(imgs, boxes, torch.Generator().manual_seed(1), zoom=0.0)
+    assert torch.equal(a, b) and all(torch.equal(x, y) for x, y in zip(ba, bb))

@@ -103,3 +103,20 @@ def test_cached_anchors_match_the_generator_across_batch_sizes():
     assert torch.allclose(b3[1], b1[0]) and torch.allclose(s3[1], s1[0])
     b32, _ = model(torch.randint(0, 256, (1, 3, 32, 32), dtype=torch.uint8))  # new frame size: rebuilt
     assert (b32 <= 32).all()
+
+
+def test_the_weights_card_sets_the_proposal_nms_and_older_cards_keep_the_default(tmp_path):
+    from viola_rl.proposals.base import NMS_IOU
+    from viola_rl.proposals.rpn import pretrained_proposals
+
+    torch.manual_seed(0)
+    for name, card, expected in [
+        ("new", {"model_config": {"width": 8, "channels": 16}, "proposal_nms_iou": 0.4}, 0.4),
+        ("old", {"model_config": {"width": 8, "channels": 16}}, NMS_IOU),
+    ]:
+        path = tmp_path / f"{name}.pt"
+        torch.save(SimRPN(width=8, channels=16).state_dict(), path)
+        path.with_suffix(".json").write_text(json.dumps(card))
+        assert load_pretrained_rpn(path).nms_iou == expected
+        small = pretrained_proposals(64, k=5, path=path)  # upsampling wrapper: its own filter uses it too
+        assert small.nms_iou == expected and small.k == 5

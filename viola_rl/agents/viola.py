@@ -13,7 +13,8 @@ Observations for :meth:`VIOLA.predict` are a dict (numpy arrays or torch tensors
 TorchRL env's keys: ``agentview_image`` and ``robot0_eye_in_hand_image`` uint8, either CHW ``(3, H, W)``
 (TorchRL env, datasets) or HWC ``(H, W, 3)`` (robosuite / ``viola_envs``), ``robot0_joint_pos`` (7,),
 ``robot0_gripper_qpos`` (2,), and optionally ``proposals`` (K, 4) XYXY pixels; without ``proposals`` the
-agent runs its proposal module (the shipped sim-pretrained RPN) on the agentview image. A leading batch
+agent runs its proposal module (the shipped sim-pretrained RPN whose weights made the training demos'
+proposals, see :meth:`VIOLA.get_proposal_module`) on the agentview image. A leading batch
 dimension (N environments) is optional on every key. Other keys are ignored.
 
 History: the agent keeps, per environment, the last ``history`` per-step token sets of its encoder, so each
@@ -90,6 +91,12 @@ class PolicyState:
         return 0 if ref is None else int(ref.shape[0])
 
 
+def _attr_str(value: Any) -> str | None:
+    if value is None:
+        return None
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
 def _split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     model_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
@@ -125,6 +132,7 @@ def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
             "joint_dim": int(obs[PROPRIO_KEYS[0]].shape[-1]),
             "gripper_dim": int(obs[PROPRIO_KEYS[1]].shape[-1]),
             "num_proposals": int(obs["proposals"].shape[1]) if "proposals" in obs else None,
+            "proposal_source": _attr_str(f["data"].attrs.get("proposal_source")),
             "task": env_args.get("env_kwargs", {}).get("task"),
         }
 
@@ -138,7 +146,8 @@ class VIOLA:
         dataset: robomimic HDF5 path with ``obs/proposals`` (see ``viola_rl.proposals``) for :meth:`learn`.
         preset: ``"paper"``, ``"cpu"`` or ``"quick"`` (:mod:`viola_rl.agents.presets`) or a TrainConfig.
         proposal_module: maps ``agentview_image`` (N, 3, H, W) to ``proposals`` when observations lack
-            them; default: the shipped sim-pretrained RPN (loaded on first need).
+            them; default: the shipped sim-pretrained RPN weights the training demos were proposed with (the
+            dataset's ``proposal_source``, kept in the checkpoint), loaded on first need.
         logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or None; logs go to ``log_dir/exp_name``.
         **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``image_size``, ...) or
             :class:`viola_rl.modules.PolicyConfig` field (``num_layers``, ``embed_dim``, ...).
@@ -168,6 +177,9 @@ class VIOLA:
         torch.manual_seed(self.config.seed)
         self.policy = _BUILDERS[self.config.policy](self.policy_config).to(self.device)
         self.proposal_module = proposal_module
+        #: where the training demos' proposals came from (``viola-rl propose``'s ``proposal_source``, e.g.
+        #: ``"sim_rpn:<weights digest>"``); acting proposes with the same weights (:meth:`get_proposal_module`)
+        self.proposal_source: str | None = self.info.get("proposal_source")
         self.logger_kind, self.log_dir = logger, Path(log_dir)
         self.exp_name = (
             exp_name or f"{self.task or 'viola'}_{self.config.policy}_{time.strftime('%Y%m%d_%H%M%S')}"
@@ -331,7 +343,9 @@ class VIOLA:
 
     def get_proposal_module(self) -> torch.nn.Module:
         """The module that proposes boxes for observations without ``proposals`` (``agentview_image`` in,
-        ``proposals`` out): the one given to the constructor, else the shipped sim RPN configured for this
+        ``proposals`` out): the one given to the constructor, else the shipped sim RPN, with the weights that
+        proposed the training demos (:attr:`proposal_source`; older shipped versions are kept for this, the
+        current default when the source is unknown), configured for this
         policy's image size and K (frames below the RPN's training size are upsampled for it, as
         ``viola-rl propose`` does for the training demos). Built once, and shared by whoever acts with this
         policy (:class:`viola_rl.OnlineFinetuner` too)."""
@@ -339,9 +353,19 @@ class VIOLA:
             from viola_rl.proposals.base import ProposalModule
             from viola_rl.proposals.rpn import pretrained_proposals
 
-            rpn = pretrained_proposals(self.policy_config.image_size, self.policy_config.num_proposals)
+            weights = self._proposal_weights()
+            rpn = pretrained_proposals(
+                self.policy_config.image_size, self.policy_config.num_proposals, weights
+            )
             self.proposal_module = ProposalModule(rpn).to(self.device)
         return self.proposal_module
+
+    def _proposal_weights(self) -> Path | None:
+        """The sim-RPN weights the training demos were proposed with (shipped versions are kept for that), else
+        None (the current shipped weights; with a warning when the demos name another source)."""
+        from viola_rl.proposals.rpn import weights_for_source
+
+        return weights_for_source(self.proposal_source)
 
     def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
         module = self.get_proposal_module()
@@ -446,6 +470,7 @@ class VIOLA:
             "train_config": self.config.to_dict(),
             "task": self.task,
             "dataset": None if self.dataset is None else str(self.dataset),
+            "proposal_source": self.proposal_source,
             "best": None
             if self.trainer is None
             else {"step": self.trainer.best_step, "loss": self.trainer.best_loss},
@@ -471,6 +496,10 @@ class VIOLA:
         )
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
+        agent.proposal_source = data.get("proposal_source")
+        if agent.proposal_source is None and agent.dataset is not None and agent.dataset.exists():
+            # saved before checkpoints recorded it: the training dataset still says
+            agent.proposal_source = _dataset_info(agent.dataset).get("proposal_source")
         return agent
 
     # ------------------------------------------------------------------ evaluation

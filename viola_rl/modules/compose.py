@@ -124,16 +124,31 @@ def load_encoder(
     return encoder.to(device).eval()
 
 
-def default_proposal_module(image_size: int, num_proposals: int) -> nn.Module:
+def default_proposal_module(
+    image_size: int, num_proposals: int, checkpoint: str | os.PathLike | None = None
+) -> nn.Module:
     """The shipped sim-pretrained RPN as a TensorDict module (``agentview_image`` -> ``proposals``, K boxes).
 
-    Frames smaller than the RPN's 128 px are upsampled for it and the boxes scaled back (as
-    :meth:`viola_rl.VIOLA.predict` does). Raises ``FileNotFoundError`` when the weights are not installed.
+    With ``checkpoint`` (a :meth:`viola_rl.VIOLA.save` file or an ``OnlineFinetuner.save()`` directory), the
+    shipped weights that proposed that policy's training demos (its ``proposal_source``), as
+    :meth:`viola_rl.VIOLA.get_proposal_module` picks them; else the current default. Frames smaller than the
+    RPN's 128 px are upsampled for it and the boxes scaled back (as :meth:`viola_rl.VIOLA.predict` does).
+    Raises ``FileNotFoundError`` when the weights are not installed.
     """
     from viola_rl.proposals.base import ProposalModule
-    from viola_rl.proposals.rpn import pretrained_proposals
+    from viola_rl.proposals.rpn import pretrained_proposals, weights_for_source
 
-    return ProposalModule(pretrained_proposals(image_size, num_proposals))
+    weights = None
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        data = _read_viola_file(path / "bc.pt" if path.is_dir() else path)
+        source = data.get("proposal_source")
+        if source is None and data.get("dataset") and Path(data["dataset"]).exists():
+            from viola_rl.agents.viola import _dataset_info
+
+            source = _dataset_info(data["dataset"]).get("proposal_source")
+        weights = weights_for_source(source)
+    return ProposalModule(pretrained_proposals(image_size, num_proposals, weights))
 
 
 # ------------------------------------------------------------------------------------------ env side

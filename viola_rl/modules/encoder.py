@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from viola_rl.modules.fusion import InferenceCopy
+from viola_rl.fusion import InferenceCopy
 from viola_rl.modules.temporal import TemporalCode
 from viola_rl.modules.tokens import KeypointToken, RegionTokens
 from viola_rl.modules.transformer import TemporalTransformer

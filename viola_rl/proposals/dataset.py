@@ -11,7 +11,6 @@ mark) set last, and the file is flushed after every demo, so an interrupted run 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import sys
 from pathlib import Path
@@ -107,7 +106,9 @@ def propose_dataset(
 
 
 def _file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    from viola_rl.proposals.rpn import weights_digest
+
+    return weights_digest(path)
 
 
 def sim_rpn_source(weights: str | Path | None = None) -> str:

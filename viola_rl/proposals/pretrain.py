@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from viola_rl.proposals.base import NMS_IOU
 from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
 logger = logging.getLogger(__name__)
@@ -89,8 +91,33 @@ def load_scenes(paths: list[Path]) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return images, boxes, counts
 
 
-def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generator):
-    """Horizontal flip (p 0.5) and per-image colour jitter (0.3, 0.3, 0.3, hue 0.05) like the demonstrations."""
+def _zoom(
+    img: torch.Tensor, b: torch.Tensor, zoom: float, r: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A random square crop of side ``1 - zoom * r[0]`` of the frame, resized back to the frame size; boxes are
+    cut to the crop (the part in view, as the evaluation's instance segmentation boxes an object cut by the
+    frame edge, however little of it shows) and dropped only when what stays in view is under 2 px wide or
+    high or at most 16 px^2 (the proposal filter's smallest box)."""
+    _, h, w = img.shape
+    side = max(8, int(round(min(h, w) * (1.0 - zoom * float(r[0])))))
+    x0 = int(float(r[1]) * (w - side + 1))
+    y0 = int(float(r[2]) * (h - side + 1))
+    crop = img[:, y0 : y0 + side, x0 : x0 + side].float()[None]
+    img = F.interpolate(crop, size=(h, w), mode="bilinear", align_corners=False)[0]
+    img = img.round().clamp(0, 255).to(torch.uint8)
+    if b.numel() == 0:
+        return img, b
+    cut = (b - torch.tensor([x0, y0, x0, y0], dtype=b.dtype)).clamp(0, side)
+    cut = cut * torch.tensor([w / side, h / side, w / side, h / side], dtype=b.dtype)
+    bw, bh = cut[:, 2] - cut[:, 0], cut[:, 3] - cut[:, 1]
+    keep = (bw >= 2) & (bh >= 2) & (bw * bh > 16)
+    return img, cut[keep]
+
+
+def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generator, zoom: float = 0.0):
+    """Horizontal flip (p 0.5) and per-image colour jitter (0.3, 0.3, 0.3, hue 0.05) like the demonstrations;
+    with ``zoom`` > 0 also, with probability 0.5, a zoom-in crop (:func:`_zoom`): objects cut by the frame
+    edge and larger on screen, as the tasks' frames have them."""
     w = images.shape[-1]
     out_imgs, out_boxes = [], []
     for img, b in zip(images, boxes):
@@ -98,6 +125,12 @@ def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generato
         if r[0] < 0.5:
             img = img.flip(-1)
             b = torch.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], dim=1)
+        if zoom > 0:
+            rz = torch.rand(
+                4, generator=gen
+            )  # drawn whatever the coin says: the stream does not depend on it
+            if rz[3] < 0.5:
+                img, b = _zoom(img, b, zoom, rz)
         img = TF.adjust_brightness(img, float(0.7 + 0.6 * r[1]))
         img = TF.adjust_contrast(img, float(0.7 + 0.6 * r[2]))
         img = TF.adjust_saturation(img, float(0.7 + 0.6 * r[3]))
@@ -126,7 +159,7 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
     while step < args.steps:
         idx = torch.randint(0, images.shape[0], (args.batch,), generator=gen)
         tgt = [boxes[i, : counts[i]] for i in idx]
-        imgs, tgt = augment(images[idx], tgt, gen)
+        imgs, tgt = augment(images[idx], tgt, gen, zoom=args.zoom)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
             losses = model.losses(imgs, [{"boxes": b} for b in tgt])
         loss = sum(v.float() for v in losses.values())
@@ -212,6 +245,7 @@ def write_weights(
             )
             + "The tasks' own object layouts were not used."
         ),
+        "proposal_nms_iou": args.proposal_nms_iou,
         "frames": n_frames,
         "small_frames": n_small,
         "init": getattr(args, "init_info", None),
@@ -220,7 +254,8 @@ def write_weights(
             batch=args.batch,
             lr=args.lr,
             bf16=args.bf16,
-            augment="hflip + colour jitter 0.3/0.3/0.3/0.05",
+            augment="hflip + colour jitter 0.3/0.3/0.3/0.05"
+            + (f" + zoom-in crops (p 0.5, side {1 - args.zoom:.2f}-1 of the frame)" if args.zoom > 0 else ""),
         ),
         "wall_time_s": round(wall_s, 1),
         "torch": torch.__version__,
@@ -267,6 +302,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument(
+        "--zoom",
+        type=float,
+        default=0.0,
+        help="zoom-in crop augmentation: crops down to 1 - ZOOM of the frame",
+    )
+    p.add_argument(
+        "--proposal-nms-iou",
+        type=float,
+        default=NMS_IOU,
+        help="IoU of the proposal filter's NMS recorded in the weights card (what acting with them uses)",
+    )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--init", default=None, help="warm start: state dict whose matching tensors are copied")
     p.add_argument("--seed", type=int, default=0)

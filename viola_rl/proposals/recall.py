@@ -314,12 +314,11 @@ def main(argv: list[str] | None = None) -> int:
 
         model, source = load_torchvision_checkpoint(args.checkpoint, args.arch), f"torchvision:{args.arch}"
     else:
-        from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, load_pretrained_rpn
+        from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, load_pretrained_rpn, weights_digest
 
-        model, source = (
-            load_pretrained_rpn(args.weights),
-            f"sim_rpn:{Path(args.weights or DEFAULT_WEIGHTS).name}",
-        )
+        weights = Path(args.weights or DEFAULT_WEIGHTS)
+        model = load_pretrained_rpn(weights)
+        source = f"sim_rpn:{weights_digest(weights)} ({weights.name}, proposal NMS IoU {model.nms_iou})"
     rows, samples = evaluate(model, args)
     if not rows:
         logger.error("no task could be evaluated")

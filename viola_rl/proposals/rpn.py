@@ -10,8 +10,10 @@ head and the small anchors, while the stride-8 level keeps ``anchor_sizes``. Tra
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -20,8 +22,8 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead, concat_box_prediction_layers
 
-from viola_rl.modules.fusion import InferenceCopy
-from viola_rl.proposals.base import ProposalModel, ResizedProposals
+from viola_rl.fusion import InferenceCopy
+from viola_rl.proposals.base import NMS_IOU, ProposalModel, ResizedProposals
 
 logger = logging.getLogger(__name__)
 
@@ -151,7 +153,7 @@ class SimRPN(ProposalModel):
 
     def _nets(self) -> tuple[SmallBackbone, FineLevel | None, nn.Module]:
         """(backbone, fine level, head): the trained modules, or when proposing (eval mode, no gradients) their
-        :class:`~viola_rl.modules.fusion.InferenceCopy` (BatchNorm folded, channels-last; same boxes)."""
+        :class:`~viola_rl.fusion.InferenceCopy` (BatchNorm folded, channels-last; same boxes)."""
         if self.training or torch.is_grad_enabled():
             return self.backbone, self.fine, self.rpn.head
         parts = nn.ModuleDict({"backbone": self.backbone, "head": self.rpn.head})
@@ -214,6 +216,54 @@ class SimRPN(ProposalModel):
         return boxes, scores
 
 
+def weights_digest(path: str | Path) -> str:
+    """The first 12 hex digits of the SHA-256 of a weights file: how datasets and checkpoints name the RPN
+    their proposals came from (``proposal_source = "sim_rpn:<digest>"``)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+def find_sim_rpn_weights(source: str, search: Sequence[str | Path] = ()) -> Path | None:
+    """The weights file whose proposals a ``"sim_rpn:<digest>"`` source names: among ``search`` (files or
+    folders) and the weights shipped with the package (the current default and the earlier versions kept for
+    the datasets and policies made with them). None when no file has that digest or ``source`` is not a
+    sim-RPN source."""
+    if not source.startswith("sim_rpn:"):
+        return None
+    digest = source.split(":", 1)[1]
+    candidates: list[Path] = []
+    for entry in (*search, WEIGHTS_DIR):
+        entry = Path(entry)
+        candidates += sorted(entry.glob("*.pt")) if entry.is_dir() else [entry]
+    for path in candidates:
+        if path.exists() and weights_digest(path) == digest:
+            return path
+    return None
+
+
+def weights_for_source(source: str | None) -> Path | None:
+    """The shipped weights that produced proposals of ``source`` (a dataset's or checkpoint's
+    ``proposal_source``); None means the current default: when ``source`` is None, or (with a warning) when it
+    names weights that are not shipped (then pass the proposal module yourself)."""
+    if source is None:
+        return None
+    found = find_sim_rpn_weights(source)
+    if found is None:
+        logger.warning(
+            "the training demos' proposals came from %s, which is none of the shipped RPN weights; acting with "
+            "the shipped %s instead. Pass a proposal module (VIOLA(proposal_module=...), `viola-rl eval --rpn`) "
+            "to act with the proposals the policy was trained on.",
+            source,
+            DEFAULT_WEIGHTS.name,
+        )
+    return found
+
+
+def card_nms_iou(card: dict) -> float | None:
+    """The IoU of the proposal filter's NMS that a weights card asks for (``proposal_nms_iou``; cards that
+    predate the field were used with the default :data:`~viola_rl.proposals.base.NMS_IOU`)."""
+    return card.get("proposal_nms_iou", NMS_IOU)
+
+
 def _read_card(path: Path) -> dict:
     card = path.with_suffix(".json")
     return json.loads(card.read_text()) if card.exists() else {}
@@ -232,11 +282,11 @@ def load_pretrained_rpn(path: str | Path | None = None, map_location: str = "cpu
             f"or pass the path of a state dict saved by viola_rl.proposals.pretrain."
         )
     state = torch.load(path, map_location=map_location, weights_only=True)
-    config = _read_card(path).get("model_config", {})
-    model = SimRPN(**config)
+    card = _read_card(path)
+    model = SimRPN(**card.get("model_config", {}))
     model.load_state_dict(state)
     model.eval()
-    return model
+    return model.configure(nms_iou=card_nms_iou(card))
 
 
 def pretrained_proposals(
@@ -249,6 +299,7 @@ def pretrained_proposals(
     """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     rpn = load_pretrained_rpn(path, map_location=map_location)
-    train_size = int(_read_card(path).get("image_size", RPN_IMAGE_SIZE))
+    card = _read_card(path)
+    train_size = int(card.get("image_size", RPN_IMAGE_SIZE))
     model: ProposalModel = ResizedProposals(rpn, train_size) if image_size < train_size else rpn
-    return model.configure(k=k)
+    return model.configure(k=k, nms_iou=card_nms_iou(card))
