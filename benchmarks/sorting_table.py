@@ -11,9 +11,12 @@ same stored scenes (run 0, scenes 0..N-1) with sampled actions as in the paper, 
 (600 policy steps by default: the ``cpu`` preset's, shorter than TASKS.md's 1000 / 1200, to fit this machine).
 
 Cost on the 2-core machine, alone: BC-RNN trains at about 1.0 s per step (its two ResNet-18 trunks run to
-``layer4``, VIOLA's to ``layer2``: VIOLA's 4000 steps took 22 min, BC-RNN's take about 67), and a cell of 50
-episodes takes 20-28 min, so the whole table is about 7 h of CPU. Do not run other CPU work beside it: the
-trainer's 2 OpenMP threads slowed from 1.0 to 5.6 s per step while a 1-thread job shared the machine.
+``layer4``, VIOLA's to ``layer2``: VIOLA's 4000 steps took 22 min, BC-RNN's take about 67), BC at 0.6-0.7 s per
+step. A cell of 50 episodes took 20-28 min with the evaluator before 2026-12-14; it is about 1.35x faster since
+(``results/eval_throughput.md``). Do not run other CPU work beside it: the trainer's 2 OpenMP threads slowed
+from 1.0 to 5.6 s per step while a 1-thread job shared the machine, and the evaluator's policy uses every core
+while the env workers wait. To measure something briefly, pause the job and its workers (SIGSTOP / SIGCONT
+to every process of it); no episode is lost.
 
 Work goes variant-major (every method on Canonical, then Placement, ...), one results JSONL per model in
 ``--out``; an episode is appended as it ends, so a killed run loses at most the episodes in flight. After each

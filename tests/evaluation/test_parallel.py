@@ -195,3 +195,34 @@ def test_env_workers_propose_the_boxes_the_agent_would_and_the_policy_process_th
     evaluate_parallel(agent, "sorting", ["canonical"], [0], 1, results_path=tmp_path / "b.jsonl", **kw)
     assert len(calls) == HORIZON  # one batch per policy step, in this process
     assert parallel.worker_proposals(parallel.RandomPolicy(4)) is None
+
+
+def test_blocking_and_spin_waiting_parallel_envs_play_the_same_frames():
+    """ParallelEnv with pipes (the default on a machine with no core to spare for TorchRL's busy-polling
+    parent) and with shared-memory buffers: the same scenes and actions give the same frames, per worker."""
+    from viola_rl.evaluation.parallel import RandomPolicy, _deal, _env_fn, _scenes, run_episodes
+
+    frames: dict[bool, dict] = {}
+    for spin in (False, True):
+        specs = _scenes("sorting", "canonical", [0], 2)
+        queues = _deal(specs, 2)
+        fns = [_env_fn("sorting", "canonical", 32, 4 + parallel.WARMUP_STEPS, q) for q in queues]
+        got: dict = {}
+        run_episodes(
+            RandomPolicy(4, seed=0), fns, queues, horizon=4, on_episode=lambda s, r: None,
+            video_episodes=lambda s: True, on_video=lambda s, f, got=got: got.__setitem__(s.episode, np.stack(f)),
+            spin_wait=spin, inference_threads=1,
+        )  # fmt: skip
+        frames[spin] = got
+    assert sorted(frames[False]) == [0, 1] and frames[False][0].shape[0] == 4
+
+    def diff(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
+
+    # software rendering is not bit-exact from run to run (about 2% of the values of a frame differ by a
+    # few levels, with either wait mode), so compare against what a routing mistake would look like: the
+    # other worker's episode
+    for ep in (0, 1):
+        same = diff(frames[False][ep], frames[True][ep])
+        swapped = diff(frames[False][ep], frames[True][1 - ep])
+        assert same < 0.25 * swapped, (ep, same, swapped)
