@@ -93,7 +93,9 @@ class _CnnRunner(nn.Module):
         self.channels_last, self.autocast = channels_last, autocast
         if channels_last:
             self.trunk.to(memory_format=torch.channels_last)
-        # acting (eval mode, no gradients) runs a copy with BatchNorm folded into the convs: same outputs
+        # acting in fp32 (eval mode, no gradients) runs a copy with BatchNorm folded into the convs: the same
+        # features up to float rounding. Not under bf16 autocast: there the folded weights round differently
+        # (features 0.16% apart), so acting would no longer compute what training and validation compute
         self._inference = InferenceCopy(channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -112,8 +114,8 @@ class _CnnRunner(nn.Module):
             if self.autocast
             else contextlib.nullcontext()
         )
-        acting = not self.training and not torch.is_grad_enabled()
-        trunk = self._inference(self.trunk) if acting else self.trunk
+        folded = not self.autocast and not self.training and not torch.is_grad_enabled()
+        trunk = self._inference(self.trunk) if folded else self.trunk
         with ctx:
             feat = trunk(x)
         # keep the trunk's memory format: a contiguous (NCHW) gradient arriving at a channels_last bf16 conv
