@@ -97,6 +97,16 @@ def _attr_str(value: Any) -> str | None:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
+def saved_proposal_source(data: Mapping[str, Any]) -> str | None:
+    """The ``proposal_source`` of a :meth:`VIOLA.save` payload; for files saved before checkpoints recorded it,
+    the one its training dataset still names (None when neither says)."""
+    source = data.get("proposal_source")
+    dataset = data.get("dataset")
+    if source is None and dataset is not None and Path(dataset).exists():
+        source = _dataset_info(dataset).get("proposal_source")
+    return source
+
+
 def _split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     model_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
@@ -496,10 +506,7 @@ class VIOLA:
         )
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
-        agent.proposal_source = data.get("proposal_source")
-        if agent.proposal_source is None and agent.dataset is not None and agent.dataset.exists():
-            # saved before checkpoints recorded it: the training dataset still says
-            agent.proposal_source = _dataset_info(agent.dataset).get("proposal_source")
+        agent.proposal_source = saved_proposal_source(data)
         return agent
 
     # ------------------------------------------------------------------ evaluation

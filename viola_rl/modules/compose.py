@@ -141,13 +141,10 @@ def default_proposal_module(
     weights = None
     if checkpoint is not None:
         path = Path(checkpoint)
-        data = _read_viola_file(path / "bc.pt" if path.is_dir() else path)
-        source = data.get("proposal_source")
-        if source is None and data.get("dataset") and Path(data["dataset"]).exists():
-            from viola_rl.agents.viola import _dataset_info
+        from viola_rl.agents.viola import saved_proposal_source
 
-            source = _dataset_info(data["dataset"]).get("proposal_source")
-        weights = weights_for_source(source)
+        data = _read_viola_file(path / "bc.pt" if path.is_dir() else path)
+        weights = weights_for_source(saved_proposal_source(data))
     return ProposalModule(pretrained_proposals(image_size, num_proposals, weights))
 
 

@@ -126,9 +126,8 @@ def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generato
             img = img.flip(-1)
             b = torch.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], dim=1)
         if zoom > 0:
-            rz = torch.rand(
-                4, generator=gen
-            )  # drawn whatever the coin says: the stream does not depend on it
+            # drawn whatever the coin says, so the rest of the stream does not depend on it
+            rz = torch.rand(4, generator=gen)
             if rz[3] < 0.5:
                 img, b = _zoom(img, b, zoom, rz)
         img = TF.adjust_brightness(img, float(0.7 + 0.6 * r[1]))
