@@ -260,7 +260,7 @@ def spin_wait_default(num_workers: int) -> bool:
     """Whether ``ParallelEnv`` should use its shared-memory buffers, whose parent process busy-polls the
     workers' done flags while they step (torchrl >= 0.12; cheaper than a syscall when the parent has a core
     of its own). With no core to spare the poll competes with the workers it waits for: on the 2-core
-    machine with 2 workers it cut env-only throughput from 49.8 to 34.8 env steps/s
+    machine with 2 workers it cut env-only throughput from 45.9 to 34.5 env steps/s
     (``results/eval_throughput.md``). So: only when there are more CPUs than workers."""
     return (os.cpu_count() or 1) > num_workers
 
@@ -314,9 +314,10 @@ def run_episodes(
     timing: env steps (warm-up included), loop seconds (env construction excluded) and steps/s.
 
     ``inference_threads``: torch threads of this process (default: its current count, i.e. every core). The
-    workers wait while the policy runs, so the policy can use every core: 23 ms per batched VIOLA step with 2
-    threads against 31 ms with 1 on the 2-core machine. Lower it when other jobs share the machine: OpenMP
-    threads that must share a core with other busy processes slow down by an order of magnitude or more.
+    workers wait while the policy runs, so the policy can use every core: 22.6 ms per batched VIOLA step with 2
+    threads against 29.2 ms with 1 on the 2-core machine (``results/eval_throughput.md``). Lower it when other
+    jobs share the machine: OpenMP threads that must share a core with other busy processes slow down by an
+    order of magnitude or more.
     ``spin_wait``: see :func:`spin_wait_default`."""
     t_build = time.perf_counter()
     threads = torch.get_num_threads() if inference_threads is None else int(inference_threads)
@@ -508,11 +509,11 @@ def evaluate_parallel(
     TASKS.md's per variant). ``video_episodes``: scene ids whose agentview frames go to
     ``video_dir/<task>_<variant>_run<r>_ep<e>.mp4``. ``proposals_in_workers``: a policy that reads object
     proposals gets them from its own proposal module run inside each env worker (see :func:`worker_proposals`)
-    rather than in this process between env steps. Off by default: on the 2-core machine it was slower
-    (21.8 against 26.5 env steps/s, ``results/eval_throughput.md``: the env workers already fill both cores),
-    and it moves the proposal network off the policy's device. ``inference_threads``: see :func:`run_episodes`.
-    Returns :func:`summarize` of the whole results
-    file, plus ``timing`` per variant for what this call ran.
+    rather than in this process between env steps. Off by default: on the 2-core machine the two measurements
+    disagree (21.8 against 26.5 env steps/s in the first, 31.3 against 29.9 in the committed two-round one,
+    ``results/eval_throughput.md``), and it moves the proposal network off the policy's device.
+    ``inference_threads``: see :func:`run_episodes`. Returns :func:`summarize` of the whole results file, plus
+    ``timing`` per variant for what this call ran.
     """
     from tqdm.auto import tqdm
 
