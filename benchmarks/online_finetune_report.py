@@ -26,6 +26,13 @@ def _label(method: str, args: dict) -> str:
     if method != "ibrl":
         return method
     extra = []
+    no_rl = args.get("no_rl_proposal") or args.get("rl_proposal") is False
+    if no_rl:
+        extra.append(f"no RL actor: best of {args.get('il_samples', 1)} BC draws by the critic (EMaQ)")
+    elif args.get("il_samples", 1) > 1:
+        extra.append(f"{args['il_samples']} BC draws")
+    if args.get("self_imitation"):
+        extra.append("self-imitation BC step")
     if args.get("residual_scale"):
         extra.append(f"residual actor, scale {args['residual_scale']}")
     if args.get("bootstrap", "ibrl") != "ibrl":
@@ -35,9 +42,8 @@ def _label(method: str, args: dict) -> str:
     if args.get("actor_bc_alpha"):
         extra.append(f"TD3+BC actor, alpha {args['actor_bc_alpha']}")
     if args.get("actor_pretrain_steps") or args.get("critic_pretrain_steps"):
-        extra.append(
-            f"warm start {args.get('actor_pretrain_steps', 0)}/{args.get('critic_pretrain_steps', 0)}"
-        )
+        actor = 0 if no_rl else args.get("actor_pretrain_steps", 0)  # the example skips it without an actor
+        extra.append(f"warm start {actor}/{args.get('critic_pretrain_steps', 0)}")
     return "ibrl" + (f" ({'; '.join(extra)})" if extra else "")
 
 
@@ -56,10 +62,17 @@ def _command(folder: str, run: dict) -> str:
     for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]
+    if a.get("il_samples", 1) > 1:
+        opts["il_samples"] = a["il_samples"]
+    flags = [f for f in ("no_rl_proposal", "self_imitation") if a.get(f)]
+    if a.get("rl_proposal") is False:  # rebuilt from an OnlineConfig
+        flags = ["no_rl_proposal", *flags]
     if a.get("bootstrap", "ibrl") != "ibrl":
         opts["bootstrap"] = a["bootstrap"]
-    return f"python examples/online_finetune.py --out {folder}" + "".join(
-        f" --{k.replace('_', '-')} {v}" for k, v in opts.items()
+    return (
+        f"python examples/online_finetune.py --out {folder}"
+        + "".join(f" --{k.replace('_', '-')} {v}" for k, v in opts.items())
+        + "".join(f" --{f.replace('_', '-')}" for f in flags)
     )
 
 

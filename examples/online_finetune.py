@@ -71,6 +71,13 @@ class Args:
     proposals), "ibrl_soft", or "td3" (the RL proposal alone; with --residual-scale, residual RL)."""
     cql_alpha: float = 0.0
     """IBRL: > 0 adds a conservative (Cal-QL) term of this weight to the critic loss; 0 keeps IBRL's critic."""
+    il_samples: int = 1
+    """IBRL: BC proposals per state that the critic chooses among (IBRL: 1)."""
+    no_rl_proposal: bool = False
+    """IBRL: no RL actor; the critic picks the best of --il-samples BC draws, for acting and in the TD
+    target (EMaQ's operator). The actor warm start is skipped."""
+    self_imitation: bool = False
+    """IBRL: each update also takes filtered BC's step on the BC head (demos + successful episodes)."""
     greedy: bool = False
     """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
     Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
@@ -248,11 +255,13 @@ def main() -> None:
         else:
             agent = OnlineFinetuner(VIOLA.load(args.bc_checkpoint), "sorting", args.dataset, method=method,
                                     horizon=args.horizon, num_workers=args.workers,
-                                    actor_pretrain_steps=args.actor_pretrain_steps,
+                                    actor_pretrain_steps=0 if args.no_rl_proposal else args.actor_pretrain_steps,
                                     critic_pretrain_steps=args.critic_pretrain_steps,
                                     actor_bc_alpha=args.actor_bc_alpha or None,
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
-                                    cql_alpha=args.cql_alpha)  # fmt: skip
+                                    cql_alpha=args.cql_alpha, il_samples=args.il_samples,
+                                    rl_proposal=not args.no_rl_proposal,
+                                    self_imitation=args.self_imitation)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
             t0 = time.perf_counter()
             agent.load_demos()

@@ -273,3 +273,30 @@ def test_cql_finetuner_stores_returns_with_the_demos_and_reports_the_penalty(dem
     assert returns.max() == 1.0 and 0 < returns.min() < 1  # every demo ends in success: gamma ** steps to go
     metrics = ft.update()
     assert "cql_penalty" in metrics and metrics["cql_penalty"] != 0.0
+
+
+def test_emaq_finetuner_trains_no_actor_and_self_imitation_steps_the_bc_head(demos):
+    """rl_proposal=False: no actor optimiser, updates leave the actor alone and move the critic; with
+    self_imitation each update also takes the filtered-BC step on the (shared) GMM head. Acting draws
+    il_samples proposals and takes one of them."""
+    with pytest.raises(ValueError, match="rl_proposal"):
+        OnlineFinetuner(_bc(), dataset=demos, rl_proposal=False, actor_pretrain_steps=10, **ONLINE)
+    bc = _bc()
+    ft = OnlineFinetuner(bc, dataset=demos, rl_proposal=False, il_samples=4, self_imitation=True, **ONLINE)
+    assert set(ft.optimizers) == {"critic", "bc"} and ft.loss.il_samples == 4 and not ft.loss.rl_proposal
+    assert {id(p) for g in ft.optimizers["bc"].param_groups for p in g["params"]} == {
+        id(p) for p in bc.head.parameters()
+    }
+    ft.load_demos()
+    actor0, critic0 = ft.loss.actor_network_params.clone(), ft.loss.qvalue_network_params.clone()
+    head0 = [p.detach().clone() for p in bc.head.parameters()]
+    metrics = [ft.update() for _ in range(3)][-1]
+    assert "loss_bc" in metrics and metrics["bc_chosen_frac"] == 1.0
+    moved = lambda a, b: sum(float(d) for d in (a - b).abs().sum().values(True, True))  # noqa: E731
+    assert moved(ft.loss.actor_network_params, actor0) == 0.0
+    assert moved(ft.loss.qvalue_network_params, critic0) > 0.0
+    assert any(not torch.equal(p, q) for p, q in zip(bc.head.parameters(), head0))
+    pol = ft.make_policy(explore=True)
+    assert pol.il_samples == 4 and not pol.rl_proposal
+    plain = OnlineFinetuner(_bc(), dataset=demos, il_proposal="mode", il_samples=4, **ONLINE)
+    assert plain.loss.il_samples == 1 and "bc" not in plain.optimizers  # the mode is a single proposal

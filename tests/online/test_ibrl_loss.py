@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -290,3 +292,81 @@ def test_cql_training_keeps_untried_actions_below_the_data_actions():
         gaps[alpha] = float(q_data - q_rand)
         assert (float(out["cql_penalty"]) != 0.0) == (alpha > 0)
     assert gaps[1.0] > gaps[0.0] + 0.1, gaps
+
+
+class _DrawnAction(nn.Module):
+    """Test fixture: a BC 'policy' whose every call draws uniformly from a fixed set of actions."""
+
+    def __init__(self, choices: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("choices", choices)
+
+    def forward(self, embedding: torch.Tensor) -> torch.Tensor:
+        idx = torch.randint(len(self.choices), embedding.shape[:-1])
+        return self.choices[idx]
+
+
+def test_emaq_target_is_the_best_of_n_bc_draws_and_never_the_actor():
+    """rl_proposal=False, il_samples=N: the bootstrap action at s' is the critic's best of N BC draws
+    (EMaQ), however good the RL actor's proposal would score; there is no actor loss."""
+    torch.manual_seed(0)
+    center = torch.zeros(A)  # the zero RL proposal would sit on the peak: Q = 5
+    choices = torch.stack([torch.full((A,), 0.9), torch.full((A,), 0.3), torch.full((A,), -0.6)])
+    critic = TensorDictModule(
+        _BowlCritic(center), in_keys=[EMBEDDING_KEY, "action"], out_keys=["state_action_value"]
+    )
+    bc = TensorDictModule(_DrawnAction(choices), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"])
+
+    def target(n: int, rl: bool) -> torch.Tensor:
+        loss = IBRLLoss(_zero_actor(), critic, bc, bounds=(-1.0, 1.0), policy_noise=0.0,
+                        il_samples=n, rl_proposal=rl)  # fmt: skip
+        loss.make_value_estimator(gamma=GAMMA)
+        for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+            params["module", "center"].data.copy_(center.expand(2, -1))
+        out = loss(torch.cat([_batch() for _ in range(40)]))
+        assert float(out["bc_chosen_frac"]) == (1.0 if not rl else 0.0)
+        if not rl:
+            assert float(out["loss_actor"]) == 0.0
+        return out["target_value"] / GAMMA**3
+
+    best = 5.0 - 3 * 0.3**2  # the draw nearest the peak
+    many = target(40, rl=False)  # 40 draws of 3 choices: the best one is missed with p = (2/3)^40
+    torch.testing.assert_close(many, torch.full_like(many, best))
+    one = target(1, rl=False)  # one draw: each choice's value, about a third of the time each
+    values = {round(5.0 - 3 * c**2, 4) for c in (0.9, 0.3, -0.6)}
+    assert {round(float(v), 4) for v in one} == values
+    assert float(one.mean()) < best - 0.3
+    with_rl = target(4, rl=True)  # IBRL with 4 draws: the RL proposal on the peak wins
+    torch.testing.assert_close(with_rl, torch.full_like(with_rl, 5.0))
+    with pytest.raises(ValueError, match="il_samples"):
+        IBRLLoss(_zero_actor(), critic, bc, bounds=(-1.0, 1.0), il_samples=0)
+    with pytest.raises(ValueError, match="rl_proposal"):
+        IBRLLoss(_zero_actor(), critic, bc, bounds=(-1.0, 1.0), rl_proposal=False, bootstrap="td3")
+
+
+def test_policy_without_rl_proposal_acts_with_the_critics_best_bc_draw():
+    """IBRLPolicy(rl_proposal=False, il_samples=N): the action is one of the BC GMM's N draws, the one the
+    selector scores highest; the RL actor is never consulted."""
+    from viola_rl.modules.gmm import GMMHead
+    from viola_rl.modules.online import IBRLPolicy
+
+    torch.manual_seed(0)
+    head = GMMHead(D, A, num_modes=2, hidden=(), min_std=1e-4)
+    with torch.no_grad():  # two modes at -0.5 and +0.5 (every dim), equal weights, tiny std
+        head.out.weight.zero_()
+        head.out.bias.copy_(torch.tensor([-0.55] * A + [0.55] * A + [-20.0] * 2 * A + [0.0, 0.0]))
+    sel = IBRLSelector([_BowlCritic(torch.full((A,), 0.5)), _BowlCritic(torch.full((A,), 0.5))])
+
+    class _Boom(nn.Module):
+        def forward(self, *args):  # noqa: ANN002
+            raise AssertionError("the RL actor must not be consulted")
+
+    enc = SimpleNamespace(in_keys=[])  # act() reads embeddings: no encoder runs
+    pol = IBRLPolicy(enc, head, _Boom(), sel, history=1, il_sample=True, il_samples=8, rl_proposal=False)
+    action, chose_bc = pol.act(torch.zeros(500, D))
+    # 8 draws of two equally likely modes: the +0.5 mode (the critic's peak) is missed with p = 1/256
+    assert float((action > 0).all(-1).float().mean()) > 0.97 and chose_bc.all()
+    torch.testing.assert_close(action.abs(), torch.full_like(action, 0.5), atol=1e-3, rtol=0)
+    single = IBRLPolicy(enc, head, _Boom(), sel, history=1, il_sample=True, il_samples=1, rl_proposal=False)
+    share = float((single.act(torch.zeros(2000, D))[0] > 0).all(-1).float().mean())
+    assert 0.45 < share < 0.55  # one draw: the BC policy's own odds

@@ -14,6 +14,10 @@ replay buffer stores embeddings, so an update is a few small MLPs. ``finetune_en
 transition's window of per-frame tokens instead and trains the encoder's temporal transformer with the critic
 loss (its own learning rate); the CNN trunks stay frozen (their outputs are what is cached).
 
+Without an RL actor (``rl_proposal=False``, ``il_samples=N``) the critic picks the best of N draws of the BC
+policy, for acting and in the TD target (EMaQ's operator); ``self_imitation=True`` adds filtered BC's step on
+the GMM head to every update.
+
 Data: TorchRL collectors (``Collector``, or ``MultiSyncCollector`` with ``num_workers > 1``) over
 ``viola_rl.envs.make_env`` + ``InitTracker``; complete episodes are turned into n-step transitions (own code,
 see :func:`episode_transitions`) and written to an ``OfflineToOnlineReplayBuffer`` whose offline part holds
@@ -124,6 +128,19 @@ class OnlineConfig:
     IL policy). ``sample`` by default: the cpu-preset Sorting policy solved 22 of 30 fixed Canonical scenes
     sampled and 7 of the same 30 with the mode (horizon 600, 2026-12-13)."""
     soft_beta: float = 10.0
+    il_samples: int = 1
+    """BC proposals per state, for acting and in the TD target (IBRL: 1). With N > 1 (and ``il_proposal=
+    "sample"``) the critic picks the best of N draws of the BC policy's GMM, and of the RL proposal if
+    ``rl_proposal``."""
+    rl_proposal: bool = True
+    """Whether the RL actor proposes (IBRL). False: no RL actor is trained or consulted; acting and the TD
+    target take the critic's best of the ``il_samples`` BC draws, EMaQ's operator (Ghasemipour et al. 2021).
+    Every action then is one the BC policy itself could take, which is what the RL actors here lacked: each
+    variant's actor drifted to actions the critic over-scored (see ``actor_bc_alpha``, ``residual_scale``)."""
+    self_imitation: bool = False
+    """IBRL method: each update also takes the filtered-BC step on the BC policy's GMM head (demos plus the
+    successful online episodes, the baseline's batch), so the proposals improve along with the critic. The
+    gain over ``method="filtered_bc"`` at equal env steps is then what the critic's choice adds."""
     cql_alpha: float = 0.0
     """Weight of a conservative critic term (CQL-style: the soft maximum of Q over ``cql_actions`` uniform and as
     many RL-actor actions, minus Q of the stored action); 0 = IBRL as published. Aimed at what sank IBRL on
@@ -153,6 +170,14 @@ class OnlineConfig:
             raise ValueError(f"il_proposal must be 'sample' or 'mode', got {self.il_proposal!r}")
         if self.cql_alpha < 0:
             raise ValueError(f"OnlineConfig.cql_alpha must be >= 0, got {self.cql_alpha!r}")
+        if not self.rl_proposal and (
+            self.bootstrap == "td3" or self.residual_scale is not None or self.actor_pretrain_steps
+        ):
+            raise ValueError(
+                "OnlineConfig.rl_proposal=False (no RL actor) needs bootstrap 'ibrl' or 'ibrl_soft', no "
+                f"residual_scale and actor_pretrain_steps=0; got bootstrap={self.bootstrap!r}, "
+                f"residual_scale={self.residual_scale!r}, actor_pretrain_steps={self.actor_pretrain_steps!r}"
+            )
         for name in (
             "num_workers",
             "frames_per_batch",
@@ -160,6 +185,7 @@ class OnlineConfig:
             "n_step",
             "online_capacity",
             "cql_actions",
+            "il_samples",
         ):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"OnlineConfig.{name} must be positive, got {getattr(self, name)!r}")
@@ -333,11 +359,14 @@ class OnlineFinetuner:
         )
         critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
         self.bc_proposal = make_bc_proposal(bc_agent.policy, sample=cfg.il_proposal == "sample")
+        # the mode is one proposal, however many draws are asked for
+        self._il_samples = cfg.il_samples if cfg.il_proposal == "sample" else 1
         feature = _WindowEmbedding(self.encoder) if cfg.finetune_encoder else None
         self.loss = IBRLLoss(
             self.actor, critic, self.bc_proposal, bounds=(-1.0, 1.0), policy_noise=cfg.sigma,
             noise_clip=cfg.noise_clip, bootstrap=cfg.bootstrap, soft_beta=cfg.soft_beta, feature_network=feature,
-            cql_alpha=cfg.cql_alpha, cql_actions=cfg.cql_actions,
+            cql_alpha=cfg.cql_alpha, cql_actions=cfg.cql_actions, il_samples=self._il_samples,
+            rl_proposal=cfg.rl_proposal,
         )  # fmt: skip
         self.loss.make_value_estimator(gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
@@ -385,9 +414,10 @@ class OnlineFinetuner:
         cfg = self.config
         opts: dict[str, torch.optim.Optimizer] = {}
         if cfg.method == "ibrl":
-            opts["actor"] = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
+            if cfg.rl_proposal:
+                opts["actor"] = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
             opts["critic"] = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=cfg.lr)
-        else:
+        if cfg.method == "filtered_bc" or cfg.self_imitation:
             opts["bc"] = torch.optim.Adam(self.bc_head.parameters(), lr=cfg.lr)
         if cfg.finetune_encoder:
             params = (
@@ -438,7 +468,8 @@ class OnlineFinetuner:
         return IBRLPolicy(
             self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
             sigma=self.config.sigma, mode=mode, explore=explore, proposal_module=self.proposal_module,
-            il_sample=self.config.il_proposal == "sample",
+            il_sample=self.config.il_proposal == "sample", il_samples=self._il_samples,
+            rl_proposal=self.config.rl_proposal or mode != "ibrl",
         )  # fmt: skip
 
     # -------------------------------------------------------------- data
@@ -545,7 +576,7 @@ class OnlineFinetuner:
         if self.store != "embedding":
             raise NotImplementedError("the warm start reads stored embeddings (finetune_encoder=False)")
         t0 = time.perf_counter()
-        opt = self.optimizers["actor"]
+        opt = self.optimizers.get("actor")
         self.actor.train()
         for _ in range(cfg.actor_pretrain_steps):
             loss = self._actor_demo_sq_error("the warm start").sum(-1).mean()
@@ -584,10 +615,16 @@ class OnlineFinetuner:
             keys = ("loss_qvalue", "loss_actor", "bc_chosen_frac")
             keys += ("cql_penalty",) if self.config.cql_alpha > 0 else ()
             metrics = {k: float(out[k].detach().mean()) for k in keys}
-            actor_loss = out["loss_actor"]
-            if self.config.actor_bc_alpha is not None:
-                actor_loss, metrics["actor_bc_mse"] = self._td3_bc_actor_loss(actor_loss)
-            total = out["loss_qvalue"] + actor_loss
+            total = out["loss_qvalue"]
+            if self.config.rl_proposal:
+                actor_loss = out["loss_actor"]
+                if self.config.actor_bc_alpha is not None:
+                    actor_loss, metrics["actor_bc_mse"] = self._td3_bc_actor_loss(actor_loss)
+                total = total + actor_loss
+            if self.config.self_imitation:  # the filtered-BC step on the GMM head, same batch as the baseline
+                loss_bc = self.bc_loss(self.success_replay.sample())["loss_bc"]
+                metrics["loss_bc"] = float(loss_bc.detach())
+                total = total + loss_bc
         else:
             batch = self.success_replay.sample()
             out = self.bc_loss(batch)

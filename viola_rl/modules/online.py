@@ -255,7 +255,9 @@ class IBRLPolicy(TensorDictModuleBase):
     - ``mode="ibrl"``: proposals a_IL (a sample of the BC GMM with ``il_sample``, else its most probable
       component's mean) and a_RL (actor mean, plus ``N(0, sigma)`` noise without clipping when ``explore`` is
       on, then clamped to [-1, 1]); the selector picks one. A residual actor (:class:`ResidualActorNet`)
-      computes a_RL as a correction of this same a_IL.
+      computes a_RL as a correction of this same a_IL. With ``il_samples = N > 1`` a_IL is N draws (with
+      ``il_sample``; the mode is one proposal however many are asked for), and with ``rl_proposal=False``
+      the selector picks among those draws only (EMaQ's policy: the best of N BC samples).
     - ``mode="bc"``: the BC GMM head's action (sampled, or its deterministic sample if not ``explore``):
       the acting policy of the filtered-BC baseline.
     - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
@@ -278,10 +280,18 @@ class IBRLPolicy(TensorDictModuleBase):
         explore: bool = True,
         proposal_module: nn.Module | None = None,
         il_sample: bool = False,
+        il_samples: int = 1,
+        rl_proposal: bool = True,
     ) -> None:
         super().__init__()
         if mode not in ("ibrl", "bc", "rl"):
             raise ValueError(f"IBRLPolicy mode must be 'ibrl', 'bc' or 'rl', got {mode!r}")
+        if int(il_samples) < 1 or (mode == "rl" and not rl_proposal):
+            raise ValueError(
+                f"IBRLPolicy needs il_samples >= 1 and, in mode 'rl', the RL proposal; got {il_samples!r}, "
+                f"mode={mode!r}, rl_proposal={rl_proposal!r}"
+            )
+        self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
         self.encoder, self.bc_head, self.rl_actor, self.selector = encoder, bc_head, rl_actor, selector
         self.history, self.sigma, self.mode, self.explore = history, sigma, mode, explore
         self.il_sample = il_sample
@@ -311,17 +321,23 @@ class IBRLPolicy(TensorDictModuleBase):
             action = gmm_action(self.bc_head, embedding, self.explore)
             return action, torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
         residual = is_residual(self.rl_actor)
-        a_il = (
-            gmm_action(self.bc_head, embedding, self.il_sample) if residual or self.mode == "ibrl" else None
+        n = self.il_samples if self.il_sample else 1
+        a_il = (  # (n, B, A)
+            gmm_action(self.bc_head, embedding.expand(n, *embedding.shape), self.il_sample)
+            if residual or self.mode == "ibrl"
+            else None
         )
-        a_rl = self.rl_actor(embedding, a_il) if residual else self.rl_actor(embedding)
+        if self.mode == "ibrl" and not self.rl_proposal:
+            action, idx, _ = self.selector(embedding, a_il)
+            return action, torch.ones_like(idx, dtype=torch.bool)
+        a_rl = self.rl_actor(embedding, a_il[0]) if residual else self.rl_actor(embedding)
         if self.explore and self.sigma > 0:
             a_rl = a_rl + self.sigma * torch.randn_like(a_rl)
         a_rl = a_rl.clamp(-1, 1)
         if self.mode == "rl":
             return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
-        action, idx, _ = self.selector(embedding, torch.stack([a_il, a_rl]))
-        return action, idx == 0
+        action, idx, _ = self.selector(embedding, torch.cat([a_il, a_rl[None]]))
+        return action, idx < n
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -15,6 +15,11 @@ A residual actor (one whose ``in_keys`` include ``bc_action``, e.g. ``make_rl_ac
 corrects the BC proposal: the loss draws a_IL(s) (actor loss) and a_IL(s') (target) from ``bc_proposal`` and
 the actor reads it, so at s' the two IBRL candidates are a_IL(s') and its correction.
 
+With ``il_samples = N > 1`` the BC proposal at s' is N draws of the BC policy, and the target critic picks
+the best of the N draws and the RL proposal: with ``rl_proposal=False`` (no RL actor candidate, no actor
+loss) this is EMaQ's backup (Ghasemipour et al. 2021, "EMaQ: Expected-Max Q-Learning Operator"): the max over
+N samples of the behaviour policy, so the target never scores an action the BC policy would not take.
+
 Optionally (``cql_alpha > 0``) the critic loss adds a conservative term in the manner of CQL (Kumar et al. 2020)
 and Cal-QL (Nakamoto et al. 2023): ``alpha * (logmeanexp_j Q(s, a_j) - Q(s, a_data))`` over ``cql_actions``
 uniform actions and as many noisy RL-actor actions, per head, so that actions the data never took are not
@@ -79,6 +84,9 @@ class IBRLLoss(TD3Loss):
             applied to the root (with gradient) and to ``"next"`` (without).
         cql_alpha: weight of the conservative critic term (0: off, IBRL as published).
         cql_actions: uniform actions per state in that term (and as many RL-actor actions).
+        il_samples: BC proposals drawn per next state (IBRL: 1); the target takes the best-scored one.
+        rl_proposal: whether the RL actor's proposal is a candidate (IBRL: yes). ``False`` (with
+            ``bootstrap="ibrl"`` or ``"ibrl_soft"``) backs up from the BC draws only and ``loss_actor`` is 0.
 
     Input keys (flat batch [B]): ``("viola", "embedding")`` (or the feature network's inputs), ``action``,
     ``("next", "viola", "embedding")``, ``("next", "reward")`` (the n-step return), ``("next", "done")``,
@@ -116,9 +124,15 @@ class IBRLLoss(TD3Loss):
         feature_network: TensorDictModuleBase | None = None,
         cql_alpha: float = 0.0,
         cql_actions: int = 4,
+        il_samples: int = 1,
+        rl_proposal: bool = True,
     ) -> None:
         if cql_alpha < 0 or cql_actions < 1:
             raise ValueError(f"need cql_alpha >= 0 and cql_actions >= 1, got {cql_alpha!r}, {cql_actions!r}")
+        if int(il_samples) < 1:
+            raise ValueError(f"il_samples (BC proposals per state) must be >= 1, got {il_samples!r}")
+        if not rl_proposal and bootstrap == "td3":
+            raise ValueError("rl_proposal=False leaves bootstrap='td3' no action to back up from; use 'ibrl'")
         if bootstrap not in ("ibrl", "ibrl_soft", "td3"):
             raise ValueError(f"bootstrap must be 'ibrl', 'ibrl_soft' or 'td3', got {bootstrap!r}")
         if bootstrap != "td3" and bc_proposal is None:
@@ -134,6 +148,7 @@ class IBRLLoss(TD3Loss):
         self.bootstrap, self.soft_beta = bootstrap, soft_beta
         self.residual = self.tensor_keys.bc_action in actor_network.in_keys
         self.cql_alpha, self.cql_actions = float(cql_alpha), int(cql_actions)
+        self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
         if self.residual and bc_proposal is None:
             raise ValueError("a residual actor (it reads `bc_action`) needs the bc_proposal module")
 
@@ -170,6 +185,9 @@ class IBRLLoss(TD3Loss):
         return td
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        if not self.rl_proposal:  # no RL candidate: nothing for an actor to learn
+            zero = torch.zeros((), device=tensordict.device)
+            return zero, {"state_action_value_actor": zero}
         td = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
         if self.residual:
             td = self._with_bc_action(td)
@@ -185,23 +203,28 @@ class IBRLLoss(TD3Loss):
     def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """(V(s') (B,), chose_bc (B,) bool): min-head target Q of the bootstrap action chosen at s'."""
         next_td = step_mdp(tensordict, keep_other=False).select(*self.actor_network.in_keys, strict=False)
+        batch, n = next_td.batch_size, self.il_samples
         il_td = None
         if self.residual or self.bootstrap != "td3":
-            # one draw of a_IL(s'): the IBRL candidate, and the base that a residual actor corrects
-            il_td = self._with_bc_action(next_td.copy())
+            # n draws of a_IL(s'): the IBRL candidates; the first is the base that a residual actor corrects
+            il_td = self._with_bc_action(next_td.expand(n, *batch).clone())
             if self.residual:
-                next_td.set(self.tensor_keys.bc_action, il_td.get(self.tensor_keys.bc_action))
-        with self.target_actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            rl_td = self.actor_network(next_td.copy())
-        rl_td.set(self.tensor_keys.action, self._noisy(rl_td.get(self.tensor_keys.action)))
-        v_rl = self._q_all(rl_td, self.target_qvalue_network_params).min(0).values
-        if self.bootstrap == "td3":
-            return v_rl, torch.zeros_like(v_rl, dtype=torch.bool)
-        il_td.set(self.tensor_keys.action, il_td.get(self.tensor_keys.bc_action))
-        v_il = self._q_all(il_td, self.target_qvalue_network_params).min(0).values
-        scores = torch.stack([v_il, v_rl])  # (2, B): index 0 = IL proposal
+                next_td.set(self.tensor_keys.bc_action, il_td.get(self.tensor_keys.bc_action)[0])
+        scores = []
+        if il_td is not None and self.bootstrap != "td3":
+            il_td.set(self.tensor_keys.action, il_td.get(self.tensor_keys.bc_action))
+            scores.append(self._q_all(il_td, self.target_qvalue_network_params).min(0).values)  # (n, B)
+        if self.rl_proposal:
+            with self.target_actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                rl_td = self.actor_network(next_td.copy())
+            rl_td.set(self.tensor_keys.action, self._noisy(rl_td.get(self.tensor_keys.action)))
+            v_rl = self._q_all(rl_td, self.target_qvalue_network_params).min(0).values
+            if self.bootstrap == "td3":
+                return v_rl, torch.zeros_like(v_rl, dtype=torch.bool)
+            scores.append(v_rl[None])
+        scores = torch.cat(scores)  # (C, B): rows 0..n-1 = IL draws, then the RL proposal if any
         idx = ibrl_select(scores, None if self.bootstrap == "ibrl" else self.soft_beta)
-        return scores.gather(0, idx[None]).squeeze(0), idx == 0
+        return scores.gather(0, idx[None]).squeeze(0), idx < n
 
     def cql_penalty(self, td: TensorDictBase, q_data: torch.Tensor) -> torch.Tensor:
         """(B,) conservative term, summed over heads: ``logmeanexp_j Q(s, a_j) - Q(s, a_data)`` over
