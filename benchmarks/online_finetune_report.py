@@ -23,6 +23,8 @@ from pathlib import Path
 
 def _label(method: str, args: dict) -> str:
     """``method`` plus its non-default IBRL settings (``args``: the example's arguments or an OnlineConfig)."""
+    if method == "awr":
+        return f"awr (advantage-weighted BC, beta {args.get('awr_beta', 1.0)})"
     if method != "ibrl":
         return method
     extra = []
@@ -62,6 +64,8 @@ def _command(folder: str, run: dict) -> str:
     for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]
+    if a.get("awr_beta", 1.0) != 1.0:
+        opts["awr_beta"] = a["awr_beta"]
     if a.get("il_samples", 1) > 1:
         opts["il_samples"] = a["il_samples"]
     flags = [f for f in ("no_rl_proposal", "self_imitation") if a.get(f)]
@@ -156,7 +160,7 @@ def main() -> None:
     b = first["bc_before"]
     a = first["args"]
     lines = [
-        "# Online fine-tuning on Sorting Canonical: IBRL vs filtered BC at equal env steps",
+        "# Online fine-tuning on Sorting Canonical: the RL paths vs filtered BC at equal env steps",
         "",
         f"From the cpu-preset VIOLA checkpoint `{a['bc_checkpoint']}` (demos `{a['dataset']}`); "
         f"{a['eval_episodes']} fixed Canonical scenes (run 0) before and after, horizon {a['horizon']}, "

@@ -54,6 +54,7 @@ class Args:
     workers: int = 2
     """Environment worker processes, for collection and for evaluation."""
     methods: str = "ibrl,filtered_bc"
+    """Comma-separated methods to run from the same BC checkpoint: ibrl, filtered_bc, awr."""
     actor_pretrain_steps: int = 2000
     """IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30
     passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the BC
@@ -76,12 +77,13 @@ class Args:
     no_rl_proposal: bool = False
     """IBRL: no RL actor; the critic picks the best of --il-samples BC draws, for acting and in the TD
     target (EMaQ's operator). The actor warm start is skipped."""
+    awr_beta: float = 1.0
+    """AWR: temperature of the advantage weights, in units of the batch's advantage spread."""
     self_imitation: bool = False
     """IBRL: each update also takes filtered BC's step on the BC head (demos + successful episodes)."""
     greedy: bool = False
     """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
     Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
-    """Comma-separated methods to run from the same BC checkpoint."""
     quick: bool = False
     """Smoke run: 200 frames, 2 eval episodes, horizon 40."""
 
@@ -261,7 +263,7 @@ def main() -> None:
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
                                     cql_alpha=args.cql_alpha, il_samples=args.il_samples,
                                     rl_proposal=not args.no_rl_proposal,
-                                    self_imitation=args.self_imitation)  # fmt: skip
+                                    self_imitation=args.self_imitation, awr_beta=args.awr_beta)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
             t0 = time.perf_counter()
             agent.load_demos()

@@ -300,3 +300,29 @@ def test_emaq_finetuner_trains_no_actor_and_self_imitation_steps_the_bc_head(dem
     assert pol.il_samples == 4 and not pol.rl_proposal
     plain = OnlineFinetuner(_bc(), dataset=demos, il_proposal="mode", il_samples=4, **ONLINE)
     assert plain.loss.il_samples == 1 and "bc" not in plain.optimizers  # the mode is a single proposal
+
+
+def test_awr_finetuner_weights_every_episode_and_saves_its_value_critic(demos, tmp_path):
+    """method='awr': the GMM head (shared with the BC agent) and a state-value critic train on demos and
+    every online episode; it acts with the BC policy; the value critic survives save/load."""
+    bc = _bc()
+    ft = OnlineFinetuner(bc, dataset=demos, method="awr", critic_pretrain_steps=3, **ONLINE)
+    assert set(ft.optimizers) == {"bc", "value"} and ft.make_policy().mode == "bc"
+    from viola_rl.modules.gmm import GMMHead
+
+    assert find_module(ft.awr_loss.actor_network, GMMHead) is bc.head
+    ft.load_demos()
+    value0 = ft.awr_loss.value_network_params.clone()
+    assert ft.warm_start()["critic_steps"] == 3.0
+    head0 = [p.detach().clone() for p in bc.head.parameters()]
+    metrics = ft.update()
+    assert {"loss_value", "loss_actor", "weight_ess"} <= set(metrics)
+    moved = sum(float(d) for d in (ft.awr_loss.value_network_params - value0).abs().sum().values(True, True))
+    assert moved > 0 and any(not torch.equal(p, q) for p, q in zip(bc.head.parameters(), head0))
+    ft.save(tmp_path / "awr")
+    again = OnlineFinetuner.load(tmp_path / "awr")
+    torch.testing.assert_close(
+        again.awr_loss.value_network_params.to_dict(), ft.awr_loss.value_network_params.to_dict()
+    )
+    with pytest.raises(ValueError, match="finetune_encoder"):
+        OnlineFinetuner(_bc(), dataset=demos, method="awr", finetune_encoder=True, **ONLINE)

@@ -59,7 +59,9 @@ from viola_rl.modules.online import (
     make_bc_proposal,
     make_critic,
     make_rl_actor,
+    make_value_net,
 )
+from viola_rl.objectives.awr import AWRLoss
 from viola_rl.objectives.bc import ViolaBCLoss
 from viola_rl.objectives.ibrl import IBRLLoss
 
@@ -74,7 +76,10 @@ WINDOW_KEY, WINDOW_MASK_KEY = ("viola", "window"), ("viola", "window_mask")
 class OnlineConfig:
     """Settings of online fine-tuning; the defaults are IBRL's published ones (see /work/shared/ONLINE.md)."""
 
-    method: Literal["ibrl", "filtered_bc"] = "ibrl"
+    method: Literal["ibrl", "filtered_bc", "awr"] = "ibrl"
+    """``"ibrl"``: the critic's choice between BC and RL proposals (see ``rl_proposal``, ``il_samples``);
+    ``"filtered_bc"``: BC on demos + successful episodes; ``"awr"``: advantage-weighted BC of the GMM head on
+    demos + every online episode, with a state-value critic (:class:`~viola_rl.objectives.awr.AWRLoss`)."""
     variant: str = "canonical"
     horizon: int | None = None
     """Episode length while collecting (None: the task's evaluation horizon)."""
@@ -141,6 +146,14 @@ class OnlineConfig:
     """IBRL method: each update also takes the filtered-BC step on the BC policy's GMM head (demos plus the
     successful online episodes, the baseline's batch), so the proposals improve along with the critic. The
     gain over ``method="filtered_bc"`` at equal env steps is then what the critic's choice adds."""
+    awr_beta: float = 1.0
+    """AWR: temperature of the weights ``exp(A / (awr_beta * std(A)))`` (advantages over their batch spread).
+    """
+    awr_max_weight: float = 20.0
+    """AWR: clip of those weights (AWR's 20)."""
+    awr_target: Literal["mc", "td"] = "mc"
+    """AWR: the advantage's return: the discounted return that followed the step (``"mc"``, stored with every
+    transition; AWR's own choice is TD(lambda) close to it) or the n-step TD target (``"td"``)."""
     cql_alpha: float = 0.0
     """Weight of a conservative critic term (CQL-style: the soft maximum of Q over ``cql_actions`` uniform and as
     many RL-actor actions, minus Q of the stored action); 0 = IBRL as published. Aimed at what sank IBRL on
@@ -157,8 +170,16 @@ class OnlineConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.method not in ("ibrl", "filtered_bc"):
-            raise ValueError(f"method must be 'ibrl' or 'filtered_bc', got {self.method!r}")
+        if self.method not in ("ibrl", "filtered_bc", "awr"):
+            raise ValueError(f"method must be 'ibrl', 'filtered_bc' or 'awr', got {self.method!r}")
+        if self.method == "awr" and self.finetune_encoder:
+            raise ValueError("method='awr' reads stored embeddings: it needs finetune_encoder=False")
+        if self.awr_target not in ("mc", "td"):
+            raise ValueError(f"awr_target must be 'mc' or 'td', got {self.awr_target!r}")
+        if not self.awr_beta > 0 or self.awr_max_weight < 1:
+            raise ValueError(
+                f"need awr_beta > 0 and awr_max_weight >= 1, got {self.awr_beta!r}, {self.awr_max_weight!r}"
+            )
         if self.bootstrap not in ("ibrl", "ibrl_soft", "td3"):
             raise ValueError(f"bootstrap must be 'ibrl', 'ibrl_soft' or 'td3', got {self.bootstrap!r}")
         if self.residual_scale is not None and not 0 < self.residual_scale <= 2:
@@ -377,6 +398,13 @@ class OnlineFinetuner:
         self._sync_selector()
         self.bc_loss = ViolaBCLoss(_head_actor(self.bc_head, pc.action_dim, feature))
         self.bc_loss.set_keys(mask=None)
+        self.awr_loss: AWRLoss | None = None
+        if cfg.method == "awr":
+            self.awr_loss = AWRLoss(
+                _head_actor(self.bc_head, pc.action_dim, None), make_value_net(pc.embed_dim, cfg.hidden),
+                gamma=cfg.gamma, beta=cfg.awr_beta, max_weight=cfg.awr_max_weight, target=cfg.awr_target,
+            )  # fmt: skip
+            self.awr_updater = SoftUpdate(self.awr_loss, tau=cfg.tau)
         self.optimizers = self._make_optimizers()
         self.encoder.requires_grad_(cfg.finetune_encoder)
         self.encoder.eval()
@@ -407,6 +435,11 @@ class OnlineFinetuner:
         return {
             **{f"bc.{k}": v for k, v in self.bc.policy.state_dict().items()},
             **{f"online.{k}": v for k, v in self.loss.state_dict().items()},
+            **(
+                {}
+                if self.awr_loss is None
+                else {f"awr.{k}": v for k, v in self.awr_loss.state_dict().items()}
+            ),
         }
 
     # -------------------------------------------------------------- construction
@@ -417,8 +450,10 @@ class OnlineFinetuner:
             if cfg.rl_proposal:
                 opts["actor"] = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
             opts["critic"] = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=cfg.lr)
-        if cfg.method == "filtered_bc" or cfg.self_imitation:
+        if cfg.method in ("filtered_bc", "awr") or cfg.self_imitation:
             opts["bc"] = torch.optim.Adam(self.bc_head.parameters(), lr=cfg.lr)
+        if cfg.method == "awr":
+            opts["value"] = torch.optim.Adam(self.awr_loss.value_network_params.values(True, True), lr=cfg.lr)
         if cfg.finetune_encoder:
             params = (
                 [*self.encoder.net.transformer.parameters(), *self.encoder.net.temporal.parameters()]
@@ -520,7 +555,7 @@ class OnlineFinetuner:
         return episode_transitions(
             tokens, actions, rewards, terminated, encoder=self.encoder, history=self.history,
             n_step=cfg.n_step, gamma=cfg.gamma, store=self.store,
-            mc_return=cfg.cql_alpha > 0 and cfg.cql_calibrated,
+            mc_return=(cfg.cql_alpha > 0 and cfg.cql_calibrated) or cfg.method == "awr",
         )  # fmt: skip
 
     def _finish_episode(self, steps: TensorDictBase) -> None:
@@ -560,19 +595,37 @@ class OnlineFinetuner:
 
     # -------------------------------------------------------------- updates
     def warm_start(self) -> dict[str, float]:
-        """IBRL only, once, before any env step: ``actor_pretrain_steps`` MSE steps of the RL actor on the
-        demos, then ``critic_pretrain_steps`` critic-only TD steps on demo batches (see :class:`OnlineConfig`).
+        """Once, before any env step. IBRL: ``actor_pretrain_steps`` MSE steps of the RL actor on the demos,
+        then ``critic_pretrain_steps`` critic-only TD steps on demo batches (see :class:`OnlineConfig`). AWR:
+        ``critic_pretrain_steps`` value-only steps on demo batches. Filtered BC: nothing.
         The target actor is set to the fitted actor; the critic's target follows by Polyak as in training.
         Returns (and keeps in ``pretrain_metrics``) the last losses and the seconds spent."""
         import time
 
         cfg = self.config
         metrics: dict[str, float] = {"actor_steps": 0.0, "critic_steps": 0.0}
-        if cfg.method != "ibrl" or (cfg.actor_pretrain_steps == 0 and cfg.critic_pretrain_steps == 0):
+        if cfg.method == "filtered_bc" or (cfg.actor_pretrain_steps == 0 and cfg.critic_pretrain_steps == 0):
             self.pretrain_metrics = metrics
             return metrics
         if not len(self.demo_buffer):
             raise RuntimeError("warm_start() needs the demonstrations: call load_demos() first")
+        if cfg.method == "awr":  # value-only TD steps on the demos, so the first weights read fitted values
+            t0 = time.perf_counter()
+            opt = self.optimizers["value"]
+            for _ in range(cfg.critic_pretrain_steps):
+                out = self.awr_loss(self.demo_buffer.sample())
+                opt.zero_grad(set_to_none=True)
+                out["loss_value"].backward()
+                opt.step()
+                self.awr_updater.step()
+                metrics["value_loss"] = float(out["loss_value"].detach())
+            for o in self.optimizers.values():  # the value pass left head gradients behind
+                o.zero_grad(set_to_none=True)
+            metrics["critic_steps"] = float(cfg.critic_pretrain_steps)
+            metrics["seconds"] = time.perf_counter() - t0
+            self.pretrain_metrics = metrics
+            log.info("AWR warm start: %s", {k: round(v, 4) for k, v in metrics.items()})
+            return metrics
         if self.store != "embedding":
             raise NotImplementedError("the warm start reads stored embeddings (finetune_encoder=False)")
         t0 = time.perf_counter()
@@ -625,6 +678,10 @@ class OnlineFinetuner:
                 loss_bc = self.bc_loss(self.success_replay.sample())["loss_bc"]
                 metrics["loss_bc"] = float(loss_bc.detach())
                 total = total + loss_bc
+        elif self.config.method == "awr":  # demos + every online episode, weighted by advantage
+            out = self.awr_loss(self.replay.sample())
+            total = out["loss_value"] + out["loss_actor"]
+            metrics = {k: float(out[k].detach()) for k in self.awr_loss.out_keys}
         else:
             batch = self.success_replay.sample()
             out = self.bc_loss(batch)
@@ -638,6 +695,8 @@ class OnlineFinetuner:
         if self.config.method == "ibrl":
             self.target_updater.step()
             self._sync_selector()
+        elif self.config.method == "awr":
+            self.awr_updater.step()
         self.updates += 1
         return metrics
 
@@ -754,7 +813,7 @@ class OnlineFinetuner:
         if self._eval_policy is None:
             self._eval_policy = self.make_policy(explore=False)
         pol = self._eval_policy
-        pol.explore = not deterministic if self.config.method == "filtered_bc" else False
+        pol.explore = not deterministic if self.config.method != "ibrl" else False
         pol.il_sample = self.config.il_proposal == "sample" and not deterministic
         td = self.bc.prepare_observation(observation)
         n = td.shape[0]
@@ -778,6 +837,7 @@ class OnlineFinetuner:
             "task": self.task,
             "dataset": None if self.dataset is None else str(self.dataset),
             "loss": self.loss.state_dict(),
+            "awr_loss": None if self.awr_loss is None else self.awr_loss.state_dict(),
             "bc_head": self.bc_head.state_dict(),
             "encoder": self.encoder.state_dict(),
             "optimizers": {k: v.state_dict() for k, v in self.optimizers.items()},
@@ -835,6 +895,8 @@ class OnlineFinetuner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
+        if self.awr_loss is not None:
+            self.awr_loss.load_state_dict(state["awr_loss"])
         self.bc_head.load_state_dict(state["bc_head"])
         self.encoder.load_state_dict(state["encoder"])
         for k, opt in self.optimizers.items():

@@ -37,6 +37,7 @@ __all__ = [
     "IBRLSelector",
     "QNet",
     "RLActorNet",
+    "VNet",
     "ResidualActorNet",
     "critic_heads_like",
     "ibrl_select",
@@ -44,6 +45,7 @@ __all__ = [
     "make_bc_proposal",
     "make_critic",
     "make_rl_actor",
+    "make_value_net",
 ]
 
 #: the tokens of the newest frame only (N_tok, D), written by :class:`IBRLPolicy` for the replay buffer.
@@ -136,6 +138,23 @@ class QNet(nn.Module):
 
     def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.out(self.body(torch.cat([embedding.float(), action.float()], dim=-1)))
+
+
+class VNet(nn.Module):
+    """A state-value head: ``embedding`` -> ``[Linear, LayerNorm, ReLU] x len(hidden)`` -> V (..., 1)."""
+
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (1024, 1024)) -> None:
+        super().__init__()
+        self.body = _mlp(in_dim, hidden, 0.0)
+        self.out = nn.Linear(hidden[-1] if hidden else in_dim, 1)
+
+    def forward(self, embedding: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(embedding.float()))
+
+
+def make_value_net(embed_dim: int, hidden: Sequence[int] = (1024, 1024)) -> TensorDictModule:
+    """A state-value head as a TensorDictModule: ``("viola", "embedding")`` -> ``state_value`` (..., 1)."""
+    return TensorDictModule(VNet(embed_dim, hidden), in_keys=[EMBEDDING_KEY], out_keys=["state_value"])
 
 
 class GMMProposal(nn.Module):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
+from viola_rl.objectives.awr import AWRLoss
 from viola_rl.objectives.bc import ViolaBCLoss
 from viola_rl.objectives.ibrl import IBRLLoss
 
-__all__ = ["IBRLLoss", "ViolaBCLoss"]
+__all__ = ["AWRLoss", "IBRLLoss", "ViolaBCLoss"]
