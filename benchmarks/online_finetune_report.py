@@ -60,7 +60,7 @@ def _command(folder: str, run: dict) -> str:
                 opts[k] = a[k]
     else:
         opts = {k: a[k] for k in ("methods", "actor_pretrain_steps", "critic_pretrain_steps") if k in a}
-        opts = {k: v for k, v in opts.items() if v not in ("ibrl,filtered_bc", 2000, 1000)}
+        opts = {k: v for k, v in opts.items() if v not in ("awr,filtered_bc", 2000, 1000)}  # the defaults
     for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]

@@ -1,4 +1,8 @@
-"""Online fine-tuning of the VIOLA Sorting policy: IBRL vs filtered BC at equal env steps.
+"""Online fine-tuning of the VIOLA Sorting policy: an RL path vs filtered BC at equal env steps.
+
+The default RL path is AWR (``method="awr"``: the BC policy refitted to every online episode, weighted by
+advantage under a learned state value), the one that improved the policy here; ``--methods ibrl`` runs IBRL,
+which lost every episode at this budget (``results/online_finetune_sorting.md``).
 
 Reads the checkpoint that examples/bc_sorting.py wrote (named in its ``results.json``; a quick one is trained
 when there is none),
@@ -45,16 +49,16 @@ class Args:
     resumes every stage from what is there."""
     frames: int = 8_000
     """Env steps of fine-tuning per method. With 50 evaluation episodes the whole run (3 evaluations, 2
-    fine-tunings) is sized for about 90 min on 2 CPU cores: IBRL collects and updates at about 8 frames/s,
-    filtered BC at about 19 (results/finetune_throughput.md)."""
+    fine-tunings) is sized for about 90 min on 2 CPU cores: AWR and filtered BC collect and update at about
+    19 frames/s, IBRL at about 8 (results/finetune_throughput.md, results/online_finetune_sorting.md)."""
     eval_episodes: int = 50
     """Episodes on fixed Canonical initial states (run 0, scenes 0..N-1), before and after."""
     horizon: int = 600
     """Episode length while collecting and evaluating (the cpu-preset BC policy's successes take 260-600)."""
     workers: int = 2
     """Environment worker processes, for collection and for evaluation."""
-    methods: str = "ibrl,filtered_bc"
-    """Comma-separated methods to run from the same BC checkpoint: ibrl, filtered_bc, awr."""
+    methods: str = "awr,filtered_bc"
+    """Comma-separated methods to run from the same BC checkpoint: awr, filtered_bc, ibrl."""
     actor_pretrain_steps: int = 2000
     """IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30
     passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the BC

@@ -79,7 +79,10 @@ class OnlineConfig:
     method: Literal["ibrl", "filtered_bc", "awr"] = "ibrl"
     """``"ibrl"``: the critic's choice between BC and RL proposals (see ``rl_proposal``, ``il_samples``);
     ``"filtered_bc"``: BC on demos + successful episodes; ``"awr"``: advantage-weighted BC of the GMM head on
-    demos + every online episode, with a state-value critic (:class:`~viola_rl.objectives.awr.AWRLoss`)."""
+    demos + every online episode, with a state-value critic (:class:`~viola_rl.objectives.awr.AWRLoss`).
+    The default stays IBRL's, but on Sorting at 8000 env steps only ``awr`` (64 -> 84 %) and ``filtered_bc``
+    (-> 80 %) improved the cpu-preset policy; every IBRL variant lost it (``results/online_finetune_sorting.md``,
+    ``docs/architecture.md``)."""
     variant: str = "canonical"
     horizon: int | None = None
     """Episode length while collecting (None: the task's evaluation horizon)."""
