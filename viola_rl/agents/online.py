@@ -612,18 +612,11 @@ class OnlineFinetuner:
             return metrics
         if not len(self.demo_buffer):
             raise RuntimeError("warm_start() needs the demonstrations: call load_demos() first")
-        if cfg.method == "awr":  # value-only TD steps on the demos, so the first weights read fitted values
+        if cfg.method == "awr":  # value-only steps on the demos, so the first weights read fitted values
             t0 = time.perf_counter()
-            opt = self.optimizers["value"]
-            for _ in range(cfg.critic_pretrain_steps):
-                out = self.awr_loss(self.demo_buffer.sample())
-                opt.zero_grad(set_to_none=True)
-                out["loss_value"].backward()
-                opt.step()
-                self.awr_updater.step()
+            out = self._critic_steps_on_demos("value", self.awr_loss, "loss_value", self.awr_updater)
+            if out is not None:
                 metrics["value_loss"] = float(out["loss_value"].detach())
-            for o in self.optimizers.values():  # the value pass left head gradients behind
-                o.zero_grad(set_to_none=True)
             metrics["critic_steps"] = float(cfg.critic_pretrain_steps)
             metrics["seconds"] = time.perf_counter() - t0
             self.pretrain_metrics = metrics
@@ -645,23 +638,31 @@ class OnlineFinetuner:
             # the target actor starts as the fitted actor (Polyak would take ~1/tau steps)
             with torch.no_grad():
                 self.loss.target_actor_network_params.update_(self.loss.actor_network_params.detach())
-        opt = self.optimizers["critic"]
-        for _ in range(cfg.critic_pretrain_steps):
-            out = self.loss(self.demo_buffer.sample())
-            opt.zero_grad(set_to_none=True)
-            out["loss_qvalue"].backward()
-            opt.step()
-            self.target_updater.step()
+        out = self._critic_steps_on_demos("critic", self.loss, "loss_qvalue", self.target_updater)
+        if out is not None:
             metrics["critic_loss"] = float(out["loss_qvalue"].detach())
             metrics["bc_chosen_frac"] = float(out["bc_chosen_frac"].detach().mean())
         metrics["critic_steps"] = float(cfg.critic_pretrain_steps)
-        for o in self.optimizers.values():  # the critic pass left actor gradients behind
-            o.zero_grad(set_to_none=True)
         self._sync_selector()
         metrics["seconds"] = time.perf_counter() - t0
         self.pretrain_metrics = metrics
         log.info("IBRL warm start: %s", {k: round(v, 4) for k, v in metrics.items()})
         return metrics
+
+    def _critic_steps_on_demos(self, opt: str, loss: nn.Module, key: str, updater: SoftUpdate):
+        """``critic_pretrain_steps`` steps of ``loss(demo batch)[key]`` with optimiser ``opt``, each followed by
+        ``updater``; returns the last loss output (None for 0 steps). The loss passes leave gradients on other
+        parameters (the actor, the GMM head): every optimiser's are cleared after."""
+        out = None
+        for _ in range(self.config.critic_pretrain_steps):
+            out = loss(self.demo_buffer.sample())
+            self.optimizers[opt].zero_grad(set_to_none=True)
+            out[key].backward()
+            self.optimizers[opt].step()
+            updater.step()
+        for o in self.optimizers.values():
+            o.zero_grad(set_to_none=True)
+        return out
 
     def update(self) -> dict[str, float]:
         """One gradient update (IBRL: critic + actor + Polyak; filtered BC: one BC step)."""
