@@ -3,7 +3,7 @@
     MUJOCO_GL=egl python benchmarks/finetune_throughput.py --checkpoint outputs/bc_sorting/cpu/model.pt \
         --dataset outputs/bc_sorting/cpu/sorting_64px_50demos_noise0.05.hdf5 --frames 1200
 
-For each method (IBRL, filtered BC) a fresh `OnlineFinetuner` starts from the same BC checkpoint with the
+For each method (IBRL, filtered BC, AWR) a fresh `OnlineFinetuner` starts from the same BC checkpoint with the
 library's defaults (2 collector workers, 100 frames per batch, update-to-data ratio 0.5, batch 256) and
 learns for ``--frames`` env steps on Sorting Canonical. Reported: wall seconds of ``learn`` (collector start
 and demo loading timed separately), env frames/s, optimiser updates/s, episodes finished. Writes
@@ -51,38 +51,47 @@ def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -
     }
 
 
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--dataset", required=True)
     p.add_argument("--frames", type=int, default=1200)
     p.add_argument("--horizon", type=int, default=600)
-    p.add_argument("--methods", default="ibrl,filtered_bc")
+    p.add_argument("--methods", default="ibrl,filtered_bc,awr")
     p.add_argument("--out", default="results/finetune_throughput")
+    p.add_argument("--note", default="", help="free text appended to the Markdown (machine load, context)")
     a = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     cases = [run(a.checkpoint, a.dataset, m, a.frames, a.horizon) for m in a.methods.split(",")]
     res = {
         "command": "python benchmarks/finetune_throughput.py "
-        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k != "out"),
+        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("out", "note")),
         "machine": f"{platform.machine()} {os.cpu_count()} cores, torch {torch.__version__}, no GPU",
         "cases": cases,
     }
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2))
+    _atomic_write(out.with_suffix(".json"), json.dumps(res, indent=2))
     rows = "\n".join(
         f"| {c['method']} | {c['frames']} | {c['learn_s']} | **{c['frames_per_s']}** | {c['updates']} | "
         f"{c['updates_per_s']} | {c['episodes']} |"
         for c in cases
     )
-    out.with_suffix(".md").write_text(
+    _atomic_write(
+        out.with_suffix(".md"),
         f"# Online fine-tuning throughput (Sorting Canonical, from the cpu-preset BC checkpoint)\n\n"
         f"`{res['command']}` on {res['machine']}.\n\n"
         f"| method | env frames | learn s | env frames/s | updates | updates/s | episodes ended |\n"
         f"|---|---|---|---|---|---|---|\n{rows}\n\n"
         f"Collection runs in {cases[0]['workers']} worker processes (TorchRL MultiSyncCollector) while the main "
         f"process updates (UTD {cases[0]['utd']}, batch {cases[0]['batch_size']}); frames/s counts both.\n"
+        + (f"\n{a.note}\n" if a.note else ""),
     )
     print(out.with_suffix(".md").read_text())
 
