@@ -404,7 +404,8 @@ class OnlineFinetuner:
         self.awr_loss: AWRLoss | None = None
         if cfg.method == "awr":
             self.awr_loss = AWRLoss(
-                _head_actor(self.bc_head, pc.action_dim, None), make_value_net(pc.embed_dim, cfg.hidden),
+                # the filtered-BC loss's actor (the shared head; no feature network: awr reads embeddings)
+                self.bc_loss.actor_network, make_value_net(pc.embed_dim, cfg.hidden),
                 gamma=cfg.gamma, beta=cfg.awr_beta, max_weight=cfg.awr_max_weight, target=cfg.awr_target,
             )  # fmt: skip
             self.awr_updater = SoftUpdate(self.awr_loss, tau=cfg.tau)
