@@ -344,6 +344,38 @@ def test_emaq_target_is_the_best_of_n_bc_draws_and_never_the_actor():
         IBRLLoss(_zero_actor(), critic, bc, bounds=(-1.0, 1.0), rl_proposal=False, bootstrap="td3")
 
 
+def test_cql_policy_actions_come_from_the_acting_policy():
+    """The conservative term's policy half: the RL actor's proposals with an RL proposal, and with
+    ``rl_proposal=False`` (the actor never acts nor learns) draws of the BC policy instead."""
+    # bowl at 0: the zero RL proposal scores 5, the BC action at 0.8 scores 5 - 3 * 0.64
+    center = torch.zeros(A)
+    critic = TensorDictModule(
+        _BowlCritic(center), in_keys=[EMBEDDING_KEY, "action"], out_keys=["state_action_value"]
+    )
+    bc = TensorDictModule(
+        _ConstantAction(torch.full((A,), 0.8)), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"]
+    )
+    td = _batch()
+    td["mc_return"] = torch.full((B, 1), -100.0)  # no Cal-QL bound at play
+    penalties = {}
+    for rl in (True, False):
+        loss = IBRLLoss(_zero_actor(), critic, bc, bounds=(-1.0, 1.0), policy_noise=0.0, rl_proposal=rl,
+                        cql_alpha=1.0, cql_actions=4)  # fmt: skip
+        for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+            params["module", "center"].data.copy_(center.expand(2, -1))
+        torch.manual_seed(0)  # the same uniform actions in both
+        penalties[rl] = loss.cql_penalty(td, torch.zeros(2, B))
+    # the BC draws score below the actor's proposals at the bowl's peak: a smaller soft maximum
+    assert (penalties[False] < penalties[True] - 0.1).all()
+    q_bc = 5.0 - 3 * 0.8**2
+    torch.manual_seed(0)
+    q_rand = 5.0 - ((torch.rand(4, B, A) * 2 - 1) ** 2).sum(-1)  # (4, B): the same uniform draws
+    expected = 2 * (
+        torch.logsumexp(torch.cat([q_rand, torch.full((4, B), q_bc)]), 0) - torch.log(torch.tensor(8.0))
+    )
+    torch.testing.assert_close(penalties[False], expected)
+
+
 def test_policy_without_rl_proposal_acts_with_the_critics_best_bc_draw():
     """IBRLPolicy(rl_proposal=False, il_samples=N): the action is one of the BC GMM's N draws, the one the
     selector scores highest; the RL actor is never consulted."""

@@ -228,17 +228,22 @@ class IBRLLoss(TD3Loss):
 
     def cql_penalty(self, td: TensorDictBase, q_data: torch.Tensor) -> torch.Tensor:
         """(B,) conservative term, summed over heads: ``logmeanexp_j Q(s, a_j) - Q(s, a_data)`` over
-        ``cql_actions`` uniform actions and as many noisy actions of the current RL actor (no gradient to the
-        actor); the out-of-data Q values are raised to at least ``mc_return`` where the batch has it."""
+        ``cql_actions`` uniform actions and as many actions of the acting policy (no gradient to it): noisy
+        actions of the current RL actor, or with ``rl_proposal=False``, where that actor never acts nor
+        learns, draws of the BC policy. The out-of-data Q values are raised to at least ``mc_return`` where
+        the batch has it."""
         n, batch = self.cql_actions, td.batch_size
         obs = td.select(*self.actor_network.in_keys, strict=False)
         with torch.no_grad():
             pol = obs.detach().expand(n, *batch).clone()
-            if self.residual:
-                pol = self._with_bc_action(pol)
-            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-                pol = self.actor_network(pol)
-            a_pol = self._noisy(pol.get(self.tensor_keys.action))
+            if not self.rl_proposal:
+                a_pol = self._with_bc_action(pol).get(self.tensor_keys.bc_action)
+            else:
+                if self.residual:
+                    pol = self._with_bc_action(pol)
+                with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                    pol = self.actor_network(pol)
+                a_pol = self._noisy(pol.get(self.tensor_keys.action))
         a_data = td.get(self.tensor_keys.action)
         a_rand = torch.rand(n, *a_data.shape, device=a_data.device) * (self.max_action - self.min_action)
         actions = torch.cat([a_rand + self.min_action, a_pol])  # (2n, B, A)
