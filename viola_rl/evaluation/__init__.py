@@ -1,11 +1,12 @@
 """Closed-loop evaluation with the paper's protocol: single-process rollouts, the parallel resumable evaluator,
-results tables and attention drawings."""
+results tables, paired statistics over shared scenes and attention drawings."""
 
 from __future__ import annotations
 
 from viola_rl.evaluation.attention import AttentionRecorder
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, summarize
 from viola_rl.evaluation.rollout import EvalResult, as_initial_states, evaluate_policy, warmup, write_video
+from viola_rl.evaluation.stats import mcnemar_exact, paired_comparison, read_successes, wilson_interval
 
 __all__ = [
     "AttentionRecorder",
@@ -14,7 +15,11 @@ __all__ = [
     "as_initial_states",
     "evaluate_parallel",
     "evaluate_policy",
+    "mcnemar_exact",
+    "paired_comparison",
+    "read_successes",
     "summarize",
     "warmup",
+    "wilson_interval",
     "write_video",
 ]

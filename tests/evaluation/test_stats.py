@@ -1,0 +1,68 @@
+"""Paired statistics over shared scenes (viola_rl.evaluation.stats), on results files the evaluator's own
+ResultsFile writes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl.evaluation.stats import mcnemar_exact, paired_comparison, read_successes, wilson_interval
+
+
+def test_mcnemar_exact_is_the_two_sided_binomial_tail_of_the_discordant_scenes():
+    assert mcnemar_exact(0, 6) == pytest.approx(2 / 64)  # all 6 one way: 2 * (1/2)^6
+    assert mcnemar_exact(2, 12) == mcnemar_exact(12, 2) == pytest.approx(2 * (1 + 14 + 91) / 2**14)
+    assert mcnemar_exact(5, 5) == 1.0 and mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(6, 4) > 0.5  # a 6-4 split says nothing
+    with pytest.raises(ValueError, match=">= 0"):
+        mcnemar_exact(-1, 2)
+
+
+def test_wilson_interval_matches_the_closed_form_and_stays_in_the_unit_interval():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and 0.1 < hi < 0.2  # no success: the interval still leaves room above 0
+    assert wilson_interval(20, 20)[1] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+def test_paired_comparison_scores_only_shared_scenes_and_counts_discordant_ones():
+    base = {(0, e): e < 5 for e in range(10)}  # solves scenes 0-4
+    better = {(0, e): e < 8 for e in range(12)}  # 0-7, and two scenes the baseline never ran
+    worse = {(0, e): e in (0, 9) for e in range(10)}
+    out = paired_comparison({"bc": base, "awr": better, "x": worse}, baseline="bc")
+    assert len(out["scenes"]) == 10  # scenes 10 and 11 are not in every file
+    m = out["methods"]
+    assert (m["bc"]["successes"], m["awr"]["successes"], m["x"]["successes"]) == (5, 8, 2)
+    assert m["awr"]["gain_points"] == pytest.approx(30.0) and m["x"]["gain_points"] == pytest.approx(-30.0)
+    assert m["awr"]["se"] == pytest.approx(math.sqrt(0.8 * 0.2 / 10))
+    pair = {(p["a"], p["b"]): p for p in out["pairs"]}
+    assert (pair["bc", "awr"]["only_a"], pair["bc", "awr"]["only_b"]) == (0, 3)
+    assert (pair["bc", "x"]["only_a"], pair["bc", "x"]["only_b"]) == (4, 1)  # 1-4 vs 0 and 9
+    assert pair["bc", "awr"]["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 3))
+    with pytest.raises(ValueError, match="no evaluated scene"):
+        paired_comparison({"a": {(0, 0): True}, "b": {(0, 1): True}})
+    with pytest.raises(ValueError, match="baseline"):
+        paired_comparison({"a": base}, baseline="bc")
+
+
+def test_read_successes_filters_variant_and_scenes_and_skips_a_torn_last_line(tmp_path):
+    path = tmp_path / "eval.jsonl"
+    f = ResultsFile(path)
+    f.start({"model_sha256": "abc", "task": "sorting"})
+    for variant in ("canonical", "placement"):
+        for e in range(6):
+            f.add({"variant": variant, "run": 0, "episode": e, "success": e % 2 == 0})
+    with open(path, "a") as fh:
+        fh.write('{"type": "episode", "variant": "canonical", "run": 0, "epi')  # killed mid-write
+    before = path.read_bytes()
+    got = read_successes(path, "canonical", range(2, 6))
+    assert got == {(0, 2): True, (0, 3): False, (0, 4): True, (0, 5): False}
+    assert len(read_successes(path, "placement")) == 6
+    assert path.read_bytes() == before  # reading never rewrites the file of a running evaluation
+    with pytest.raises(FileNotFoundError, match="no such results file"):
+        read_successes(tmp_path / "missing.jsonl", "canonical")

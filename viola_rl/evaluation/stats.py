@@ -1,0 +1,107 @@
+"""Paired statistics of policies evaluated on the same fixed initial states.
+
+Evaluations here run every method on the same stored scenes, so two methods' successes are paired by scene.
+The test that uses the pairing is McNemar's: only the scenes that exactly one of the two solved carry
+information about which is better, and under "no difference" each such scene goes either way with
+probability 1/2. With 50 scenes and rates near 0.8 the binomial standard error of one rate is about 6 points,
+so differences of 5-10 points are within noise unless the discordant scenes fall one way.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from itertools import combinations
+from pathlib import Path
+
+Scene = tuple[int, int]  # (run, episode)
+
+
+def read_successes(path: str | os.PathLike, variant: str, scenes: range | None = None) -> dict[Scene, bool]:
+    """{(run, episode): success} of a per-episode results file (``ResultsFile``'s JSONL) for ``variant``,
+    keeping the episode numbers in ``scenes`` (all when None). Read-only: a torn last line (an evaluation
+    still writing, or killed mid-line) is skipped, not cut."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such results file (an evaluation's per-episode .jsonl)")
+    out = {}
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if (
+                i == len(lines) - 1
+            ):  # the torn last line of an evaluation still running or killed: not counted
+                break
+            raise ValueError(
+                f"{path}: line {i + 1} is not JSON; is this a per-episode results file?"
+            ) from None
+        if rec.get("type") != "episode" or rec.get("variant") != variant:
+            continue
+        if scenes is None or int(rec["episode"]) in scenes:
+            out[(int(rec["run"]), int(rec["episode"]))] = bool(rec["success"])
+    return out
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (95 % for z = 1.96); (0, 1) when n = 0."""
+    if n < 0 or not 0 <= successes <= max(n, 0):
+        raise ValueError(f"need 0 <= successes <= n, got {successes} of {n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of ``only_a`` scenes solved by A alone against ``only_b`` by B alone:
+    the probability, at 1/2 each way, of a split of the discordant scenes at least this uneven."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {only_a}, {only_b}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired_comparison(results: Mapping[str, Mapping[Scene, bool]], baseline: str | None = None) -> dict:
+    """Rates of each method and, for every pair, the discordant scenes and McNemar's p, over the scenes that
+    every method has (so each pair is scored on the same initial states).
+
+    Returns ``{"scenes": [...], "methods": {name: {successes, episodes, rate, se, wilson95[, gain_points]}},
+    "pairs": [{a, b, only_a, only_b, mcnemar_p}], "baseline": baseline}``; gains are in points over
+    ``baseline``'s rate."""
+    if not results:
+        raise ValueError("no methods to compare")
+    if baseline is not None and baseline not in results:
+        raise ValueError(f"baseline {baseline!r} is not one of the methods {sorted(results)}")
+    common = sorted(set.intersection(*(set(r) for r in results.values())))
+    if not common:
+        raise ValueError("the methods share no evaluated scene: nothing to compare")
+    n = len(common)
+    methods = {}
+    for name, r in results.items():
+        k = sum(bool(r[s]) for s in common)
+        methods[name] = {
+            "successes": k, "episodes": n, "rate": k / n,
+            "se": math.sqrt(k / n * (1 - k / n) / n), "wilson95": list(wilson_interval(k, n)),
+        }  # fmt: skip
+    pairs = []
+    for a, b in combinations(results, 2):
+        only_a = sum(bool(results[a][s]) and not results[b][s] for s in common)
+        only_b = sum(bool(results[b][s]) and not results[a][s] for s in common)
+        pairs.append(
+            {"a": a, "b": b, "only_a": only_a, "only_b": only_b, "mcnemar_p": mcnemar_exact(only_a, only_b)}
+        )
+    if baseline is not None:
+        for m in methods.values():
+            m["gain_points"] = 100 * (m["rate"] - methods[baseline]["rate"])
+    return {"scenes": [list(s) for s in common], "methods": methods, "pairs": pairs, "baseline": baseline}
