@@ -64,6 +64,8 @@ def _command(folder: str, run: dict) -> str:
     for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]
+    if a.get("seed", 0):
+        opts["seed"] = a["seed"]
     if a.get("awr_beta", 1.0) != 1.0:
         opts["awr_beta"] = a["awr_beta"]
     if a.get("il_samples", 1) > 1:

@@ -85,6 +85,9 @@ class Args:
     """AWR: temperature of the advantage weights, in units of the batch's advantage spread."""
     self_imitation: bool = False
     """IBRL: each update also takes filtered BC's step on the BC head (demos + successful episodes)."""
+    seed: int = 0
+    """Seed of fine-tuning (network initialisation, exploration, the collection envs' scenes); the evaluation
+    scenes are the stored ones whatever the seed. Give each seed its own --out."""
     greedy: bool = False
     """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
     Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
@@ -267,7 +270,8 @@ def main() -> None:
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
                                     cql_alpha=args.cql_alpha, il_samples=args.il_samples,
                                     rl_proposal=not args.no_rl_proposal,
-                                    self_imitation=args.self_imitation, awr_beta=args.awr_beta)  # fmt: skip
+                                    self_imitation=args.self_imitation, awr_beta=args.awr_beta,
+                                    seed=args.seed)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)
             t0 = time.perf_counter()
             agent.load_demos()
