@@ -22,6 +22,10 @@ from pathlib import Path
 from viola_rl.evaluation.stats import paired_comparison, read_successes
 
 
+def _p(p: float) -> str:
+    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+
+
 def markdown(report: dict, title: str, note: str) -> str:
     base = report["baseline"]
     rows = [
@@ -45,7 +49,7 @@ def markdown(report: dict, title: str, note: str) -> str:
         "|---|---|---|---|",
     ]
     for p in report["pairs"]:
-        rows.append(f"| {p['a']} vs {p['b']} | {p['only_a']} | {p['only_b']} | {p['mcnemar_p']:.3f} |")
+        rows.append(f"| {p['a']} vs {p['b']} | {p['only_a']} | {p['only_b']} | {_p(p['mcnemar_p'])} |")
     rows += ["", "Files:", ""] + [f"- {k}: `{v}`" for k, v in report["files"].items()]
     if note:
         rows += ["", note]

@@ -68,6 +68,7 @@ def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
 
 def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, str], steps: int) -> None:
     from viola_rl.evaluation.parallel import ResultsFile
+    from viola_rl.evaluation.stats import pairwise_markdown
     from viola_rl.evaluation.tables import bar_chart, collect, markdown_table
 
     cells, methods = collect([f for f in files if f.exists()])
@@ -104,7 +105,12 @@ def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, s
         "Episodes done per cell: " + ", ".join(f"{k} {v}" for k, v in sorted(done.items())),
         "",
     ]
-    _atomic_write(Path(args.results + ".md"), "\n".join(header) + table)
+    paired, comparisons = pairwise_markdown({m: f for m, f in zip(METHODS, files)}, VARIANTS, METHODS)
+    paired = (
+        "\nPaired on the same scenes (a scene solved by only one method of a pair is the evidence; McNemar's "
+        "exact test, `viola_rl.evaluation.stats`):\n\n" + paired
+    )
+    _atomic_write(Path(args.results + ".md"), "\n".join(header) + table + paired)
     data = {
         "complete": complete,
         "episodes_per_cell": done,
@@ -114,6 +120,7 @@ def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, s
         "models": models,
         "commands": cmds,
         "cells": {f"{v}/{m}": s for (_, v), row in cells.items() for m, s in row.items()},
+        "paired": {v: {k: c[k] for k in ("methods", "pairs")} for v, c in comparisons.items()},
         "episodes": {str(f.name): ResultsFile(f).episodes for f in files if f.exists()},
     }
     _atomic_write(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))

@@ -8,7 +8,13 @@ import math
 import pytest
 
 from viola_rl.evaluation.parallel import ResultsFile
-from viola_rl.evaluation.stats import mcnemar_exact, paired_comparison, read_successes, wilson_interval
+from viola_rl.evaluation.stats import (
+    mcnemar_exact,
+    paired_comparison,
+    pairwise_markdown,
+    read_successes,
+    wilson_interval,
+)
 
 
 def test_mcnemar_exact_is_the_two_sided_binomial_tail_of_the_discordant_scenes():
@@ -66,3 +72,28 @@ def test_read_successes_filters_variant_and_scenes_and_skips_a_torn_last_line(tm
     assert path.read_bytes() == before  # reading never rewrites the file of a running evaluation
     with pytest.raises(FileNotFoundError, match="no such results file"):
         read_successes(tmp_path / "missing.jsonl", "canonical")
+
+
+def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_ranking_holds(tmp_path):
+    solved = {  # method -> variant -> scenes solved out of 0..9
+        "viola": {"canonical": range(8), "placement": range(2)},
+        "bc_rnn": {"canonical": range(5), "placement": range(3)},
+        "bc": {"canonical": range(2)},  # placement not evaluated yet
+    }
+    files = {}
+    for method, by_variant in solved.items():
+        f = ResultsFile(tmp_path / f"{method}.jsonl")
+        f.start({"model_sha256": method, "task": "sorting"})
+        for variant, wins in by_variant.items():
+            for e in range(10):
+                f.add({"variant": variant, "run": 0, "episode": e, "success": e in wins})
+        files[method] = f.path
+    text, comparisons = pairwise_markdown(files, ["canonical", "placement"], ("viola", "bc_rnn", "bc"))
+    assert set(comparisons) == {"canonical"}  # placement waits for bc
+    assert "| canonical | viola vs bc_rnn | 80 % | 50 % | +30 | 3 | 0 |" in text
+    assert "canonical: viola > bc_rnn > bc holds" in text
+    text, comparisons = pairwise_markdown(
+        {k: v for k, v in files.items() if k != "bc"}, ["canonical", "placement"], ("viola", "bc_rnn")
+    )
+    assert set(comparisons) == {"canonical", "placement"}
+    assert "placement: viola > bc_rnn does NOT hold (viola 20 %, bc_rnn 30 %" in text

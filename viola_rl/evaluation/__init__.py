@@ -6,7 +6,13 @@ from __future__ import annotations
 from viola_rl.evaluation.attention import AttentionRecorder
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, summarize
 from viola_rl.evaluation.rollout import EvalResult, as_initial_states, evaluate_policy, warmup, write_video
-from viola_rl.evaluation.stats import mcnemar_exact, paired_comparison, read_successes, wilson_interval
+from viola_rl.evaluation.stats import (
+    mcnemar_exact,
+    paired_comparison,
+    pairwise_markdown,
+    read_successes,
+    wilson_interval,
+)
 
 __all__ = [
     "AttentionRecorder",
@@ -17,6 +23,7 @@ __all__ = [
     "evaluate_policy",
     "mcnemar_exact",
     "paired_comparison",
+    "pairwise_markdown",
     "read_successes",
     "summarize",
     "warmup",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from itertools import combinations
 from pathlib import Path
 
@@ -105,3 +105,43 @@ def paired_comparison(results: Mapping[str, Mapping[Scene, bool]], baseline: str
         for m in methods.values():
             m["gain_points"] = 100 * (m["rate"] - methods[baseline]["rate"])
     return {"scenes": [list(s) for s in common], "methods": methods, "pairs": pairs, "baseline": baseline}
+
+
+def pairwise_markdown(
+    files: Mapping[str, str | os.PathLike], variants: Sequence[str], ranking: Sequence[str] | None = None
+) -> tuple[str, dict]:
+    """A Markdown table of every pair of methods per variant, on the scenes both have (rates, difference,
+    discordant scenes, McNemar's p), and the per-variant answer to whether ``ranking`` (best first, e.g.
+    ``("viola", "bc_rnn", "bc")``) holds strictly. ``files``: ``{method: per-episode results file}``.
+    Variants that some method has not evaluated yet are left out. Returns (markdown, {variant: comparison})."""
+    rows = [
+        "| Variant | A vs B | A | B | A - B (points) | only A solved | only B solved | exact McNemar p |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    out, verdicts = {}, []
+    for variant in variants:
+        results = {m: read_successes(f, variant) for m, f in files.items() if Path(f).exists()}
+        if len(results) < len(files) or not all(results.values()):
+            continue
+        try:
+            cmp = paired_comparison(results)
+        except ValueError:  # no scene in common yet
+            continue
+        out[variant] = cmp
+        rate = {m: v["rate"] for m, v in cmp["methods"].items()}
+        for p in cmp["pairs"]:
+            a, b = p["a"], p["b"]
+            pv = p["mcnemar_p"]
+            rows.append(
+                f"| {variant} | {a} vs {b} | {100 * rate[a]:.0f} % | {100 * rate[b]:.0f} % "
+                f"| {100 * (rate[a] - rate[b]):+.0f} | {p['only_a']} | {p['only_b']} "
+                f"| {f'{pv:.3f}' if pv >= 0.001 else f'{pv:.1e}'} |"
+            )
+        if ranking:
+            holds = all(rate[x] > rate[y] for x, y in zip(ranking, ranking[1:]))
+            verdicts.append(f"- {variant}: {' > '.join(ranking)} {'holds' if holds else 'does NOT hold'} ("
+                            + ", ".join(f"{m} {100 * rate[m]:.0f} %" for m in ranking) + f"; {len(cmp['scenes'])} scenes)")  # fmt: skip
+    text = "\n".join(rows) + "\n"
+    if verdicts:
+        text += "\n" + "\n".join(verdicts) + "\n"
+    return text, out
