@@ -4,7 +4,8 @@
         fbc=outputs/x/after_fbc.jsonl --baseline bc --scenes 50:100 --out results/paired
 
 Every argument ``name=path`` is a results file of ``viola-rl eval`` / ``evaluate_parallel`` (one JSONL line
-per episode, keyed by variant, run and episode). Only the episodes that every file has are compared (within
+per episode, keyed by variant, run and episode), or ``table.json#eval_x.jsonl``: the episodes a committed
+results table keeps of such a file (``benchmarks/sorting_table.py``'s JSON). Only the episodes that every file has are compared (within
 ``--scenes``, ``start:stop`` of the episode index, and ``--variant``), so each pair of methods is scored on
 the same initial states. Per method: successes, rate, its binomial standard error and a 95 % Wilson interval.
 Per pair: the scenes that only one of them solved, and the exact two-sided McNemar p-value (a binomial test
@@ -64,7 +65,9 @@ def _write(path: Path, text: str) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("files", nargs="+", help="name=path of per-episode results files (.jsonl)")
+    p.add_argument(
+        "files", nargs="+", help="name=path of per-episode results files (.jsonl, or table.json#file.jsonl)"
+    )
     p.add_argument("--variant", default="canonical")
     p.add_argument("--scenes", default="0:1000000", help="start:stop of the episode numbers to compare")
     p.add_argument("--baseline", default=None, help="name whose rate the gains are measured from")

@@ -18,10 +18,22 @@ from 1.0 to 5.6 s per step while a 1-thread job shared the machine, and the eval
 while the env workers wait. To measure something briefly, pause the job and its workers (SIGSTOP / SIGCONT
 to every process of it); no episode is lost.
 
-Work goes variant-major (every method on Canonical, then Placement, ...), one results JSONL per model in
-``--out``; an episode is appended as it ends, so a killed run loses at most the episodes in flight. After each
-cell the table is rebuilt from whatever is done: ``results/sorting_table_cpu.{md,json,png}`` (the JSON lists
-every cell's episodes, and the commands that reproduce it).
+Work goes method-major by default (VIOLA's four variants, then BC's, then BC-RNN's; ``--order variant`` for
+every method on Canonical first), one results JSONL per model in ``--out``; an episode is appended as it
+ends, so a killed run loses at most the episodes in flight. After each cell the table is rebuilt from
+whatever is done: ``results/sorting_table_cpu.{md,json,png}`` (the JSON lists every cell's episodes, and
+the commands that reproduce it).
+
+A machine that lost ``outputs/`` (a fresh checkout) rebuilds the models with the same commands. On this
+machine's CPU stack that is deterministic as long as the code is: demos came out array-identical (1 or 2
+workers), and two training runs gave byte-identical checkpoints. Code that changes the data, the proposals
+or training changes the checkpoint: the first table's models (v3 RPN proposals, the trainer of 2026-12-13)
+cannot be rebuilt by today's code, ``results/sorting_table_cpu_v3rpn.md``. ``--restore`` (the committed
+JSON by default) puts each method's committed episodes back into its results file when, and only when,
+that method's checkpoint has the sha256 the episodes record; a different checkpoint stops the run instead
+of mixing two models in one cell. Until a method's checkpoint exists and is checked, the table carries its
+committed episodes and says so. ``--methods`` sets the order of the methods; a baseline is trained only
+when one of its cells is to be evaluated.
 """
 
 from __future__ import annotations
@@ -39,6 +51,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 log = logging.getLogger("sorting_table")
 VARIANTS = ("canonical", "placement", "distractor", "camera_jitter")
 METHODS = ("viola", "bc_rnn", "bc")
+#: evaluation order: one method's four cells, then the next (its model is then no longer needed: a machine that
+#: lost outputs/ rebuilds only the models of methods with cells left), cheapest training first
+DEFAULT_ORDER = ("viola", "bc", "bc_rnn")
+METHOD_LABELS = {"viola": "VIOLA", "bc_rnn": "BC-RNN", "bc": "BC"}
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -66,11 +82,16 @@ def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
     return model_path
 
 
-def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, str], steps: int) -> None:
+def write_table(
+    sources: dict[str, Path], args: argparse.Namespace, models: dict[str, str], steps: int
+) -> None:
+    """Rebuild the table from each method's results file (or, for a method whose checkpoint is not checked
+    yet, the file of its carried committed episodes)."""
     from viola_rl.evaluation.parallel import ResultsFile
     from viola_rl.evaluation.stats import pairwise_markdown
     from viola_rl.evaluation.tables import bar_chart, collect, markdown_table
 
+    files = [sources[m] for m in METHODS]
     cells, methods = collect([f for f in files if f.exists()])
     if not cells:
         return
@@ -104,7 +125,22 @@ def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, s
         "",
         "Episodes done per cell: " + ", ".join(f"{k} {v}" for k, v in sorted(done.items())),
         "",
+        "Checkpoints (sha256 of the model file, as every episode records it):",
+        "",
     ]
+    for m, f in zip(METHODS, files):
+        if not f.exists():
+            continue
+        rf = ResultsFile(f)
+        sha = (rf.header or {}).get("model_sha256", "?")
+        carried = (rf.header or {}).get("carried_from")
+        state = (
+            f"episodes carried from `{carried}`; this checkpoint is not rebuilt and checked in this run yet"
+            if carried
+            else f"`{models[m]}`"
+        )
+        header.append(f"- {METHOD_LABELS[m]}: `{sha[:16]}…`, {state}")
+    header += ["", ""]  # the table starts after a blank line
     paired, comparisons = pairwise_markdown({m: f for m, f in zip(METHODS, files)}, VARIANTS, METHODS)
     paired = (
         "\nPaired on the same scenes (a scene solved by only one method of a pair is the evidence; McNemar's "
@@ -121,10 +157,28 @@ def write_table(files: list[Path], args: argparse.Namespace, models: dict[str, s
         "commands": cmds,
         "cells": {f"{v}/{m}": s for (_, v), row in cells.items() for m, s in row.items()},
         "paired": {v: {k: c[k] for k in ("methods", "pairs")} for v, c in comparisons.items()},
+        "model_sha256": {
+            m: (ResultsFile(f).header or {}).get("model_sha256") for m, f in zip(METHODS, files) if f.exists()
+        },
+        "carried": sorted(
+            m
+            for m, f in zip(METHODS, files)
+            if f.exists() and "carried_from" in (ResultsFile(f).header or {})
+        ),  # fmt: skip
         "episodes": {str(f.name): ResultsFile(f).episodes for f in files if f.exists()},
     }
     _atomic_write(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
     bar_chart(cells, methods, args.results + ".png")
+
+
+def _carried_file(out: Path, name: str, episodes: list[dict], source: str) -> Path:
+    """Committed episodes of a method whose checkpoint is not checked yet, as a results file for the table."""
+    path = out / "committed" / name
+    header = {"type": "header", "task": episodes[0]["task"], "method": episodes[0]["method"],
+              "model_sha256": episodes[0]["model_sha256"], "carried_from": source}  # fmt: skip
+    lines = [header, *({**r, "type": "episode"} for r in episodes)]
+    _atomic_write(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in lines))
+    return path
 
 
 def main() -> None:
@@ -140,6 +194,19 @@ def main() -> None:
     )
     p.add_argument("--out", default="outputs/sorting_table")
     p.add_argument("--results", default="results/sorting_table_cpu", help="table path without suffix")
+    p.add_argument(
+        "--restore",
+        default=None,
+        help="a table JSON this script wrote: its episodes of a model with the same checkpoint sha256 are put "
+        "back instead of replayed (default: --results' JSON when it exists; '' for none)",
+    )
+    p.add_argument("--methods", default=",".join(DEFAULT_ORDER), help="order of the methods")
+    p.add_argument(
+        "--order",
+        choices=("method", "variant"),
+        default="method",
+        help="method: a method's four variants, then the next method; variant: every method on a variant first",
+    )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--horizon", type=int, default=600)
     p.add_argument("--workers", type=int, default=2)
@@ -150,19 +217,30 @@ def main() -> None:
     import torch
 
     from viola_rl.agents.viola import VIOLA
-    from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel
+    from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, restore_results
 
+    order = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if sorted(order) != sorted(METHODS):
+        raise SystemExit(f"--methods must name each of {', '.join(METHODS)} once, got {args.methods!r}")
     torch.set_num_threads(args.threads)
     for path in (args.viola, args.dataset):
         if not Path(path).exists():
             raise SystemExit(f"{path} not found: run `python examples/bc_sorting.py` first (or pass it)")
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     viola = VIOLA.load(args.viola)
     steps = int(viola.config.total_steps)
-    models = {"viola": args.viola}
-    for policy in ("bc_rnn", "bc"):
-        models[policy] = str(train_baseline(policy, args.dataset, steps, out))
+    models = {"viola": args.viola, **{m: str(out / m / "model.pt") for m in METHODS if m != "viola"}}
     files = {m: out / f"eval_{m}.jsonl" for m in METHODS}
+    committed: dict[str, list[dict]] = {}
+    if args.restore is None:
+        args.restore = args.results + ".json" if Path(args.results + ".json").exists() else ""
+    if args.restore:
+        if not Path(args.restore).exists():
+            raise SystemExit(
+                f"--restore {args.restore}: no such file (pass --restore '' to start without it)"
+            )
+        committed = json.loads(Path(args.restore).read_text()).get("episodes", {})
     seed_file = Path(args.viola_results)
     if not files["viola"].exists() and seed_file.exists():
         header = ResultsFile(seed_file).header or {}
@@ -174,24 +252,67 @@ def main() -> None:
         ):
             shutil.copyfile(seed_file, files["viola"])
             log.info("reusing %s for VIOLA's Canonical cell", seed_file)
-    write_table(list(files.values()), args, models, steps)
+    agents: dict[str, VIOLA] = {"viola": viola}
+
+    def ready(method: str) -> VIOLA:
+        """The method's agent, trained if need be, its committed episodes restored (same checkpoint only)."""
+        if method in agents:
+            return agents[method]
+        if method != "viola":
+            train_baseline(method, args.dataset, steps, out)
+        agents[method] = VIOLA.load(models[method])
+        return agents[method]
+
+    checked: set[str] = set()
+
+    def restore(method: str) -> None:
+        episodes = committed.get(files[method].name, [])
+        if method in checked or not episodes:
+            checked.add(method)
+            return
+        try:
+            n = restore_results(files[method], ready(method), episodes, task="sorting",
+                                model_path=models[method])  # fmt: skip
+        except ValueError as e:
+            raise SystemExit(
+                f"{e}\n{args.restore} holds {method}'s episodes of another checkpoint: the rebuilt model "
+                f"differs. Start a separate table (--restore '' --out <new> --results <new>) rather than mix."
+            ) from None
+        log.info("%s: %d committed episodes restored into %s (checkpoint sha256 matches)", method, n,
+                 files[method])  # fmt: skip
+        checked.add(method)
+
+    def sources() -> dict[str, Path]:
+        return {
+            m: files[m]
+            if m in checked or not committed.get(files[m].name)
+            else _carried_file(out, files[m].name, committed[files[m].name], args.restore)
+            for m in METHODS
+        }
+
+    restore("viola")  # its checkpoint is at hand: check it now
+    write_table(sources(), args, models, steps)
     evaluated = 0
-    for variant in VARIANTS:
-        for method in METHODS:
-            rf = ResultsFile(files[method])
-            have = sum(1 for r in rf.episodes if r["variant"] == variant)
-            if have >= args.episodes:
-                continue
-            if args.max_cells is not None and evaluated >= args.max_cells:
-                log.info("--max-cells %d reached; re-run to continue", args.max_cells)
-                return
-            agent = viola if method == "viola" else VIOLA.load(models[method])
-            evaluate_parallel(
-                agent, "sorting", [variant], runs=[0], episodes=args.episodes, results_path=files[method],
-                num_workers=args.workers, horizon=args.horizon, model_path=models[method], progress_bar=True,
-            )  # fmt: skip
-            evaluated += 1
-            write_table(list(files.values()), args, models, steps)
+    if args.order == "method":
+        todo = [(v, m) for m in order for v in VARIANTS]
+    else:
+        todo = [(v, m) for v in VARIANTS for m in order]
+    for variant, method in todo:
+        src = sources()[method]
+        have = sum(1 for r in ResultsFile(src).episodes if r["variant"] == variant) if src.exists() else 0
+        if have >= args.episodes:
+            continue
+        if args.max_cells is not None and evaluated >= args.max_cells:
+            log.info("--max-cells %d reached; re-run to continue", args.max_cells)
+            return
+        agent = ready(method)
+        restore(method)
+        evaluate_parallel(
+            agent, "sorting", [variant], runs=[0], episodes=args.episodes, results_path=files[method],
+            num_workers=args.workers, horizon=args.horizon, model_path=models[method], progress_bar=True,
+        )  # fmt: skip
+        evaluated += 1
+        write_table(sources(), args, models, steps)
     log.info("every cell has %d episodes: %s.md", args.episodes, args.results)
 
 

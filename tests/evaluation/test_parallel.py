@@ -15,7 +15,14 @@ import pytest
 import torch
 
 from viola_rl.evaluation import parallel
-from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, method_label, model_record, summarize
+from viola_rl.evaluation.parallel import (
+    ResultsFile,
+    evaluate_parallel,
+    method_label,
+    model_record,
+    restore_results,
+    summarize,
+)
 
 from ._helpers import make_agent
 
@@ -118,6 +125,36 @@ def test_interrupted_evaluation_resumes_without_loss_or_duplicates(tmp_path, mon
     # nothing left: a third call plays nothing
     again = evaluate_parallel(agent, "sorting", ["canonical"], [0, 1], 2, results_path=path, num_workers=1)
     assert again["timing"] == {} and len(ResultsFile(path).episodes) == 4
+
+
+def test_restored_episodes_of_the_same_model_are_not_replayed_and_other_models_are_refused(tmp_path):
+    """A machine that lost its results files (but kept their episodes, e.g. in a committed table JSON) puts
+    them back and the evaluator resumes after them; episodes of another model never enter the file."""
+    agent = make_agent(None, tmp_path)
+    model = agent.save(tmp_path / "model.pt")
+    lost = tmp_path / "lost.jsonl"
+    evaluate_parallel(agent, "sorting", ["canonical"], [0], 2, results_path=lost, num_workers=1,
+                      horizon=HORIZON, model_path=model)  # fmt: skip
+    kept = ResultsFile(lost).episodes
+    lost.unlink()
+
+    path = tmp_path / "restored.jsonl"
+    assert restore_results(path, agent, kept, task="sorting", model_path=model) == 2
+    assert restore_results(path, agent, kept, task="sorting", model_path=model) == 0  # kept once
+    assert ResultsFile(path).header["model_sha256"] == kept[0]["model_sha256"]
+    summary = evaluate_parallel(agent, "sorting", ["canonical"], [0], 3, results_path=path, num_workers=1,
+                                horizon=HORIZON, model_path=model)  # fmt: skip
+    assert summary["timing"]["canonical"]["env_steps"] == parallel.WARMUP_STEPS + HORIZON  # scene 2 only
+    assert sorted(r["episode"] for r in ResultsFile(path).episodes) == [0, 1, 2]
+
+    other = make_agent(None, tmp_path / "other", region_position=False)
+    other_model = other.save(tmp_path / "other.pt")
+    fresh = tmp_path / "other.jsonl"
+    with pytest.raises(ValueError, match="another model"):
+        restore_results(fresh, other, kept, task="sorting", model_path=other_model)
+    assert not fresh.exists()
+    with pytest.raises(ValueError, match="task"):
+        restore_results(fresh, agent, kept, task="stacking", model_path=model)
 
 
 def test_episode_video_holds_every_frame_not_the_last_one_repeated(tmp_path):

@@ -3,6 +3,7 @@ ResultsFile writes."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -72,6 +73,22 @@ def test_read_successes_filters_variant_and_scenes_and_skips_a_torn_last_line(tm
     assert path.read_bytes() == before  # reading never rewrites the file of a running evaluation
     with pytest.raises(FileNotFoundError, match="no such results file"):
         read_successes(tmp_path / "missing.jsonl", "canonical")
+
+
+def test_read_successes_of_a_committed_table_matches_the_file_it_keeps(tmp_path):
+    """``table.json#eval_x.jsonl`` (the episodes a results table JSON keeps) reads like the results file."""
+    path = tmp_path / "eval_viola.jsonl"
+    f = ResultsFile(path)
+    f.start({"model_sha256": "abc", "task": "sorting"})
+    for e in range(5):
+        f.add({"variant": "canonical", "run": 0, "episode": e, "success": e < 3})
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps({"episodes": {"eval_viola.jsonl": ResultsFile(path).episodes}}))
+    got = read_successes(f"{table}#eval_viola.jsonl", "canonical", range(1, 5))
+    assert got == read_successes(path, "canonical", range(1, 5)) == {(0, 1): True, (0, 2): True,
+                                                                     (0, 3): False, (0, 4): False}  # fmt: skip
+    with pytest.raises(ValueError, match="keeps no episodes of 'eval_bc.jsonl'"):
+        read_successes(f"{table}#eval_bc.jsonl", "canonical")
 
 
 def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_ranking_holds(tmp_path):

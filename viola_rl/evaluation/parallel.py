@@ -62,6 +62,8 @@ __all__ = [
     "RandomPolicy",
     "ResultsFile",
     "evaluate_parallel",
+    "results_header",
+    "restore_results",
     "eval_main",
     "method_label",
     "model_record",
@@ -206,6 +208,66 @@ class ResultsFile:
             f.write(json.dumps(record, sort_keys=True) + "\n")
             f.flush()
             os.fsync(f.fileno())
+
+
+def results_header(
+    agent: Any,
+    task: str,
+    deterministic: bool = False,
+    model_path: str | os.PathLike | None = None,
+    method: str | None = None,
+) -> dict:
+    """The header :func:`evaluate_parallel` writes (and checks) at the top of a results file."""
+    return {"task": task, "deterministic": bool(deterministic), **model_record(agent, model_path, method)}
+
+
+def restore_results(
+    path: str | os.PathLike,
+    agent: Any,
+    episodes: Iterable[dict],
+    *,
+    task: str,
+    deterministic: bool = False,
+    model_path: str | os.PathLike | None = None,
+    method: str | None = None,
+) -> int:
+    """Put episode records kept elsewhere (a committed results JSON, another machine's file) back into the
+    results file of ``agent``, so that :func:`evaluate_parallel` resumes after them instead of replaying them.
+
+    Every record must come from this very model (same ``model_sha256`` as ``agent`` / ``model_path``) and
+    task; otherwise nothing is written and a ValueError says whose results they are. Records already in the
+    file are kept once; the file is rewritten atomically (a kill leaves the old file or the new one). Returns
+    how many episodes were added.
+    """
+    header = results_header(agent, task, deterministic, model_path, method)
+    records = [dict(r) for r in episodes]
+    for r in records:
+        for key in ("model_sha256", "task"):
+            if r.get(key) != header[key]:
+                raise ValueError(
+                    f"episode {r.get('variant')}/run {r.get('run')}/{r.get('episode')} is from {key}="
+                    f"{r.get(key)!r}, not {header[key]!r} ({model_path or 'the given agent'}): those results "
+                    "belong to another model; evaluate this one afresh (or rebuild the model they came from)"
+                )
+    results = ResultsFile(path)
+    results.start(header)  # a file of another model raises here
+    done = results.done()
+    added = []
+    for r in records:
+        key = (r["variant"], int(r["run"]), int(r["episode"]))
+        if key not in done:
+            done.add(key)
+            added.append({**r, "type": "episode"})
+    if not added:
+        return 0
+    lines = [results.header, *results.episodes, *added]
+    tmp = results.path.with_name(f".{results.path.name}.tmp{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write("".join(json.dumps(rec, sort_keys=True) + "\n" for rec in lines))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, results.path)
+    return len(added)
 
 
 def summarize(episodes: Iterable[dict], header: dict | None = None) -> dict[str, Any]:
@@ -518,7 +580,7 @@ def evaluate_parallel(
     from tqdm.auto import tqdm
 
     results = ResultsFile(results_path)
-    header = {"task": task, "deterministic": bool(deterministic), **model_record(agent, model_path, method)}
+    header = results_header(agent, task, deterministic, model_path, method)
     results.start(header)
     done = results.done()
     wanted = set(video_episodes)

@@ -22,7 +22,11 @@ Scene = tuple[int, int]  # (run, episode)
 def read_successes(path: str | os.PathLike, variant: str, scenes: range | None = None) -> dict[Scene, bool]:
     """{(run, episode): success} of a per-episode results file (``ResultsFile``'s JSONL) for ``variant``,
     keeping the episode numbers in ``scenes`` (all when None). Read-only: a torn last line (an evaluation
-    still writing, or killed mid-line) is skipped, not cut."""
+    still writing, or killed mid-line) is skipped, not cut. ``table.json#eval_x.jsonl`` reads the episodes
+    a committed results table keeps of that file."""
+    table, sep, member = str(path).partition("#")
+    if sep:
+        return _table_successes(Path(table), member, variant, scenes)
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such results file (an evaluation's per-episode .jsonl)")
@@ -46,6 +50,22 @@ def read_successes(path: str | os.PathLike, variant: str, scenes: range | None =
         if scenes is None or int(rec["episode"]) in scenes:
             out[(int(rec["run"]), int(rec["episode"]))] = bool(rec["success"])
     return out
+
+
+def _table_successes(table: Path, member: str, variant: str, scenes: range | None) -> dict[Scene, bool]:
+    """``table.json#eval_x.jsonl``: the episodes a results table JSON keeps of one results file (the form
+    ``benchmarks/sorting_table.py`` commits), read like the file itself."""
+    if not table.exists():
+        raise FileNotFoundError(f"{table}: no such results table JSON")
+    kept = json.loads(table.read_text()).get("episodes")
+    if not isinstance(kept, dict) or member not in kept:
+        have = sorted(kept) if isinstance(kept, dict) else []
+        raise ValueError(f"{table} keeps no episodes of {member!r} (it keeps: {have})")
+    return {
+        (int(r["run"]), int(r["episode"])): bool(r["success"])
+        for r in kept[member]
+        if r.get("variant") == variant and (scenes is None or int(r["episode"]) in scenes)
+    }
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
