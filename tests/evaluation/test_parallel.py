@@ -48,6 +48,19 @@ def test_results_file_cuts_torn_line_and_refuses_other_models(tmp_path):
         ResultsFile(path).start({"task": "sorting", "model_sha256": "other"})
 
 
+def test_results_file_ignores_episodes_another_model_appended(tmp_path, caplog):
+    """Two evaluations of different models appending to one path (a folder moved under a running one): the
+    other model's episodes neither count nor mark their scenes done."""
+    path = tmp_path / "r.jsonl"
+    ResultsFile(path).start({"task": "sorting", "model_sha256": "abc"})
+    ResultsFile(path).add({**_episode("canonical", 0, 0, True), "model_sha256": "abc"})
+    ResultsFile(path).add({**_episode("canonical", 0, 1, True), "model_sha256": "other"})
+    with caplog.at_level("WARNING"):
+        rf = ResultsFile(path)
+    assert rf.done() == {("canonical", 0, 0)}
+    assert "1 episode(s) of another model" in caplog.text
+
+
 def test_results_file_keeps_sampled_and_greedy_episodes_apart(tmp_path):
     """Greedy and sampled actions can score very differently (the cpu Sorting policy: 7 vs 22 of 30 scenes):
     a file started by one mode refuses the other; files from before the header recorded the mode still open."""

@@ -152,6 +152,7 @@ class ResultsFile:
             return
         data = self.path.read_bytes()
         good = 0
+        foreign: dict[str, int] = {}
         for line in data.splitlines(keepends=True):
             if not line.endswith(b"\n"):
                 break
@@ -163,7 +164,18 @@ class ResultsFile:
             if rec.get("type") == "header" and self.header is None:
                 self.header = rec
             elif rec.get("type") == "episode":
+                # another process appending to this path with another model (a folder moved under a running
+                # evaluation): its episodes are not this model's, so they neither count nor mark scenes done
+                sha, own = rec.get("model_sha256"), (self.header or {}).get("model_sha256")
+                if sha is not None and own is not None and sha != own:
+                    foreign[sha] = foreign.get(sha, 0) + 1
+                    continue
                 self.episodes.append(rec)
+        for sha, n in foreign.items():
+            log.warning(
+                "%s: %d episode(s) of another model (model_sha256 %s…) ignored; the header's model is %s…",
+                self.path, n, sha[:12], self.header["model_sha256"][:12],
+            )  # fmt: skip
         if good < len(data):
             log.warning(
                 "%s: cutting a torn last line (%d bytes) left by an interrupted run",
