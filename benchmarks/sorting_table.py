@@ -207,6 +207,9 @@ def main() -> None:
         default="method",
         help="method: a method's four variants, then the next method; variant: every method on a variant first",
     )
+    p.add_argument(
+        "--variants", default=",".join(VARIANTS), help="order of the variants (every one is in the table)"
+    )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--horizon", type=int, default=600)
     p.add_argument("--workers", type=int, default=2)
@@ -222,6 +225,9 @@ def main() -> None:
     order = [m.strip() for m in args.methods.split(",") if m.strip()]
     if sorted(order) != sorted(METHODS):
         raise SystemExit(f"--methods must name each of {', '.join(METHODS)} once, got {args.methods!r}")
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if sorted(variants) != sorted(VARIANTS):
+        raise SystemExit(f"--variants must name each of {', '.join(VARIANTS)} once, got {args.variants!r}")
     torch.set_num_threads(args.threads)
     for path in (args.viola, args.dataset):
         if not Path(path).exists():
@@ -294,9 +300,9 @@ def main() -> None:
     write_table(sources(), args, models, steps)
     evaluated = 0
     if args.order == "method":
-        todo = [(v, m) for m in order for v in VARIANTS]
+        todo = [(v, m) for m in order for v in variants]
     else:
-        todo = [(v, m) for v in VARIANTS for m in order]
+        todo = [(v, m) for v in variants for m in order]
     for variant, method in todo:
         src = sources()[method]
         have = sum(1 for r in ResultsFile(src).episodes if r["variant"] == variant) if src.exists() else 0
