@@ -35,6 +35,11 @@ from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
 
+#: The demos' proposals come from the shipped v3 RPN, not the current default one (retrained 2026-12-14 with
+#: better K=20 recall on fresh frames): on the same demos, seed and 30 Canonical scenes, VIOLA trained on v3
+#: proposals solved 21, on the current RPN's 7 (results/rpn_weights_policy.md).
+POLICY_RPN_WEIGHTS = DEFAULT_WEIGHTS.with_name("sim_rpn_v3.pt")
+
 
 @dataclass
 class Args:
@@ -65,7 +70,7 @@ class Args:
     seed: int = 7
     """training seed (the paper's)"""
     rpn_weights: str | None = None
-    """sim-RPN state dict to propose with (default: the shipped weights)"""
+    """sim-RPN state dict to propose with (default: the shipped v3 weights, see POLICY_RPN_WEIGHTS)"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -159,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         earlier = f["data"].attrs.get("proposal_source")
     earlier = earlier.decode() if isinstance(earlier, bytes) else earlier
     earlier_weights = find_sim_rpn_weights(str(earlier)) if earlier is not None else None
-    weights = Path(args.rpn_weights) if args.rpn_weights else (earlier_weights or DEFAULT_WEIGHTS)
+    weights = Path(args.rpn_weights) if args.rpn_weights else (earlier_weights or POLICY_RPN_WEIGHTS)
     k = cfg.num_proposals
     proposer = pretrained_proposals(cfg.image_size, k, path=weights)  # upsamples frames below 128 px
     propose_dataset(data, proposer, source=sim_rpn_source(weights), k=k, progress=True)
