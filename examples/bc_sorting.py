@@ -36,8 +36,8 @@ from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
 
 #: The demos' proposals come from the shipped v3 RPN, not the current default one (retrained 2026-12-14 with
-#: better K=20 recall on fresh frames): on the same demos, seed and 30 Canonical scenes, VIOLA trained on v3
-#: proposals solved 21, on the current RPN's 7 (results/rpn_weights_policy.md).
+#: better K=20 recall on fresh frames): on the same demos, seed and 50 Canonical scenes, VIOLA trained on v3
+#: proposals solved 35, on the current RPN's 13 (McNemar p 3e-5; results/rpn_weights_policy.md).
 POLICY_RPN_WEIGHTS = DEFAULT_WEIGHTS.with_name("sim_rpn_v3.pt")
 
 
