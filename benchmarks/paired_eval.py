@@ -5,9 +5,9 @@
 
 Every argument ``name=path`` is a results file of ``viola-rl eval`` / ``evaluate_parallel`` (one JSONL line
 per episode, keyed by variant, run and episode), or ``table.json#eval_x.jsonl``: the episodes a committed
-results table keeps of such a file (``benchmarks/sorting_table.py``'s JSON). Only the episodes that every file has are compared (within
-``--scenes``, ``start:stop`` of the episode index, and ``--variant``), so each pair of methods is scored on
-the same initial states. Per method: successes, rate, its binomial standard error and a 95 % Wilson interval.
+results table keeps of such a file (``benchmarks/sorting_table.py``'s JSON). Only the episodes that every
+file has are compared (within ``--scenes``, ``start:stop`` of the episode index, and ``--variant``), so each
+pair of methods is scored on the same initial states. Per method: successes, rate, its binomial standard error and a 95 % Wilson interval.
 Per pair: the scenes that only one of them solved, and the exact two-sided McNemar p-value (a binomial test
 of those discordant scenes at 1/2), which is the test that uses the pairing; the gain over ``--baseline``.
 The statistics are ``viola_rl.evaluation.stats``. Writes ``<out>.json`` and ``<out>.md``.

@@ -25,8 +25,9 @@ whatever is done: ``results/sorting_table_cpu.{md,json,png}`` (the JSON lists ev
 the commands that reproduce it).
 
 A machine that lost ``outputs/`` (a fresh checkout) rebuilds the models with the same commands. On this
-machine's CPU stack that is deterministic as long as the code is: demos came out array-identical (1 or 2
-workers), and two training runs gave byte-identical checkpoints. Code that changes the data, the proposals
+machine's CPU stack that is deterministic as long as the code is, as far as checked on 2026-12-16: 2 demos
+re-collected with 1 worker matched the 2-worker collection array for array, and two 10-step training runs
+gave byte-identical checkpoints. Code that changes the data, the proposals
 or training changes the checkpoint: the first table's models (v3 RPN proposals, the trainer of 2026-12-13)
 cannot be rebuilt by today's code, ``results/sorting_table_cpu_v3rpn.md``. ``--restore`` (the committed
 JSON by default) puts each method's committed episodes back into its results file when, and only when,
@@ -54,7 +55,6 @@ METHODS = ("viola", "bc_rnn", "bc")
 #: evaluation order: one method's four cells, then the next (its model is then no longer needed: a machine that
 #: lost outputs/ rebuilds only the models of methods with cells left), cheapest training first
 DEFAULT_ORDER = ("viola", "bc", "bc_rnn")
-METHOD_LABELS = {"viola": "VIOLA", "bc_rnn": "BC-RNN", "bc": "BC"}
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -87,11 +87,12 @@ def write_table(
 ) -> None:
     """Rebuild the table from each method's results file (or, for a method whose checkpoint is not checked
     yet, the file of its carried committed episodes)."""
-    from viola_rl.evaluation.parallel import ResultsFile
+    from viola_rl.evaluation.parallel import METHOD_NAMES, ResultsFile
     from viola_rl.evaluation.stats import pairwise_markdown
     from viola_rl.evaluation.tables import bar_chart, collect, markdown_table
 
     files = [sources[m] for m in METHODS]
+    read = {m: ResultsFile(f) for m, f in zip(METHODS, files) if f.exists()}  # each file read once
     cells, methods = collect([f for f in files if f.exists()])
     if not cells:
         return
@@ -128,10 +129,7 @@ def write_table(
         "Checkpoints (sha256 of the model file, as every episode records it):",
         "",
     ]
-    for m, f in zip(METHODS, files):
-        if not f.exists():
-            continue
-        rf = ResultsFile(f)
+    for m, rf in read.items():
         sha = (rf.header or {}).get("model_sha256", "?")
         carried = (rf.header or {}).get("carried_from")
         state = (
@@ -139,7 +137,7 @@ def write_table(
             if carried
             else f"`{models[m]}`"
         )
-        header.append(f"- {METHOD_LABELS[m]}: `{sha[:16]}…`, {state}")
+        header.append(f"- {METHOD_NAMES[m]}: `{sha[:16]}…`, {state}")
     header += ["", ""]  # the table starts after a blank line
     paired, comparisons = pairwise_markdown({m: f for m, f in zip(METHODS, files)}, VARIANTS, METHODS)
     paired = (
@@ -157,15 +155,9 @@ def write_table(
         "commands": cmds,
         "cells": {f"{v}/{m}": s for (_, v), row in cells.items() for m, s in row.items()},
         "paired": {v: {k: c[k] for k in ("methods", "pairs")} for v, c in comparisons.items()},
-        "model_sha256": {
-            m: (ResultsFile(f).header or {}).get("model_sha256") for m, f in zip(METHODS, files) if f.exists()
-        },
-        "carried": sorted(
-            m
-            for m, f in zip(METHODS, files)
-            if f.exists() and "carried_from" in (ResultsFile(f).header or {})
-        ),  # fmt: skip
-        "episodes": {str(f.name): ResultsFile(f).episodes for f in files if f.exists()},
+        "model_sha256": {m: (rf.header or {}).get("model_sha256") for m, rf in read.items()},
+        "carried": sorted(m for m, rf in read.items() if "carried_from" in (rf.header or {})),
+        "episodes": {rf.path.name: rf.episodes for rf in read.values()},
     }
     _atomic_write(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
     bar_chart(cells, methods, args.results + ".png")
@@ -261,7 +253,7 @@ def main() -> None:
     agents: dict[str, VIOLA] = {"viola": viola}
 
     def ready(method: str) -> VIOLA:
-        """The method's agent, trained if need be, its committed episodes restored (same checkpoint only)."""
+        """The method's agent, trained first if its checkpoint does not exist yet."""
         if method in agents:
             return agents[method]
         if method != "viola":
@@ -288,13 +280,15 @@ def main() -> None:
                  files[method])  # fmt: skip
         checked.add(method)
 
+    # committed episodes stand in for a method until its checkpoint is checked (written once: they do not change)
+    carried = {
+        m: _carried_file(out, files[m].name, committed[files[m].name], args.restore)
+        for m in METHODS
+        if committed.get(files[m].name)
+    }
+
     def sources() -> dict[str, Path]:
-        return {
-            m: files[m]
-            if m in checked or not committed.get(files[m].name)
-            else _carried_file(out, files[m].name, committed[files[m].name], args.restore)
-            for m in METHODS
-        }
+        return {m: carried[m] if m in carried and m not in checked else files[m] for m in METHODS}
 
     restore("viola")  # its checkpoint is at hand: check it now
     write_table(sources(), args, models, steps)
