@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from viola_rl.atomic import atomic_write_text
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
@@ -103,9 +105,7 @@ def main() -> None:
         f"--episodes {args.episodes}`",
     ]
     for suffix, text in ((".json", json.dumps(result, indent=2)), (".md", "\n".join(lines) + "\n")):
-        tmp = Path(args.results + suffix + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, args.results + suffix)
+        atomic_write_text(args.results + suffix, text)
     print("\n".join(lines))
 
 

@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import torch
+
+from viola_rl.atomic import atomic_write_text
 
 
 def rank_report(folder: str, states: int, draws: int, seed: int) -> dict:
@@ -105,11 +106,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     reports = [rank_report(f, args.states, args.draws, args.seed) for f in args.runs]
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     for suffix, text in ((".json", json.dumps(reports, indent=2)), (".md", markdown(reports))):
-        tmp = out.with_name(f".{out.name}{suffix}.tmp{os.getpid()}")
-        tmp.write_text(text)
-        os.replace(tmp, out.with_suffix(suffix))
+        atomic_write_text(out.with_suffix(suffix), text)
     print(markdown(reports))
 
 

@@ -26,6 +26,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
+from viola_rl.atomic import atomic_write_text
+
 logger = logging.getLogger("env_speed")
 
 
@@ -172,14 +174,11 @@ def main(argv: list[str] | None = None) -> int:
         "caveat": args.caveat,
     }
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     for name, text in (
         ("env_speed.json", json.dumps(report, indent=2) + "\n"),
         ("env_speed.md", _markdown(report)),
     ):
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)
     logger.info("wrote %s and %s", out / "env_speed.json", out / "env_speed.md")
     return 0
 

@@ -20,7 +20,6 @@ wall time of one batched ``predict`` call inside the loop. Writes ``results/eval
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import platform
@@ -30,6 +29,8 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
+
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 
 log = logging.getLogger("eval_throughput")
 
@@ -141,10 +142,7 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }  # fmt: skip
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out.with_suffix(".json"))
+    atomic_write_json(out.with_suffix(".json"), result, indent=2)
     md = [
         f"# Evaluation throughput ({args.task}/{args.variant}, {args.workers} workers, {size} px)",
         "",
@@ -167,9 +165,7 @@ def main() -> None:
         "Command: `python benchmarks/eval_throughput.py "
         f"--workers {args.workers} --episodes {args.episodes} --horizon {args.horizon} --repeats {args.repeats}`",
     ]  # fmt: skip
-    tmp = out.with_name(f".{out.name}.md.tmp")
-    tmp.write_text("\n".join(md) + "\n")
-    os.replace(tmp, out.with_suffix(".md"))
+    atomic_write_text(out.with_suffix(".md"), "\n".join(md) + "\n")
     log.info("env only %.2f steps/s, with policy %.2f steps/s, ratio %.2f", env_rate,
              measured["viola"]["steps_per_s"], ratio)  # fmt: skip
 

@@ -28,6 +28,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from viola_rl.atomic import atomic_write_text
+
 logger = logging.getLogger("expert_success")
 
 TASKS = ("sorting", "stacking", "kitchen")
@@ -111,13 +113,6 @@ def run_cell(task: str, variant: str, seeds: list[int], noise: float, patience: 
         "seconds": round(time.perf_counter() - t0, 1),
         "per_episode": episodes,
     }
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _merge(old: list[dict[str, Any]], cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -206,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             logger.info("%s/%s: %d/%d", task, variant, cell["successes"], cell["episodes"])
             # written after every cell, so an interrupted run keeps the cells it finished
             report = {"machine": machine, "cells": _merge(old, cells)}
-            _atomic_write(json_path, json.dumps(report, indent=2) + "\n")
-            _atomic_write(args.out.with_suffix(".md"), _markdown(report))
+            atomic_write_text(json_path, json.dumps(report, indent=2) + "\n")
+            atomic_write_text(args.out.with_suffix(".md"), _markdown(report))
     return 0
 
 

@@ -24,6 +24,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
+from viola_rl.atomic import atomic_write_text
+
 
 def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -> dict:
     from viola_rl.agents.online import OnlineFinetuner
@@ -51,12 +53,6 @@ def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -
     }
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
@@ -76,14 +72,13 @@ def main() -> None:
         "cases": cases,
     }
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out.with_suffix(".json"), json.dumps(res, indent=2))
+    atomic_write_text(out.with_suffix(".json"), json.dumps(res, indent=2))
     rows = "\n".join(
         f"| {c['method']} | {c['frames']} | {c['learn_s']} | **{c['frames_per_s']}** | {c['updates']} | "
         f"{c['updates_per_s']} | {c['episodes']} |"
         for c in cases
     )
-    _atomic_write(
+    atomic_write_text(
         out.with_suffix(".md"),
         f"# Online fine-tuning throughput (Sorting Canonical, from the cpu-preset BC checkpoint)\n\n"
         f"`{res['command']}` on {res['machine']}.\n\n"

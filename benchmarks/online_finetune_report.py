@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 from pathlib import Path
+
+from viola_rl.atomic import atomic_write_text
 
 
 def _label(method: str, args: dict) -> str:
@@ -80,13 +81,6 @@ def _command(folder: str, run: dict) -> str:
         + "".join(f" --{k.replace('_', '-')} {v}" for k, v in opts.items())
         + "".join(f" --{f.replace('_', '-')}" for f in flags)
     )
-
-
-def _write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _episodes(path: Path) -> list[dict]:
@@ -206,8 +200,10 @@ def main() -> None:
     if args.note:
         lines += ["", args.note]
     out = Path(args.out)
-    _write(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    _write(out.with_suffix(".json"), json.dumps({"table": table, "runs": runs, "commands": cmds}, indent=1))
+    atomic_write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
+    atomic_write_text(
+        out.with_suffix(".json"), json.dumps({"table": table, "runs": runs, "commands": cmds}, indent=1)
+    )
     png = Path(args.runs[0]) / "success_vs_steps.png"
     if png.exists():
         shutil.copyfile(png, out.with_suffix(".png"))

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
+from viola_rl.atomic import atomic_write_text
 from viola_rl.evaluation.stats import paired_comparison, read_successes
 
 
@@ -57,12 +57,6 @@ def markdown(report: dict, title: str, note: str) -> str:
     return "\n".join(rows) + "\n"
 
 
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
@@ -94,9 +88,8 @@ def main() -> None:
         raise SystemExit(str(e)) from None
     report.update(files=files, selection=f"variant {a.variant}, episode numbers {start}..{stop - 1}")
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _write(out.with_suffix(".json"), json.dumps(report, indent=2))
-    _write(out.with_suffix(".md"), markdown(report, a.title, a.note))
+    atomic_write_text(out.with_suffix(".json"), json.dumps(report, indent=2))
+    atomic_write_text(out.with_suffix(".md"), markdown(report, a.title, a.note))
     print(markdown(report, a.title, a.note))
 
 

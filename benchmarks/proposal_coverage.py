@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
+from viola_rl.atomic import atomic_write_text
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
@@ -220,12 +222,6 @@ def markdown(report: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("datasets", nargs="+", help="name=path of datasets with stored proposals (same demos)")
@@ -253,9 +249,8 @@ def main(argv: list[str] | None = None) -> None:
     report = measure(datasets, demos)
     report["note"] = a.note
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _write(out.with_suffix(".json"), json.dumps(report, indent=2))
-    _write(out.with_suffix(".md"), markdown(report))
+    atomic_write_text(out.with_suffix(".json"), json.dumps(report, indent=2))
+    atomic_write_text(out.with_suffix(".md"), markdown(report))
     print(markdown(report))
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from viola_rl.atomic import atomic_write_text
 from viola_rl.proposals import load_pretrained_rpn
 
 
@@ -87,9 +88,7 @@ def main() -> None:
         ("proposal_latency.json", json.dumps(dict(meta=meta, rows=rows), indent=2)),
         ("proposal_latency.md", "\n".join(md) + "\n"),
     ):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)
     print("\n".join(md))
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from viola_rl.atomic import atomic_write_text
 from viola_rl.data.augment import make_augmentation
 from viola_rl.data.hdf5 import write_synthetic
 from viola_rl.data.sampler import SequenceDataset
@@ -109,14 +110,11 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     result = _measure(a)
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
     for name, text in (
         ("sampler_throughput.json", json.dumps(result, indent=2) + "\n"),
         ("sampler_throughput.md", _markdown(result)),
     ):
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)
     print(json.dumps(result, indent=2))  # a script: printing the result is its output
 
 

@@ -47,6 +47,8 @@ import shutil
 import time
 from pathlib import Path
 
+from viola_rl.atomic import atomic_write_text
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 log = logging.getLogger("sorting_table")
@@ -55,13 +57,6 @@ METHODS = ("viola", "bc_rnn", "bc")
 #: evaluation order: one method's four cells, then the next (its model is then no longer needed: a machine that
 #: lost outputs/ rebuilds only the models of methods with cells left), cheapest training first
 DEFAULT_ORDER = ("viola", "bc", "bc_rnn")
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
@@ -78,7 +73,7 @@ def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
     agent.learn(steps, progress_bar=True, resume=True)
     agent.save(model_path)  # VIOLA.save writes atomically
     timing = {"policy": policy, "steps": steps, "train_s_this_call": time.perf_counter() - t0}
-    _atomic_write(out / policy / "train_time.json", json.dumps(timing, indent=2))
+    atomic_write_text(out / policy / "train_time.json", json.dumps(timing, indent=2))
     return model_path
 
 
@@ -144,7 +139,7 @@ def write_table(
         "\nPaired on the same scenes (a scene solved by only one method of a pair is the evidence; McNemar's "
         "exact test, `viola_rl.evaluation.stats`):\n\n" + paired
     )
-    _atomic_write(Path(args.results + ".md"), "\n".join(header) + table + paired)
+    atomic_write_text(Path(args.results + ".md"), "\n".join(header) + table + paired)
     data = {
         "complete": complete,
         "episodes_per_cell": done,
@@ -159,7 +154,7 @@ def write_table(
         "carried": sorted(m for m, rf in read.items() if "carried_from" in (rf.header or {})),
         "episodes": {rf.path.name: rf.episodes for rf in read.values()},
     }
-    _atomic_write(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
+    atomic_write_text(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
     bar_chart(cells, methods, args.results + ".png")
 
 
@@ -169,7 +164,7 @@ def _carried_file(out: Path, name: str, episodes: list[dict], source: str) -> Pa
     header = {"type": "header", "task": episodes[0]["task"], "method": episodes[0]["method"],
               "model_sha256": episodes[0]["model_sha256"], "carried_from": source}  # fmt: skip
     lines = [header, *({**r, "type": "episode"} for r in episodes)]
-    _atomic_write(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in lines))
+    atomic_write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in lines))
     return path
 
 

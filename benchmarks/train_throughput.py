@@ -18,13 +18,13 @@ import json
 import logging
 import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
+from viola_rl.atomic import atomic_write_text
 from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, find_module, make_viola_actor
 from viola_rl.objectives import ViolaBCLoss
 
@@ -113,14 +113,6 @@ def cached_latency(cfg: PolicyConfig, iters: int) -> dict[str, float]:
     return {"total_ms": enc_ms + agg_ms, "encode_frame_ms": enc_ms, "aggregate_ms": agg_ms}
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--threads", type=int, default=2)
@@ -152,7 +144,7 @@ def main() -> None:
             med = statistics.median(times)
             res[f"cuda_amp_b{bb}"] = {"step_s": med, "predictions_per_s": bb * t / med}
         res["cuda_device"] = torch.cuda.get_device_name()
-    _write_atomic(args.out.with_suffix(".json"), json.dumps(res, indent=2))
+    atomic_write_text(args.out.with_suffix(".json"), json.dumps(res, indent=2))
     lines = [
         f"# VIOLA training throughput (batch {b} x T {t}, K {k}, {size} px, {args.threads} CPU threads)",
         "",
@@ -170,7 +162,7 @@ def main() -> None:
         f"{lat['aggregate_ms']:.1f} ms)"
     )
     lines.append(f"Load average at the end: {os.getloadavg()[0]:.1f} (shared CPU)")
-    _write_atomic(args.out.with_suffix(".md"), "\n".join(lines) + "\n")
+    atomic_write_text(args.out.with_suffix(".md"), "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

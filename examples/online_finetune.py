@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import os
 import shutil
 import subprocess
 import sys
@@ -32,6 +31,7 @@ import numpy as np
 
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
+from viola_rl.atomic import atomic_write_text
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 
 
@@ -167,12 +167,6 @@ def markdown(results: dict) -> str:
         )
     rows += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in results["times_s"].items()), ""]
     return "\n".join(rows)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def bc_starting_point(args: Args) -> tuple[str, str]:

@@ -44,3 +44,12 @@ def test_table_and_chart(tmp_path):
     assert md.read_text() == table
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 300 and img.shape[2] == 3
+
+
+def test_folder_scan_skips_a_killed_writers_temporary_file(tmp_path):
+    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 0): [1, 0]})
+    # restore_results' rewrite of another run's file, killed before its os.replace
+    _write(tmp_path / ".viola_run1.tmp123.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 1]})
+    cells, methods = collect([tmp_path])
+    assert methods == ["VIOLA"]
+    assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"0": 0.5}

@@ -12,7 +12,8 @@ Checkpoints (``torch.load(path, weights_only=True)`` loads them):
 * ``best.pt``: the policy weights with the lowest eval-mode loss over the training data (the paper's
   checkpoint choice), plus the config.
 
-Both are written atomically (temporary file in the same folder, then ``os.replace``).
+Both are written atomically (:func:`viola_rl.atomic.atomic_path`: temporary file in the same folder, then
+``os.replace``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from viola_rl.agents.presets import TrainConfig
+from viola_rl.atomic import atomic_path
 
 __all__ = [
     "Trainer",
@@ -139,14 +141,8 @@ def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[No
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` to a temporary file beside ``path``, then rename (no half-written checkpoints)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

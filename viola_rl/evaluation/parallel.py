@@ -54,6 +54,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from viola_rl.atomic import atomic_path, atomic_write_json
 from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, write_video
 
 __all__ = [
@@ -273,12 +274,10 @@ def restore_results(
     if not added:
         return 0
     lines = [results.header, *results.episodes, *added]
-    tmp = results.path.with_name(f".{results.path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
+    with atomic_path(results.path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         f.write("".join(json.dumps(rec, sort_keys=True) + "\n" for rec in lines))
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, results.path)
     return len(added)
 
 
@@ -631,14 +630,8 @@ def evaluate_parallel(
             "%s/%s: %.1f env steps/s with %d workers", task, variant, timing[variant]["steps_per_s"], len(fns)
         )
     summary = summarize(results.episodes, results.header)
-    _write_json(results.path.with_suffix(".summary.json"), summary)
+    atomic_write_json(results.path.with_suffix(".summary.json"), summary, indent=2, sort_keys=True)
     return {**summary, "timing": timing}
-
-
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------- command line

@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from viola_rl.atomic import atomic_path
 from viola_rl.envs import as_initial_states
 
 __all__ = [
@@ -227,24 +228,22 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int 
     import cv2
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arr = [np.asarray(f) for f in frames]
     arr = [f.transpose(1, 2, 0) if f.ndim == 3 and f.shape[0] == 3 and f.shape[-1] != 3 else f for f in arr]
     h, w = arr[0].shape[:2]
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    if path.suffix.lower() == ".gif":
-        from PIL import Image
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".gif":
+            from PIL import Image
 
-        images = [Image.fromarray(np.ascontiguousarray(f)) for f in arr]
-        images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    else:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"cv2.VideoWriter could not open {tmp} (no mp4v codec?); use a .gif path")
-        for f in arr:
-            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
-        writer.release()
-    os.replace(tmp, path)
+            images = [Image.fromarray(np.ascontiguousarray(f)) for f in arr]
+            images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+        else:
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            if not writer.isOpened():
+                raise RuntimeError(f"cv2.VideoWriter could not open {tmp} (no mp4v codec?); use a .gif path")
+            for f in arr:
+                writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+            writer.release()
     return path
 
 

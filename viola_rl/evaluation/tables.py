@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from viola_rl.atomic import atomic_path, atomic_write_text
 from viola_rl.evaluation.parallel import ResultsFile, summarize
 
 __all__ = ["collect", "markdown_table", "bar_chart", "tables_main", "PAPER_METHOD_ORDER"]
@@ -55,7 +56,8 @@ def _files(paths: Iterable[str | os.PathLike]) -> list[Path]:
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out += sorted(p.rglob("*.jsonl"))
+            # not hidden files: a writer's temporary file (viola_rl.atomic) left by a killed process
+            out += sorted(f for f in p.rglob("*.jsonl") if not f.name.startswith("."))
         elif p.exists():
             out.append(p)
         else:
@@ -163,11 +165,9 @@ def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, 
         cv2.rectangle(img, (x, y - 10), (x + 14, y + 2), COLOURS[j % len(COLOURS)], -1)
         cv2.putText(img, m, (x + 20, y), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    if not cv2.imwrite(str(tmp), img):
-        raise RuntimeError(f"cv2 could not write {tmp}")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise RuntimeError(f"cv2 could not write {tmp}")
     return path
 
 
@@ -190,11 +190,7 @@ def tables_main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"--methods {unknown} not in the results; found: {methods}")
         methods = wanted
     table = markdown_table(cells, methods)
-    md = Path(args.md)
-    md.parent.mkdir(parents=True, exist_ok=True)
-    tmp = md.with_name(f".{md.name}.tmp{os.getpid()}")
-    tmp.write_text(table)
-    os.replace(tmp, md)
+    atomic_write_text(args.md, table)
     if args.png:
         bar_chart(cells, methods, args.png)
     print(table)

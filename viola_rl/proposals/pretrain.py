@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import platform
 import sys
 import time
@@ -25,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from viola_rl.atomic import atomic_path, atomic_write_json
 from viola_rl.proposals.base import NMS_IOU
 from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
@@ -33,18 +33,6 @@ logger = logging.getLogger(__name__)
 MAX_BOXES = 40
 #: seed offset of the small-object scene chunks (kept apart from the ``--frames`` chunks' seeds)
 SMALL_SEED_OFFSET = 50_000
-
-
-def _atomic_save_npz(path: Path, **arrays: np.ndarray) -> None:
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def render_scenes(
@@ -78,7 +66,8 @@ def render_scenes(
             images[j], counts[j] = img, min(len(b), MAX_BOXES)
             boxes[j, : counts[j]] = b[:MAX_BOXES]
         gen.close()
-        _atomic_save_npz(path, images=images, boxes=boxes, counts=counts)
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, images=images, boxes=boxes, counts=counts)
         logger.info("rendered %s (%d frames, %.1f ms/frame)", path.name, n, 1000 * (time.time() - t0) / n)
     return paths
 
@@ -174,16 +163,17 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
             logger.info("step %d/%d loss %.4f (%.2f s/step)", step, args.steps, run, (time.time() - t0) / 50)
             t0 = time.time()
         if step % args.ckpt_every == 0 or step == args.steps:
-            _atomic_torch_save(
-                dict(
-                    model=model.state_dict(),
-                    opt=opt.state_dict(),
-                    sched=sched.state_dict(),
-                    gen=gen.get_state(),
-                    step=step,
-                ),
-                ckpt_path,
-            )
+            with atomic_path(ckpt_path) as tmp:
+                torch.save(
+                    dict(
+                        model=model.state_dict(),
+                        opt=opt.state_dict(),
+                        sched=sched.state_dict(),
+                        gen=gen.get_state(),
+                        step=step,
+                    ),
+                    tmp,
+                )
 
 
 def build_model(args: argparse.Namespace) -> SimRPN:
@@ -222,9 +212,9 @@ def write_weights(
     model: SimRPN, args: argparse.Namespace, wall_s: float, n_frames: int, n_small: int = 0
 ) -> None:
     path = Path(args.weights)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    _atomic_torch_save(state, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
     card = {
         "name": "viola_rl sim-pretrained class-agnostic RPN",
         "model_config": model.config,
@@ -260,9 +250,7 @@ def write_weights(
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
     }
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=2))
-    os.replace(tmp, path.with_suffix(".json"))
+    atomic_write_json(path.with_suffix(".json"), card, indent=2)
     logger.info("wrote %s and its card", path)
 
 

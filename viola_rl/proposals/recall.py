@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
+from viola_rl.atomic import atomic_path, atomic_write_text
 from viola_rl.proposals.base import MAX_AREA_FRACTION, MIN_AREA
 
 logger = logging.getLogger(__name__)
@@ -148,9 +148,8 @@ def draw_samples(
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
     grid = np.concatenate([np.concatenate(tiles[i : i + cols], 1) for i in range(0, len(tiles), cols)], 0)
-    tmp = path.with_suffix(".tmp.png")
-    cv2.imwrite(str(tmp), grid[..., ::-1])
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), grid[..., ::-1])
 
 
 def _table(rows: list[dict], key: str) -> list[str]:
@@ -206,9 +205,7 @@ def write_report(rows: list[dict], meta: dict, out: Path) -> None:
         ("rpn_recall.md", "\n".join(md) + "\n"),
         ("rpn_recall.json", json.dumps(dict(meta=meta, rows=rows), indent=2)),
     ):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)
 
 
 def cached_frames(task: str, variant: str, args: argparse.Namespace):
@@ -224,10 +221,8 @@ def cached_frames(task: str, variant: str, args: argparse.Namespace):
         task, variant, args.episodes, args.steps, args.every, args.seed, args.image_size
     )
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, images=images.numpy(), boxes=gt.numpy(), valid=valid.numpy())
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, images=images.numpy(), boxes=gt.numpy(), valid=valid.numpy())
     return images, gt, valid
 
 
