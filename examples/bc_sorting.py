@@ -14,7 +14,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
-import json
 import logging
 import shutil
 import sys
@@ -29,6 +28,7 @@ import torch
 
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
+from viola_rl.atomic import atomic_path, atomic_write_json
 from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 from viola_rl.proposals.base import ProposalModule
@@ -130,8 +130,9 @@ def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title
     )
     cv2.putText(img, "blue: train NLL (smoothed)  red: eval-mode selection loss", (m, h - 10),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)  # fmt: skip
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise RuntimeError(f"cv2 could not write {tmp}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         "eval_env_steps_per_s": eval_steps_per_s,
         "eval_results": str(results_path),
     }
-    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out / "results.json", summary)  # examples/online_finetune.py reads it
     tag = " (quick smoke run: not meaningful)" if args.quick else ""
     print(
         f"Sorting/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes{tag}"
