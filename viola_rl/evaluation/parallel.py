@@ -33,6 +33,13 @@ fsync. On restart, finished ``(variant, run, episode)`` triples are skipped, so 
 where it stopped (a torn last line is cut off first). The summary (success mean +- std over runs, per variant)
 is computed from the file, so it covers resumed episodes too; it is also written next to it as
 ``<name>.summary.json``.
+
+What repeats and what does not: the scenes do, the sampled actions do not. The GMM samples come from torch's
+global generator, seeded once per call from ``seed``, the variant and the number of episodes already done, and
+the draws are shared by the workers that step together; a re-run or a resumed run therefore plays the same
+scenes with other draws. Measured on Sorting Canonical (checkpoint 5cf5ad35…, scenes 0-49, horizon 600): two
+evaluations of the same checkpoint agreed on 41 of 50 episode outcomes (34 and 35 successes). Compare models
+on the same scenes with paired statistics (:mod:`viola_rl.evaluation.stats`), not episode by episode.
 """
 
 from __future__ import annotations
