@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from viola_rl.atomic import atomic_path, atomic_write_json, atomic_write_text
+from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json, atomic_write_text
 
 
 def test_successful_block_replaces_the_target(tmp_path):
@@ -62,3 +62,14 @@ def test_atomic_write_json_formatting(tmp_path):
     assert path.read_text() == json.dumps(obj, indent=1, sort_keys=True)
     atomic_write_json(path, obj, indent=None)
     assert path.read_text() == json.dumps(obj)
+
+
+def test_torch_save_round_trips_with_weights_only_and_leaves_only_the_target(tmp_path):
+    import torch
+
+    target = tmp_path / "ckpt" / "model.pt"
+    state = {"w": torch.arange(6.0).reshape(2, 3), "step": 7}
+    assert atomic_torch_save(state, target) == target
+    loaded = torch.load(target, weights_only=True)
+    assert loaded["step"] == 7 and torch.equal(loaded["w"], state["w"])
+    assert sorted(p.name for p in target.parent.iterdir()) == ["model.pt"]

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_torch_save", "atomic_write_json", "atomic_write_text"]
 
 
 @contextlib.contextmanager
@@ -54,3 +54,13 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, **json_kwargs: Any) -> 
     """
     json_kwargs.setdefault("indent", 2)
     return atomic_write_text(path, json.dumps(obj, **json_kwargs))
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically (no half-written checkpoints); returns ``path``."""
+    import torch  # here, so that the text and JSON writers do not import torch
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path

@@ -12,7 +12,7 @@ Checkpoints (``torch.load(path, weights_only=True)`` loads them):
 * ``best.pt``: the policy weights with the lowest eval-mode loss over the training data (the paper's
   checkpoint choice), plus the config.
 
-Both are written atomically (:func:`viola_rl.atomic.atomic_path`: temporary file in the same folder, then
+Both are written atomically (:func:`viola_rl.atomic.atomic_torch_save`: temporary file in the same folder, then
 ``os.replace``).
 """
 
@@ -35,7 +35,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from viola_rl.agents.presets import TrainConfig
-from viola_rl.atomic import atomic_path
+from viola_rl.atomic import atomic_torch_save as atomic_save  # this module's name for it, kept for importers
 
 __all__ = [
     "Trainer",
@@ -136,14 +136,6 @@ def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[No
         yield
     finally:
         set_rng_state(saved, generators)
-
-
-def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, then rename (no half-written checkpoints)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-    return path
 
 
 def make_logger(kind: str | None, log_dir: str | os.PathLike, exp_name: str, state: dict | None = None):

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
-from viola_rl.atomic import atomic_path, atomic_write_json
+from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.proposals.base import NMS_IOU
 from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
@@ -163,17 +163,16 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
             logger.info("step %d/%d loss %.4f (%.2f s/step)", step, args.steps, run, (time.time() - t0) / 50)
             t0 = time.time()
         if step % args.ckpt_every == 0 or step == args.steps:
-            with atomic_path(ckpt_path) as tmp:
-                torch.save(
-                    dict(
-                        model=model.state_dict(),
-                        opt=opt.state_dict(),
-                        sched=sched.state_dict(),
-                        gen=gen.get_state(),
-                        step=step,
-                    ),
-                    tmp,
-                )
+            atomic_torch_save(
+                dict(
+                    model=model.state_dict(),
+                    opt=opt.state_dict(),
+                    sched=sched.state_dict(),
+                    gen=gen.get_state(),
+                    step=step,
+                ),
+                ckpt_path,
+            )
 
 
 def build_model(args: argparse.Namespace) -> SimRPN:
@@ -213,8 +212,7 @@ def write_weights(
 ) -> None:
     path = Path(args.weights)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    atomic_torch_save(state, path)
     card = {
         "name": "viola_rl sim-pretrained class-agnostic RPN",
         "model_config": model.config,
