@@ -136,7 +136,7 @@ def measure(datasets: dict[str, str], demos: range) -> dict:
                 )
             states = ref[f"{key}/states"][:]
             for name, f in files.items():
-                if not np.array_equal(f[f"{key}/states"][:], states):
+                if f is not ref and not np.array_equal(f[f"{key}/states"][:], states):
                     raise SystemExit(
                         f"{name}: demo_{d} has other states than the first dataset's: not the same demos"
                     )
