@@ -65,13 +65,17 @@ def _command(folder: str, run: dict) -> str:
     for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]
+    # the example's protocol arguments, where the run did not use its default (frames, evaluation size ...)
+    for k, default in (("frames", 8000), ("eval_episodes", 50), ("horizon", 600), ("workers", 2)):
+        if a.get(k, default) != default:
+            opts[k] = a[k]
     if a.get("seed", 0):
         opts["seed"] = a["seed"]
     if a.get("awr_beta", 1.0) != 1.0:
         opts["awr_beta"] = a["awr_beta"]
     if a.get("il_samples", 1) > 1:
         opts["il_samples"] = a["il_samples"]
-    flags = [f for f in ("no_rl_proposal", "self_imitation") if a.get(f)]
+    flags = [f for f in ("no_rl_proposal", "self_imitation", "greedy") if a.get(f)]
     if a.get("rl_proposal") is False:  # rebuilt from an OnlineConfig
         flags = ["no_rl_proposal", *flags]
     if a.get("bootstrap", "ibrl") != "ibrl":
