@@ -13,7 +13,6 @@ and demo loading timed separately), env frames/s, optimiser updates/s, episodes 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import platform
@@ -24,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 
 
 def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -> dict:
@@ -72,7 +71,7 @@ def main() -> None:
         "cases": cases,
     }
     out = Path(a.out)
-    atomic_write_text(out.with_suffix(".json"), json.dumps(res, indent=2))
+    atomic_write_json(out.with_suffix(".json"), res)
     rows = "\n".join(
         f"| {c['method']} | {c['frames']} | {c['learn_s']} | **{c['frames_per_s']}** | {c['updates']} | "
         f"{c['updates_per_s']} | {c['episodes']} |"

@@ -16,10 +16,9 @@ The statistics are ``viola_rl.evaluation.stats``. Writes ``<out>.json`` and ``<o
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.stats import paired_comparison, read_successes
 
 
@@ -88,7 +87,7 @@ def main() -> None:
         raise SystemExit(str(e)) from None
     report.update(files=files, selection=f"variant {a.variant}, episode numbers {start}..{stop - 1}")
     out = Path(a.out)
-    atomic_write_text(out.with_suffix(".json"), json.dumps(report, indent=2))
+    atomic_write_json(out.with_suffix(".json"), report)
     atomic_write_text(out.with_suffix(".md"), markdown(report, a.title, a.note))
     print(markdown(report, a.title, a.note))
 

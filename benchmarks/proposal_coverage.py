@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> None:
     report = measure(datasets, demos)
     report["note"] = a.note
     out = Path(a.out)
-    atomic_write_text(out.with_suffix(".json"), json.dumps(report, indent=2))
+    atomic_write_json(out.with_suffix(".json"), report)
     atomic_write_text(out.with_suffix(".md"), markdown(report))
     print(markdown(report))
 

@@ -47,7 +47,7 @@ import shutil
 import time
 from pathlib import Path
 
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -73,7 +73,7 @@ def train_baseline(policy: str, dataset: str, steps: int, out: Path) -> Path:
     agent.learn(steps, progress_bar=True, resume=True)
     agent.save(model_path)  # VIOLA.save writes atomically
     timing = {"policy": policy, "steps": steps, "train_s_this_call": time.perf_counter() - t0}
-    atomic_write_text(out / policy / "train_time.json", json.dumps(timing, indent=2))
+    atomic_write_json(out / policy / "train_time.json", timing)
     return model_path
 
 

@@ -14,7 +14,6 @@ Writes results/train_throughput.json and .md (atomically).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import statistics
@@ -24,7 +23,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, find_module, make_viola_actor
 from viola_rl.objectives import ViolaBCLoss
 
@@ -144,7 +143,7 @@ def main() -> None:
             med = statistics.median(times)
             res[f"cuda_amp_b{bb}"] = {"step_s": med, "predictions_per_s": bb * t / med}
         res["cuda_device"] = torch.cuda.get_device_name()
-    atomic_write_text(args.out.with_suffix(".json"), json.dumps(res, indent=2))
+    atomic_write_json(args.out.with_suffix(".json"), res)
     lines = [
         f"# VIOLA training throughput (batch {b} x T {t}, K {k}, {size} px, {args.threads} CPU threads)",
         "",

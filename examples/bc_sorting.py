@@ -28,7 +28,7 @@ import torch
 
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
-from viola_rl.atomic import atomic_path, atomic_write_json
+from viola_rl.atomic import atomic_write_image, atomic_write_json
 from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 from viola_rl.proposals.base import ProposalModule
@@ -130,9 +130,7 @@ def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title
     )
     cv2.putText(img, "blue: train NLL (smoothed)  red: eval-mode selection loss", (m, h - 10),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)  # fmt: skip
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img):
-            raise RuntimeError(f"cv2 could not write {tmp}")
+    atomic_write_image(path, img)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,7 +31,7 @@ import numpy as np
 
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
-from viola_rl.atomic import atomic_write_text
+from viola_rl.atomic import atomic_write_image, atomic_write_json, atomic_write_text
 from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 
 
@@ -139,7 +139,7 @@ def draw_curve(results: dict, path: Path) -> None:
     for t in (0.0, 0.5, 1.0):
         cv2.putText(img, f"{t:.1f}", (15, px(0, t)[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 0, 1)
     cv2.putText(img, "success", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)
-    cv2.imwrite(str(path), img)
+    atomic_write_image(path, img)
 
 
 def markdown(results: dict) -> str:
@@ -237,7 +237,7 @@ def main() -> None:
         """Add the seconds since ``t0`` to ``stage``; returns them."""
         seconds = time.perf_counter() - t0
         times[stage] = times.get(stage, 0.0) + seconds
-        atomic_write_text(stage_file, json.dumps(times, indent=2))
+        atomic_write_json(stage_file, times)
         return seconds
 
     # ---- 1. the starting BC policy on the fixed evaluation scenes
@@ -296,7 +296,7 @@ def main() -> None:
     results["times_s"] = times
 
     # ---- 3. report
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
+    atomic_write_json(out / "results.json", results)
     atomic_write_text(out / "results.md", markdown(results))
     draw_curve(results, out / "success_vs_steps.png")
     logging.info(

@@ -5,7 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json, atomic_write_text
+from viola_rl.atomic import (
+    atomic_path,
+    atomic_torch_save,
+    atomic_write_image,
+    atomic_write_json,
+    atomic_write_text,
+)
 
 
 def test_successful_block_replaces_the_target(tmp_path):
@@ -73,3 +79,16 @@ def test_torch_save_round_trips_with_weights_only_and_leaves_only_the_target(tmp
     loaded = torch.load(target, weights_only=True)
     assert loaded["step"] == 7 and torch.equal(loaded["w"], state["w"])
     assert sorted(p.name for p in target.parent.iterdir()) == ["model.pt"]
+
+
+def test_atomic_write_image_round_trips_and_raises_on_a_format_opencv_cannot_write(tmp_path):
+    import cv2
+
+    img = np.zeros((8, 12, 3), np.uint8)
+    img[2:5, 3:9] = (10, 200, 30)
+    out = atomic_write_image(tmp_path / "strip.png", img)
+    assert np.array_equal(cv2.imread(str(out)), img)
+    with pytest.raises(RuntimeError, match="could not write the image"):
+        atomic_write_image(tmp_path / "strip.notaformat", img)
+    assert not (tmp_path / "strip.notaformat").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["strip.png"]  # no temporary file left behind

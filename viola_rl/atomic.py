@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_torch_save", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_torch_save", "atomic_write_image", "atomic_write_json", "atomic_write_text"]
 
 
 @contextlib.contextmanager
@@ -54,6 +54,32 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, **json_kwargs: Any) -> 
     """
     json_kwargs.setdefault("indent", 2)
     return atomic_write_text(path, json.dumps(obj, **json_kwargs))
+
+
+def atomic_write_image(path: str | os.PathLike, image: Any) -> Path:
+    """``cv2.imwrite`` a BGR (or grey) uint8 array to ``path`` atomically, the format from ``path``'s suffix.
+
+    ``cv2.imwrite`` reports some failures by returning False and others (an unknown suffix) as a terse
+    ``cv2.error``; both become one ``RuntimeError`` that names the file, and ``path`` is left as it was.
+    Returns ``path``.
+    """
+    import cv2  # here, so that importing viola_rl.atomic does not load OpenCV
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        try:
+            ok = cv2.imwrite(str(tmp), image)
+        except cv2.error as e:
+            ok, why = False, str(e).strip().splitlines()[-1]
+        else:
+            why = "imwrite returned False"
+        if not ok:
+            raise RuntimeError(
+                f"OpenCV could not write the image {path} (array shape {getattr(image, 'shape', None)}: {why}); "
+                "the suffix must name a format OpenCV writes (.png, .jpg, ...) and the array must be uint8 "
+                "HxW or HxWx3"
+            )
+    return path
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:

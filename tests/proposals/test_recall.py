@@ -45,3 +45,20 @@ def test_recall_without_ground_truth_is_nan_and_admissible_filter():
     gt = torch.tensor([[[0, 0, 4, 4], [0, 0, 10, 10], [0, 0, 64, 64]]], dtype=torch.float32)
     ok = admissible(gt, torch.ones(1, 3, dtype=torch.bool), (128, 128))
     assert ok.tolist() == [[False, True, False]]
+
+
+def test_draw_samples_writes_ground_truth_red_and_proposals_green_in_the_saved_png(tmp_path):
+    import cv2
+    import numpy as np
+
+    from viola_rl.proposals.recall import draw_samples
+
+    img = np.full((16, 16, 3), 255, np.uint8)  # RGB frame, white
+    gts = np.array([[2, 2, 8, 8]], np.float32)
+    props = np.array([[9, 9, 15, 15]], np.float32)
+    path = draw_samples([("", img, props, gts)], tmp_path / "samples.png")
+    rgb = cv2.imread(str(path))[..., ::-1]
+    assert rgb.shape == (32, 4 * 32, 3)  # one 2x tile, padded to the 4-column grid
+    assert tuple(rgb[4, 8]) == (255, 0, 0)  # top edge of the ground-truth box
+    assert tuple(rgb[18, 24]) == (0, 255, 0)  # top edge of the proposal
+    assert not list(tmp_path.glob(".*"))

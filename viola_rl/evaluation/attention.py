@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from viola_rl.atomic import atomic_path
+from viola_rl.atomic import atomic_write_image
 from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, warmup, write_video
 
 __all__ = ["AttentionRecorder", "draw_regions", "rollout_attention", "attention_main", "TOP_K"]
@@ -169,10 +169,7 @@ def write_strip(frames: Sequence[np.ndarray], path: str | os.PathLike, n: int = 
     idx = np.unique(np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int))
     strip = np.concatenate([frames[i] for i in idx], axis=1)
     path = Path(path)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR)):
-            raise RuntimeError(f"cv2 could not write {tmp}")
-    return path
+    return atomic_write_image(path, cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
 
 
 def attention_main(argv: Sequence[str] | None = None) -> int:

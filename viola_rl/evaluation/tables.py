@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from viola_rl.atomic import atomic_path, atomic_write_text
+from viola_rl.atomic import atomic_write_image, atomic_write_text
 from viola_rl.evaluation.parallel import ResultsFile, summarize
 
 __all__ = ["collect", "markdown_table", "bar_chart", "tables_main", "PAPER_METHOD_ORDER"]
@@ -165,10 +165,7 @@ def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, 
         cv2.rectangle(img, (x, y - 10), (x + 14, y + 2), COLOURS[j % len(COLOURS)], -1)
         cv2.putText(img, m, (x + 20, y), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img):
-            raise RuntimeError(f"cv2 could not write {tmp}")
-    return path
+    return atomic_write_image(path, img)
 
 
 def tables_main(argv: Sequence[str] | None = None) -> int:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
-from viola_rl.atomic import atomic_path, atomic_write_text
+from viola_rl.atomic import atomic_path, atomic_write_image, atomic_write_text
 from viola_rl.proposals.base import MAX_AREA_FRACTION, MIN_AREA
 
 logger = logging.getLogger(__name__)
@@ -131,8 +131,9 @@ def collect_frames(
 
 def draw_samples(
     samples: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], path: Path, k: int = 20
-) -> None:
-    """A PNG grid: each frame with its top-k proposals (green) and ground truth (red), label on top."""
+) -> Path:
+    """A PNG grid: each RGB frame with its top-k proposals (green) and ground truth (red), label on top;
+    returns ``path``."""
     import cv2
 
     tiles = []
@@ -148,8 +149,7 @@ def draw_samples(
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
     grid = np.concatenate([np.concatenate(tiles[i : i + cols], 1) for i in range(0, len(tiles), cols)], 0)
-    with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), grid[..., ::-1])
+    return atomic_write_image(path, np.ascontiguousarray(grid[..., ::-1]))
 
 
 def _table(rows: list[dict], key: str) -> list[str]:
