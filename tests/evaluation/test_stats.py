@@ -106,9 +106,15 @@ def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_
                 f.add({"variant": variant, "run": 0, "episode": e, "success": e in wins})
         files[method] = f.path
     text, comparisons = pairwise_markdown(files, ["canonical", "placement"], ("viola", "bc_rnn", "bc"))
-    assert set(comparisons) == {"canonical"}  # placement waits for bc
+    # placement: the two methods that have it are paired; the ranking's verdict waits for bc
+    assert set(comparisons) == {"canonical", "placement"}
+    assert set(comparisons["placement"]["methods"]) == {"viola", "bc_rnn"}
     assert "| canonical | viola vs bc_rnn | 80 % | 50 % | +30 | 3 | 0 |" in text
+    assert "| placement | viola vs bc_rnn | 20 % | 30 % | -10 | 0 | 1 |" in text
     assert "canonical: viola > bc_rnn > bc holds" in text
+    assert "placement: viola > bc_rnn > bc not judged yet (waits for bc)" in text
+    alone, comparisons = pairwise_markdown({"viola": files["viola"]}, ["canonical"], ("viola", "bc"))
+    assert comparisons == {} and "canonical" not in alone  # one method: nothing to pair
     text, comparisons = pairwise_markdown(
         {k: v for k, v in files.items() if k != "bc"}, ["canonical", "placement"], ("viola", "bc_rnn")
     )

@@ -133,7 +133,9 @@ def pairwise_markdown(
     """A Markdown table of every pair of methods per variant, on the scenes both have (rates, difference,
     discordant scenes, McNemar's p), and the per-variant answer to whether ``ranking`` (best first, e.g.
     ``("viola", "bc_rnn", "bc")``) holds strictly. ``files``: ``{method: per-episode results file}``.
-    Variants that some method has not evaluated yet are left out. Returns (markdown, {variant: comparison})."""
+    A variant is compared among the methods that have evaluated it (two at least), so a table that is still
+    filling shows its pairs as they land; the ranking's verdict waits until every ranked method has it.
+    Returns (markdown, {variant: comparison})."""
     rows = [
         "| Variant | A vs B | A | B | A - B (points) | only A solved | only B solved | exact McNemar p |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
@@ -141,7 +143,8 @@ def pairwise_markdown(
     out, verdicts = {}, []
     for variant in variants:
         results = {m: read_successes(f, variant) for m, f in files.items() if Path(f).exists()}
-        if len(results) < len(files) or not all(results.values()):
+        results = {m: r for m, r in results.items() if r}  # methods that have this variant
+        if len(results) < 2:
             continue
         try:
             cmp = paired_comparison(results)
@@ -157,7 +160,12 @@ def pairwise_markdown(
                 f"| {100 * (rate[a] - rate[b]):+.0f} | {p['only_a']} | {p['only_b']} "
                 f"| {f'{pv:.3f}' if pv >= 0.001 else f'{pv:.1e}'} |"
             )
-        if ranking:
+        missing = [m for m in ranking or () if m not in rate]
+        if missing:
+            verdicts.append(
+                f"- {variant}: {' > '.join(ranking)} not judged yet (waits for {', '.join(missing)})"
+            )
+        elif ranking:
             holds = all(rate[x] > rate[y] for x, y in zip(ranking, ranking[1:]))
             verdicts.append(f"- {variant}: {' > '.join(ranking)} {'holds' if holds else 'does NOT hold'} ("
                             + ", ".join(f"{m} {100 * rate[m]:.0f} %" for m in ranking) + f"; {len(cmp['scenes'])} scenes)")  # fmt: skip
