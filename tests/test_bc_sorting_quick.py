@@ -2,27 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "bc_sorting.py"
-
-
-def _load_example():
-    spec = importlib.util.spec_from_file_location("bc_sorting", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.slow
-def test_bc_sorting_quick(tmp_path):
-    example = _load_example()
+def test_bc_sorting_quick(tmp_path, load_script):
+    example = load_script("examples/bc_sorting.py")
     argv = ["--quick", "--out-dir", str(tmp_path), "--workers", "1", "--threads", "1"]
     assert example.main(argv) == 0
     out = tmp_path / "quick"

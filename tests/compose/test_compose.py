@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -25,7 +23,6 @@ TINY = dict(
     image_size=S, num_proposals=K, history=T, embed_dim=D, num_layers=1, num_heads=2, head_dim=16, ff_dim=64,
     mlp_dims=(32,), num_modes=2, action_dim=A, dropout=0.0, drop_path=0.0,
 )  # fmt: skip
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "compose_encoder.py"
 
 
 def frames(n: int, seed: int = 0) -> TensorDict:
@@ -131,11 +128,8 @@ def test_add_next_embedding_matches_recomputing() -> None:
 
 
 @pytest.mark.parametrize("finetune", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_example_smoke_run_trains(finetune: bool) -> None:
-    spec = importlib.util.spec_from_file_location("compose_encoder_example", EXAMPLE)
-    example = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = example  # dataclasses look their module up there
-    spec.loader.exec_module(example)
+def test_example_smoke_run_trains(finetune: bool, load_script) -> None:
+    example = load_script("examples/compose_encoder.py")
     start = time.time()
     log = example.main(
         ["--total-frames", "60", "--frames-per-batch", "20", "--horizon", "10", "--learning-starts", "20",

@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import shlex
 import sys
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
-SCRIPT = REPO / "benchmarks" / "online_finetune_report.py"
-EXAMPLE = REPO / "examples" / "online_finetune.py"
+SCRIPT = "benchmarks/online_finetune_report.py"
+EXAMPLE = "examples/online_finetune.py"
 
 
-def _load(path: Path, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_command_keeps_every_non_default_protocol_argument(monkeypatch):
-    report = _load(SCRIPT, "online_finetune_report")
-    example = _load(EXAMPLE, "online_finetune_example")
+def test_command_keeps_every_non_default_protocol_argument(monkeypatch, load_script):
+    report = load_script(SCRIPT)
+    example = load_script(EXAMPLE)
     args = {
         "methods": "awr,filtered_bc", "frames": 24000, "eval_episodes": 100, "horizon": 600, "workers": 2,
         "awr_beta": 0.5, "greedy": True, "seed": 3,
@@ -37,8 +26,8 @@ def test_command_keeps_every_non_default_protocol_argument(monkeypatch):
         assert getattr(parsed, k) == v, k
 
 
-def test_command_of_a_default_run_is_the_bare_example():
-    report = _load(SCRIPT, "online_finetune_report")
+def test_command_of_a_default_run_is_the_bare_example(load_script):
+    report = load_script(SCRIPT)
     args = {"methods": "awr,filtered_bc", "frames": 8000, "eval_episodes": 50, "horizon": 600, "workers": 2}
     assert report._command("outputs/y", {"args": args, "methods": {}}) == (
         "python examples/online_finetune.py --out outputs/y"

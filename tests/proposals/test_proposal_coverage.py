@@ -1,22 +1,10 @@
 """benchmarks/proposal_coverage.py's scoring: recall at K and K/2, flips between consecutive frames."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "proposal_coverage.py"
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location("proposal_coverage", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_coverage_counts_recall_by_rank_and_flips_only_over_visible_pairs():
-    cov = _module().coverage
+def test_coverage_counts_recall_by_rank_and_flips_only_over_visible_pairs(load_script):
+    cov = load_script("benchmarks/proposal_coverage.py").coverage
     obj = np.array([10, 10, 20, 20], dtype=np.float32)
     far = np.array([40, 40, 50, 50], dtype=np.float32)
     # 4 frames, 2 slots; slot 1 is visible only in frame 3
