@@ -168,7 +168,6 @@ def write_strip(frames: Sequence[np.ndarray], path: str | os.PathLike, n: int = 
         raise ValueError("no frames to write (the episode ended during the warm-up?)")
     idx = np.unique(np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int))
     strip = np.concatenate([frames[i] for i in idx], axis=1)
-    path = Path(path)
     return atomic_write_image(path, cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
 
 

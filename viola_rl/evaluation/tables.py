@@ -164,7 +164,6 @@ def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, 
         x, y = 10 + (j % 3) * ((width - 20) // 3), height + 16 + 22 * (j // 3)
         cv2.rectangle(img, (x, y - 10), (x + 14, y + 2), COLOURS[j % len(COLOURS)], -1)
         cv2.putText(img, m, (x + 20, y), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    path = Path(path)
     return atomic_write_image(path, img)
 
 
