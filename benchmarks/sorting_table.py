@@ -154,7 +154,7 @@ def write_table(
         "carried": sorted(m for m, rf in read.items() if "carried_from" in (rf.header or {})),
         "episodes": {rf.path.name: rf.episodes for rf in read.values()},
     }
-    atomic_write_text(Path(args.results + ".json"), json.dumps(data, indent=1, sort_keys=True))
+    atomic_write_json(Path(args.results + ".json"), data, indent=1, sort_keys=True)
     bar_chart(cells, methods, args.results + ".png")
 
 
