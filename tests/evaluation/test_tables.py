@@ -37,8 +37,9 @@ def test_table_and_chart(tmp_path):
     table = markdown_table(cells, methods)
     lines = table.splitlines()
     assert lines[0] == "| Task | Variant | BC | VIOLA |"
-    assert lines[2] == "| Sorting | Canonical | 25.0 ± 0.0 | **62.5 ± 12.5** |"
-    assert lines[3] == "| Sorting | Placement | 0.0 ± 0.0 | - |"
+    assert lines[2] == "| Sorting | Canonical | 25.0 | **62.5 ± 12.5** |"  # one run: no spread to show
+    assert lines[3] == "| Sorting | Placement | 0.0 | - |"
+    assert "(a one-run cell shows its mean alone); 1/2 runs of 4 episodes per cell" in table
     md, png = tmp_path / "t.md", tmp_path / "t.png"
     assert tables_main([str(tmp_path), "--md", str(md), "--png", str(png)]) == 0
     assert md.read_text() == table

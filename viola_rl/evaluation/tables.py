@@ -7,7 +7,8 @@
 Reads the JSONL files of :mod:`viola_rl.evaluation.parallel` (files or folders of them), merges the episodes of
 the same method and task found in several files (e.g. one file per run), and writes a Markdown table with
 methods as columns and task x variant as rows, each cell ``mean +- std`` success in percent over runs (std over
-runs, ``ddof=0``; the number of runs and episodes is given under the table). The bar chart is drawn with cv2
+runs, ``ddof=0``; a cell of one run shows its mean alone; the number of runs and episodes is given under the
+table). The bar chart is drawn with cv2
 (matplotlib is not a dependency): one group per row, one bar per method, with +- std whiskers.
 """
 
@@ -109,17 +110,27 @@ def markdown_table(cells: Cells, methods: Sequence[str]) -> str:
                 out.append("-")
                 continue
             s = row[m]
-            text = f"{100 * s['success_mean']:.1f} ± {100 * s['success_std']:.1f}"
+            text = f"{100 * s['success_mean']:.1f}"
+            if len(s["runs"]) > 1:  # one run has no spread over runs: "± 0.0" would claim one
+                text += f" ± {100 * s['success_std']:.1f}"
             out.append(f"**{text}**" if s["success_mean"] == best and len(row) > 1 else text)
             runs.add(len(s["runs"]))
             episodes.update(s["episodes_per_run"].values())
         lines.append(
             f"| {task.capitalize()} | {VARIANT_NAMES.get(variant, variant)} | " + " | ".join(out) + " |"
         )
+    n_runs = "/".join(map(str, sorted(runs)))
+    spread = (
+        "mean over the one run (no spread over runs to show)"
+        if runs == {1}
+        else "mean ± std over runs (a one-run cell shows its mean alone)"
+        if 1 in runs
+        else "mean ± std over runs"
+    )
     lines += [
         "",
-        f"Success rate (%), mean ± std over runs ({'/'.join(map(str, sorted(runs)))} runs of "
-        f"{'/'.join(map(str, sorted(episodes)))} episodes); best per row in bold.",
+        f"Success rate (%), {spread}; {n_runs} run{'' if runs == {1} else 's'} of "
+        f"{'/'.join(map(str, sorted(episodes)))} episodes per cell; best per row in bold.",
     ]
     return "\n".join(lines) + "\n"
 
