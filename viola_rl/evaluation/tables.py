@@ -8,8 +8,8 @@ Reads the JSONL files of :mod:`viola_rl.evaluation.parallel` (files or folders o
 the same method and task found in several files (e.g. one file per run), and writes a Markdown table with
 methods as columns and task x variant as rows, each cell ``mean +- std`` success in percent over runs (std over
 runs, ``ddof=0``; a cell of one run shows its mean alone; the number of runs and episodes is given under the
-table). The bar chart is drawn with cv2
-(matplotlib is not a dependency): one group per row, one bar per method, with +- std whiskers.
+table). The bar chart is drawn with cv2 (matplotlib is not a dependency): one group per row, one bar per
+method, with +- std whiskers.
 """
 
 from __future__ import annotations
@@ -120,13 +120,12 @@ def markdown_table(cells: Cells, methods: Sequence[str]) -> str:
             f"| {task.capitalize()} | {VARIANT_NAMES.get(variant, variant)} | " + " | ".join(out) + " |"
         )
     n_runs = "/".join(map(str, sorted(runs)))
-    spread = (
-        "mean over the one run (no spread over runs to show)"
-        if runs == {1}
-        else "mean ± std over runs (a one-run cell shows its mean alone)"
-        if 1 in runs
-        else "mean ± std over runs"
-    )
+    if runs == {1}:
+        spread = "mean over the one run (no spread over runs to show)"
+    elif 1 in runs:
+        spread = "mean ± std over runs (a one-run cell shows its mean alone)"
+    else:
+        spread = "mean ± std over runs"
     lines += [
         "",
         f"Success rate (%), {spread}; {n_runs} run{'' if runs == {1} else 's'} of "
