@@ -33,7 +33,7 @@ cannot be rebuilt by today's code, ``results/sorting_table_cpu_v3rpn.md``. ``--r
 JSON by default) puts each method's committed episodes back into its results file when, and only when,
 that method's checkpoint has the sha256 the episodes record; a different checkpoint stops the run instead
 of mixing two models in one cell. Until a method's checkpoint exists and is checked, the table carries its
-committed episodes and says so. ``--methods`` sets the order of the methods; a baseline is trained only
+committed episodes and says so; a checkpoint that exists is checked at the start of every run. ``--methods`` sets the order of the methods; a baseline is trained only
 when one of its cells is to be evaluated.
 """
 
@@ -285,7 +285,11 @@ def main() -> None:
     def sources() -> dict[str, Path]:
         return {m: carried[m] if m in carried and m not in checked else files[m] for m in METHODS}
 
-    restore("viola")  # its checkpoint is at hand: check it now
+    # every checkpoint at hand is checked now (loading one takes seconds), so the table's provenance line for a
+    # method does not depend on whether this run happens to evaluate one of its cells
+    for m in METHODS:
+        if Path(models[m]).exists():
+            restore(m)
     write_table(sources(), args, models, steps)
     evaluated = 0
     if args.order == "method":

@@ -22,6 +22,7 @@ from viola_rl.evaluation.parallel import (
     model_record,
     restore_results,
     summarize,
+    summary_line,
 )
 
 from ._helpers import make_agent
@@ -84,6 +85,9 @@ def test_summary_is_mean_and_std_over_runs():
     assert s["canonical"]["success_mean"] == pytest.approx(0.5)
     assert s["canonical"]["success_std"] == pytest.approx(0.25)
     assert s["placement"]["success_mean"] == 1.0 and s["placement"]["success_std"] == 0.0
+    # the console line: mean +- std over several runs; one run's rate alone (no spread of zero)
+    assert summary_line(s["canonical"]) == "success 50.0 +- 25.0 % over 2 runs, 8 episodes"
+    assert summary_line(s["placement"]) == "success 100.0 % (1 run, 1 episode)"
 
 
 def test_method_labels_and_record(tmp_path):

@@ -111,7 +111,11 @@ def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_
     assert set(comparisons["placement"]["methods"]) == {"viola", "bc_rnn"}
     assert "| canonical | viola vs bc_rnn | 80 % | 50 % | +30 | 3 | 0 |" in text
     assert "| placement | viola vs bc_rnn | 20 % | 30 % | -10 | 0 | 1 |" in text
-    assert "canonical: viola > bc_rnn > bc holds" in text
+    # 3 of 10 discordant scenes all one way is p = 0.25 per step: the order holds in the rates only
+    assert (
+        "canonical: viola > bc_rnn > bc holds in the rates, not significantly (p >= 0.05 for viola > bc_rnn, "
+        "bc_rnn > bc) (viola 80 %, bc_rnn 50 %, bc 20 %; McNemar p: viola vs bc_rnn 0.250, bc_rnn vs bc 0.250;"
+    ) in text
     assert "placement: viola > bc_rnn > bc not judged yet (waits for bc)" in text
     alone, comparisons = pairwise_markdown({"viola": files["viola"]}, ["canonical"], ("viola", "bc"))
     assert comparisons == {} and "canonical" not in alone  # one method: nothing to pair
@@ -120,3 +124,33 @@ def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_
     )
     assert set(comparisons) == {"canonical", "placement"}
     assert "placement: viola > bc_rnn does NOT hold (viola 20 %, bc_rnn 30 %" in text
+
+
+def _results(tmp_path, solved: dict[str, range], n: int) -> dict:
+    files = {}
+    for method, wins in solved.items():
+        f = ResultsFile(tmp_path / f"{method}.jsonl")
+        f.start({"model_sha256": method, "task": "sorting"})
+        for e in range(n):
+            f.add({"variant": "canonical", "run": 0, "episode": e, "success": e in wins})
+        files[method] = f.path
+    return files
+
+
+def test_ranking_verdict_says_which_steps_are_significant(tmp_path):
+    # 40 scenes: viola solves 30, bc_rnn 15 (a subset), bc 14 (a subset of bc_rnn's)
+    files = _results(tmp_path, {"viola": range(30), "bc_rnn": range(15), "bc": range(14)}, 40)
+    text, cmp = pairwise_markdown(files, ["canonical"], ("viola", "bc_rnn", "bc"))
+    p = {(q["a"], q["b"]): q["mcnemar_p"] for q in cmp["canonical"]["pairs"]}
+    assert p[("viola", "bc_rnn")] < 0.05 < p[("bc_rnn", "bc")] == 1.0  # 15/0 discordant vs 1/0
+    assert "holds in the rates, not significantly (p >= 0.05 for bc_rnn > bc)" in text
+    # without the weak step, every step of the order is significant
+    files = _results(tmp_path, {"viola": range(30), "bc": range(14)}, 40)
+    text, _ = pairwise_markdown(files, ["canonical"], ("viola", "bc"))
+    assert "canonical: viola > bc holds, every step significant (p < 0.05)" in text
+    # a stricter level turns the same evidence into "not significantly"
+    text, _ = pairwise_markdown(files, ["canonical"], ("viola", "bc"), alpha=1e-6)
+    assert "holds in the rates, not significantly (p >= 1e-06 for viola > bc)" in text
+    # a reversed step is reported as not holding, with its p value
+    text, _ = pairwise_markdown(files, ["canonical"], ("bc", "viola"))
+    assert "canonical: bc > viola does NOT hold (bc 35 %, viola 75 %; McNemar p: bc vs viola" in text

@@ -332,6 +332,16 @@ class RandomPolicy:
         return self.rng.uniform(-1, 1, (n, self.action_dim)).astype(np.float32), state
 
 
+def summary_line(s: dict) -> str:
+    """A variant's summary (:func:`summarize`) in words: ``mean +- std`` over runs, or the one run's rate (one
+    run has no spread to show)."""
+    n, runs = sum(s["episodes_per_run"].values()), len(s["runs"])
+    episodes = f"{n} episode{'' if n == 1 else 's'}"
+    if runs == 1:
+        return f"success {100 * s['success_mean']:.1f} % (1 run, {episodes})"
+    return f"success {100 * s['success_mean']:.1f} +- {100 * s['success_std']:.1f} % over {runs} runs, {episodes}"
+
+
 def _deal(specs: Sequence[EpisodeSpec], n: int) -> list[list[EpisodeSpec]]:
     return [list(specs[i::n]) for i in range(min(n, len(specs)))]
 
@@ -704,11 +714,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     )  # fmt: skip
     print(f"{summary.get('method', '?')} on {task} ({results}):")
     for variant, s in summary["variants"].items():
-        n = sum(s["episodes_per_run"].values())
-        print(
-            f"  {variant:<14} success {100 * s['success_mean']:.1f} +- {100 * s['success_std']:.1f} % "
-            f"over {len(s['runs'])} run(s), {n} episodes"
-        )
+        print(f"  {variant:<14} {summary_line(s)}")
     return 0
 
 

@@ -128,11 +128,15 @@ def paired_comparison(results: Mapping[str, Mapping[Scene, bool]], baseline: str
 
 
 def pairwise_markdown(
-    files: Mapping[str, str | os.PathLike], variants: Sequence[str], ranking: Sequence[str] | None = None
+    files: Mapping[str, str | os.PathLike],
+    variants: Sequence[str],
+    ranking: Sequence[str] | None = None,
+    alpha: float = 0.05,
 ) -> tuple[str, dict]:
     """A Markdown table of every pair of methods per variant, on the scenes both have (rates, difference,
     discordant scenes, McNemar's p), and the per-variant answer to whether ``ranking`` (best first, e.g.
-    ``("viola", "bc_rnn", "bc")``) holds strictly. ``files``: ``{method: per-episode results file}``.
+    ``("viola", "bc_rnn", "bc")``) holds strictly, and whether each step of it is significant (McNemar
+    p < ``alpha``). ``files``: ``{method: per-episode results file}``.
     A variant is compared among the methods that have evaluated it (two at least), so a table that is still
     filling shows its pairs as they land; the ranking's verdict waits until every ranked method has it.
     Returns (markdown, {variant: comparison})."""
@@ -158,7 +162,7 @@ def pairwise_markdown(
             rows.append(
                 f"| {variant} | {a} vs {b} | {100 * rate[a]:.0f} % | {100 * rate[b]:.0f} % "
                 f"| {100 * (rate[a] - rate[b]):+.0f} | {p['only_a']} | {p['only_b']} "
-                f"| {f'{pv:.3f}' if pv >= 0.001 else f'{pv:.1e}'} |"
+                f"| {_p(pv)} |"
             )
         missing = [m for m in ranking or () if m not in rate]
         if missing:
@@ -166,10 +170,35 @@ def pairwise_markdown(
                 f"- {variant}: {' > '.join(ranking)} not judged yet (waits for {', '.join(missing)})"
             )
         elif ranking:
-            holds = all(rate[x] > rate[y] for x, y in zip(ranking, ranking[1:]))
-            verdicts.append(f"- {variant}: {' > '.join(ranking)} {'holds' if holds else 'does NOT hold'} ("
-                            + ", ".join(f"{m} {100 * rate[m]:.0f} %" for m in ranking) + f"; {len(cmp['scenes'])} scenes)")  # fmt: skip
+            verdicts.append(_verdict(variant, ranking, rate, cmp, alpha))
     text = "\n".join(rows) + "\n"
     if verdicts:
         text += "\n" + "\n".join(verdicts) + "\n"
     return text, out
+
+
+def _verdict(variant: str, ranking: Sequence[str], rate: Mapping[str, float], cmp: dict, alpha: float) -> str:
+    """One line: does ``ranking`` hold strictly in the rates, and is each of its steps significant?"""
+    p_of = {frozenset((p["a"], p["b"])): p["mcnemar_p"] for p in cmp["pairs"]}
+    steps = list(zip(ranking, ranking[1:]))
+    holds = all(rate[x] > rate[y] for x, y in steps)
+    weak = [(x, y) for x, y in steps if not (rate[x] > rate[y] and p_of[frozenset((x, y))] < alpha)]
+    if not holds:
+        state = "does NOT hold"
+    elif weak:
+        state = (
+            f"holds in the rates, not significantly (p >= {alpha:g} for "
+            + ", ".join(f"{x} > {y}" for x, y in weak)
+            + ")"
+        )
+    else:
+        state = f"holds, every step significant (p < {alpha:g})"
+    rates = ", ".join(f"{m} {100 * rate[m]:.0f} %" for m in ranking)
+    ps = ", ".join(f"{x} vs {y} {_p(p_of[frozenset((x, y))])}" for x, y in steps)
+    return (
+        f"- {variant}: {' > '.join(ranking)} {state} ({rates}; McNemar p: {ps}; {len(cmp['scenes'])} scenes)"
+    )
+
+
+def _p(pv: float) -> str:
+    return f"{pv:.3f}" if pv >= 0.001 else f"{pv:.1e}"
