@@ -14,7 +14,10 @@ one inference thread; the proposal network inside the env workers (``proposals_i
 evaluator as it was until 2026-12-14 (TorchRL's shared-memory buffers, whose parent busy-polls the workers,
 and one inference thread), with the env-only rate under that same busy-polling parent. Steps/s counts every
 env step (warm-up included) over the loop time; env construction is excluded. The policy column is the mean
-wall time of one batched ``predict`` call inside the loop. Writes ``results/eval_throughput.json`` and ``.md``.
+wall time of one batched ``predict`` call inside the loop, and "of which proposals" the time of the agent's
+proposal module in it. The loop runs in lock step (the workers wait for the policy), so the ratio is the env
+step's time over the env step's plus the policy's; the Markdown gives that split and the time 0.80 would leave
+the policy (a quarter of the env-only step). Writes ``results/eval_throughput.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -54,13 +57,31 @@ def _case(
     fns = [_env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ())) for q in queues]
     records: list[dict] = []
     timed = _Timed(policy)
+    props_timer = getattr(policy, "proposal_module", None)
+    props_s0 = props_timer.seconds if isinstance(props_timer, _TimedModule) else None
     used_threads = torch.get_num_threads() if threads is None else threads
     timing = run_episodes(timed, fns, queues, horizon=horizon, on_episode=lambda s, r: records.append(r),
                           inference_threads=threads, spin_wait=spin_wait)  # fmt: skip
     timing["episodes"] = len(records)
     timing["policy_ms_per_batched_step"] = 1000 * timed.seconds / max(timed.calls, 1)
     timing["inference_threads"] = used_threads
+    if props_s0 is not None:  # proposals computed in this process (not in the env workers)
+        timing["proposal_ms_per_batched_step"] = 1000 * (props_timer.seconds - props_s0) / max(timed.calls, 1)
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in timing.items()}
+
+
+class _TimedModule(torch.nn.Module):
+    """Times the calls of a module (the agent's proposal module: its share of each batched step)."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        super().__init__()
+        self.module, self.seconds = module, 0.0
+
+    def forward(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = self.module(*args, **kwargs)
+        self.seconds += time.perf_counter() - t0
+        return out
 
 
 class _Timed:
@@ -108,6 +129,8 @@ def main() -> None:
         "viola_before": (agent, "VIOLA, as evaluated until 2026-12-14 (spin-wait, 1 thread)",
                          {"spin_wait": True, "threads": 1}),
     }  # fmt: skip
+    # time the parent's proposals (after worker_proposals above took the module itself for the workers' case)
+    agent.proposal_module = _TimedModule(agent.get_proposal_module())
     threads0 = torch.get_num_threads()
     rounds: dict[str, list[dict]] = {name: [] for name in cases}
     for r in range(args.repeats):  # alternate the order: the first cases of a process run measurably slower
@@ -126,13 +149,28 @@ def main() -> None:
             "policy_ms_per_batched_step": round(policy_ms, 3), "inference_threads": runs[0]["inference_threads"],
             "steps_per_s_per_round": [x["steps_per_s"] for x in runs],
         }  # fmt: skip
+        if "proposal_ms_per_batched_step" in runs[0]:
+            measured[name]["proposal_ms_per_batched_step"] = round(
+                sum(x["proposal_ms_per_batched_step"] for x in runs) / len(runs), 3
+            )
     env_rate = measured["env_only"]["steps_per_s"]
     ratio = measured["viola"]["steps_per_s"] / env_rate
+    # lock step: a batched step costs the workers' step plus the policy call (the workers wait for it), so
+    # ratio = env round / (env round + policy round), and 0.8 leaves the policy a quarter of the env round
+    env_round_ms = 1000 * args.workers / env_rate
+    policy_round_ms = 1000 * args.workers / measured["viola"]["steps_per_s"] - env_round_ms
+    budget = {
+        "env_round_ms": round(env_round_ms, 2),
+        "policy_round_ms": round(policy_round_ms, 2),
+        "policy_budget_ms_for_target": round(0.25 * env_round_ms, 2),
+        "policy_call_ms": measured["viola"]["policy_ms_per_batched_step"],
+        "proposal_ms": measured["viola"].get("proposal_ms_per_batched_step"),
+    }
     result = {
         "task": args.task, "variant": args.variant, "workers": args.workers, "episodes": args.episodes,
         "horizon": args.horizon, "image_size": size, "num_proposals": k, "history": agent.policy_config.history,
         "preset": args.preset, "cases": measured, "labels": {n: c[1] for n, c in cases.items()},
-        "ratio": round(ratio, 3), "target_ratio": 0.8, "meets_target": ratio >= 0.8,
+        "ratio": round(ratio, 3), "target_ratio": 0.8, "meets_target": ratio >= 0.8, "lock_step_budget": budget,
         "ratio_before_vs_spin_env_only": round(
             measured["viola_before"]["steps_per_s"] / measured["env_only_spin_wait"]["steps_per_s"], 3),
         "speedup_vs_before": round(measured["viola"]["steps_per_s"] / measured["viola_before"]["steps_per_s"], 3),
@@ -146,17 +184,23 @@ def main() -> None:
     md = [
         f"# Evaluation throughput ({args.task}/{args.variant}, {args.workers} workers, {size} px)",
         "",
-        "| case | env steps | seconds | env steps/s | per round | policy ms / batched step | threads |",
-        "|---|---:|---:|---:|---|---:|---:|",
+        "| case | env steps | seconds | env steps/s | per round | policy ms / batched step | of which proposals "
+        "| threads |",
+        "|---|---:|---:|---:|---|---:|---:|---:|",
         *[f"| {cases[n][1]} | {c['env_steps']} | {c['seconds']} | {c['steps_per_s']} | "
           f"{' / '.join(f'{v:.1f}' for v in c['steps_per_s_per_round'])} | "
-          f"{c['policy_ms_per_batched_step'] if cases[n][0] is agent else '-'} | {c['inference_threads']} |"
+          f"{c['policy_ms_per_batched_step'] if cases[n][0] is agent else '-'} | "
+          f"{c.get('proposal_ms_per_batched_step') or '-'} | {c['inference_threads']} |"
           for n, c in measured.items()],
         "",
         f"Ratio with policy (evaluate_parallel's defaults) / env only: **{ratio:.2f}** (target >= 0.80: "
         f"{'met' if ratio >= 0.8 else 'NOT met'}). Against the evaluator as it was before this change: "
         f"{result['speedup_vs_before']:.2f}x the env steps/s (its own ratio against its own env-only rate: "
         f"{result['ratio_before_vs_spin_env_only']:.2f}).",
+        f"Lock step (the workers wait for the policy): a batched step took {env_round_ms:.1f} ms env only and "
+        f"{policy_round_ms:.1f} ms more with the policy, whose call took {budget['policy_call_ms']:.1f} ms "
+        f"({budget['proposal_ms'] or 0:.1f} of it proposals). 0.80 would leave the policy "
+        f"{budget['policy_budget_ms_for_target']:.1f} ms (a quarter of the env step).",
         f"Machine: {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
         f"({result['note']}).",
         "",

@@ -101,6 +101,17 @@ def test_predict_batched_over_envs_and_layouts(dataset, agent):
     np.testing.assert_allclose(actions[0], a_chw, atol=1e-5)
 
 
+def test_predict_acts_in_eval_mode_whatever_mode_the_policy_was_left_in(dataset, agent):
+    obs = frame(load_demos(dataset), 2)
+    agent.policy.eval()
+    expected, _ = agent.predict(obs, state=None, episode_start=True, deterministic=True)
+    for left_training in (agent.policy, agent.encoder):  # all of it, or one part (dropout, drop-path inside)
+        left_training.train()
+        actions, _ = agent.predict(obs, state=None, episode_start=True, deterministic=True)
+        np.testing.assert_array_equal(actions, expected)
+        assert not any(m.training for m in agent.policy.modules())
+
+
 def test_save_load_same_actions(dataset, agent, tmp_path):
     obs = frame(load_demos(dataset), 3)
     path = agent.save(tmp_path / "model.pt")

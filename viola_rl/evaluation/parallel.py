@@ -405,7 +405,8 @@ def run_episodes(
 
     ``inference_threads``: torch threads of this process (default: its current count, i.e. every core). The
     workers wait while the policy runs, so the policy can use every core: 22.6 ms per batched VIOLA step with 2
-    threads against 29.2 ms with 1 on the 2-core machine (``results/eval_throughput.md``). Lower it when other
+    threads against 29.2 ms with 1 on the 2-core machine on 2026-12-14, 30.8 against 36.2 on a slower host on
+    2026-12-16 (``results/eval_throughput.md``). Lower it when other
     jobs share the machine: OpenMP threads that must share a core with other busy processes slow down by an
     order of magnitude or more.
     ``spin_wait``: see :func:`spin_wait_default`."""
@@ -599,9 +600,10 @@ def evaluate_parallel(
     TASKS.md's per variant). ``video_episodes``: scene ids whose agentview frames go to
     ``video_dir/<task>_<variant>_run<r>_ep<e>.mp4``. ``proposals_in_workers``: a policy that reads object
     proposals gets them from its own proposal module run inside each env worker (see :func:`worker_proposals`)
-    rather than in this process between env steps. Off by default: on the 2-core machine the two measurements
-    disagree (21.8 against 26.5 env steps/s in the first, 31.3 against 29.9 in the committed two-round one,
-    ``results/eval_throughput.md``), and it moves the proposal network off the policy's device.
+    rather than in this process between env steps. Off by default: on the 2-core machine the measurements
+    disagree (21.8 against 26.5 env steps/s in the first, 31.3 against 29.9 in a two-round one on 2026-12-14,
+    24.1 against 22.2 in the committed one of 2026-12-16, ``results/eval_throughput.md``), and it moves the
+    proposal network off the policy's device.
     ``inference_threads``: see :func:`run_episodes`. Returns :func:`summarize` of the whole results file, plus
     ``timing`` per variant for what this call ran.
     """
