@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 
 from viola_rl.evaluation.parallel import ResultsFile
-from viola_rl.evaluation.tables import collect, markdown_table, tables_main
+from viola_rl.evaluation.tables import bar_chart, collect, markdown_table, tables_main
 
 
 def _write(path, method, task, outcomes):
@@ -54,3 +54,17 @@ def test_folder_scan_skips_a_killed_writers_temporary_file(tmp_path):
     cells, methods = collect([tmp_path])
     assert methods == ["VIOLA"]
     assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"0": 0.5}
+
+
+def test_chart_tells_a_zero_cell_from_a_missing_one(tmp_path):
+    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 0): [1, 0], ("placement", 0): [1, 0]})
+    _write(tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 0): [1, 0], ("placement", 0): [0, 0]})
+    cells, methods = collect([tmp_path])
+    zero = cv2.imread(str(bar_chart(cells, methods, tmp_path / "zero.png")))
+    del cells[("sorting", "placement")]["BC"]  # the same chart with BC's Placement cell not evaluated
+    missing = cv2.imread(str(bar_chart(cells, methods, tmp_path / "missing.png")))
+    assert zero.shape == missing.shape
+    differ = (zero != missing).any(axis=2)
+    cols = differ.any(axis=0).nonzero()[0]
+    # the charts differ in one bar's width only: the 0 % bar's label, which the missing cell does not have
+    assert cols.size and cols.max() - cols.min() < 18

@@ -135,7 +135,8 @@ def markdown_table(cells: Cells, methods: Sequence[str]) -> str:
 
 
 def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, height: int = 420) -> Path:
-    """Grouped bar chart PNG (cv2): one group per task x variant, one bar per method, +- std whiskers."""
+    """Grouped bar chart PNG (cv2): one group per task x variant, one bar per method labelled with its mean
+    (so a 0 % bar is told apart from a cell not evaluated), +- std whiskers where a cell has several runs."""
     import cv2
 
     rows = _rows(cells)
@@ -162,11 +163,16 @@ def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, 
             x = x_g + j * bar_w
             y = int(y0 - plot_h * s["success_mean"])
             cv2.rectangle(img, (x, y), (x + bar_w - 3, y0), colour, -1)
-            lo = int(y0 - plot_h * max(0.0, s["success_mean"] - s["success_std"]))
-            hi = int(y0 - plot_h * min(1.0, s["success_mean"] + s["success_std"]))
-            xc = x + (bar_w - 3) // 2
-            cv2.line(img, (xc, lo), (xc, hi), (0, 0, 0), 1)
-            cv2.line(img, (xc - 3, hi), (xc + 3, hi), (0, 0, 0), 1)
+            hi = y
+            if len(s["runs"]) > 1:  # one run has no spread over runs to draw
+                lo = int(y0 - plot_h * max(0.0, s["success_mean"] - s["success_std"]))
+                hi = int(y0 - plot_h * min(1.0, s["success_mean"] + s["success_std"]))
+                xc = x + (bar_w - 3) // 2
+                cv2.line(img, (xc, lo), (xc, hi), (0, 0, 0), 1)
+                cv2.line(img, (xc - 3, hi), (xc + 3, hi), (0, 0, 0), 1)
+            label = f"{100 * s['success_mean']:.0f}"
+            (tw, _), _ = cv2.getTextSize(label, font, 0.3, 1)
+            cv2.putText(img, label, (x + (bar_w - 3 - tw) // 2, hi - 4), font, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
         for k, text in enumerate((task, VARIANT_NAMES.get(variant, variant))):
             cv2.putText(img, text, (x_g, y0 + 18 + 16 * k), font, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.line(img, (left, y0), (width - 10, y0), (0, 0, 0), 1)
