@@ -33,8 +33,8 @@ cannot be rebuilt by today's code, ``results/sorting_table_cpu_v3rpn.md``. ``--r
 JSON by default) puts each method's committed episodes back into its results file when, and only when,
 that method's checkpoint has the sha256 the episodes record; a different checkpoint stops the run instead
 of mixing two models in one cell. Until a method's checkpoint exists and is checked, the table carries its
-committed episodes and says so; a checkpoint that exists is checked at the start of every run. ``--methods`` sets the order of the methods; a baseline is trained only
-when one of its cells is to be evaluated.
+committed episodes and says so; every checkpoint that exists is checked at the start of a run. ``--methods``
+sets the order of the methods; a baseline is trained only when one of its cells is to be evaluated.
 """
 
 from __future__ import annotations

@@ -585,7 +585,8 @@ def _vector(value: Any, key: str, dim: int) -> torch.Tensor:
 def _ensure_eval(module: torch.nn.Module) -> None:
     """``module.eval()`` unless every submodule is in eval mode already. Acting calls this every step: the
     check costs about 0.1 ms on the cpu-size VIOLA (157 modules), ``eval()`` itself 0.5 ms, and the batched
-    step measured 3 ms faster without the call (22.6 vs 25.6 ms median, 2 threads, alternating rounds)."""
+    batched step (2 envs, 2 threads, cpu size) measured 3 ms faster without the call: 22.6 vs 25.6 ms median
+    over 6 alternating rounds of 100 calls, outside the evaluation loop, on 2026-12-16."""
     if any(m.training for m in module.modules()):
         module.eval()
 
