@@ -19,11 +19,7 @@ import argparse
 from pathlib import Path
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
-from viola_rl.evaluation.stats import paired_comparison, read_successes
-
-
-def _p(p: float) -> str:
-    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+from viola_rl.evaluation.stats import format_p, paired_comparison, read_successes
 
 
 def markdown(report: dict, title: str, note: str) -> str:
@@ -49,7 +45,7 @@ def markdown(report: dict, title: str, note: str) -> str:
         "|---|---|---|---|",
     ]
     for p in report["pairs"]:
-        rows.append(f"| {p['a']} vs {p['b']} | {p['only_a']} | {p['only_b']} | {_p(p['mcnemar_p'])} |")
+        rows.append(f"| {p['a']} vs {p['b']} | {p['only_a']} | {p['only_b']} | {format_p(p['mcnemar_p'])} |")
     rows += ["", "Files:", ""] + [f"- {k}: `{v}`" for k, v in report["files"].items()]
     if note:
         rows += ["", note]

@@ -91,20 +91,26 @@ def test_read_successes_of_a_committed_table_matches_the_file_it_keeps(tmp_path)
         read_successes(f"{table}#eval_bc.jsonl", "canonical")
 
 
+def _results(tmp_path, solved: dict[str, dict[str, range]], n: int) -> dict:
+    """One results file per method: {method: {variant: scenes solved out of 0..n-1}}; {method: path}."""
+    files = {}
+    for method, by_variant in solved.items():
+        f = ResultsFile(tmp_path / f"{method}.jsonl")
+        f.start({"model_sha256": method, "task": "sorting"})
+        for variant, wins in by_variant.items():
+            for e in range(n):
+                f.add({"variant": variant, "run": 0, "episode": e, "success": e in wins})
+        files[method] = f.path
+    return files
+
+
 def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_ranking_holds(tmp_path):
     solved = {  # method -> variant -> scenes solved out of 0..9
         "viola": {"canonical": range(8), "placement": range(2)},
         "bc_rnn": {"canonical": range(5), "placement": range(3)},
         "bc": {"canonical": range(2)},  # placement not evaluated yet
     }
-    files = {}
-    for method, by_variant in solved.items():
-        f = ResultsFile(tmp_path / f"{method}.jsonl")
-        f.start({"model_sha256": method, "task": "sorting"})
-        for variant, wins in by_variant.items():
-            for e in range(10):
-                f.add({"variant": variant, "run": 0, "episode": e, "success": e in wins})
-        files[method] = f.path
+    files = _results(tmp_path, solved, 10)
     text, comparisons = pairwise_markdown(files, ["canonical", "placement"], ("viola", "bc_rnn", "bc"))
     # placement: the two methods that have it are paired; the ranking's verdict waits for bc
     assert set(comparisons) == {"canonical", "placement"}
@@ -126,26 +132,23 @@ def test_pairwise_markdown_compares_every_pair_per_variant_and_says_whether_the_
     assert "placement: viola > bc_rnn does NOT hold (viola 20 %, bc_rnn 30 %" in text
 
 
-def _results(tmp_path, solved: dict[str, range], n: int) -> dict:
-    files = {}
-    for method, wins in solved.items():
-        f = ResultsFile(tmp_path / f"{method}.jsonl")
-        f.start({"model_sha256": method, "task": "sorting"})
-        for e in range(n):
-            f.add({"variant": "canonical", "run": 0, "episode": e, "success": e in wins})
-        files[method] = f.path
-    return files
-
-
 def test_ranking_verdict_says_which_steps_are_significant(tmp_path):
     # 40 scenes: viola solves 30, bc_rnn 15 (a subset), bc 14 (a subset of bc_rnn's)
-    files = _results(tmp_path, {"viola": range(30), "bc_rnn": range(15), "bc": range(14)}, 40)
+    files = _results(
+        tmp_path,
+        {
+            "viola": {"canonical": range(30)},
+            "bc_rnn": {"canonical": range(15)},
+            "bc": {"canonical": range(14)},
+        },
+        40,
+    )
     text, cmp = pairwise_markdown(files, ["canonical"], ("viola", "bc_rnn", "bc"))
     p = {(q["a"], q["b"]): q["mcnemar_p"] for q in cmp["canonical"]["pairs"]}
     assert p[("viola", "bc_rnn")] < 0.05 < p[("bc_rnn", "bc")] == 1.0  # 15/0 discordant vs 1/0
     assert "holds in the rates, not significantly (p >= 0.05 for bc_rnn > bc)" in text
     # without the weak step, every step of the order is significant
-    files = _results(tmp_path, {"viola": range(30), "bc": range(14)}, 40)
+    files = _results(tmp_path, {"viola": {"canonical": range(30)}, "bc": {"canonical": range(14)}}, 40)
     text, _ = pairwise_markdown(files, ["canonical"], ("viola", "bc"))
     assert "canonical: viola > bc holds, every step significant (p < 0.05)" in text
     # a stricter level turns the same evidence into "not significantly"

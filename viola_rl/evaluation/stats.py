@@ -162,7 +162,7 @@ def pairwise_markdown(
             rows.append(
                 f"| {variant} | {a} vs {b} | {100 * rate[a]:.0f} % | {100 * rate[b]:.0f} % "
                 f"| {100 * (rate[a] - rate[b]):+.0f} | {p['only_a']} | {p['only_b']} "
-                f"| {_p(pv)} |"
+                f"| {format_p(pv)} |"
             )
         missing = [m for m in ranking or () if m not in rate]
         if missing:
@@ -194,11 +194,12 @@ def _verdict(variant: str, ranking: Sequence[str], rate: Mapping[str, float], cm
     else:
         state = f"holds, every step significant (p < {alpha:g})"
     rates = ", ".join(f"{m} {100 * rate[m]:.0f} %" for m in ranking)
-    ps = ", ".join(f"{x} vs {y} {_p(p_of[frozenset((x, y))])}" for x, y in steps)
+    ps = ", ".join(f"{x} vs {y} {format_p(p_of[frozenset((x, y))])}" for x, y in steps)
     return (
         f"- {variant}: {' > '.join(ranking)} {state} ({rates}; McNemar p: {ps}; {len(cmp['scenes'])} scenes)"
     )
 
 
-def _p(pv: float) -> str:
+def format_p(pv: float) -> str:
+    """A p-value as the tables print it: 3 decimals, or 2 significant digits below 0.001."""
     return f"{pv:.3f}" if pv >= 0.001 else f"{pv:.1e}"

@@ -9,7 +9,7 @@ the same method and task found in several files (e.g. one file per run), and wri
 methods as columns and task x variant as rows, each cell ``mean +- std`` success in percent over runs (std over
 runs, ``ddof=0``; a cell of one run shows its mean alone; the number of runs and episodes is given under the
 table). The bar chart is drawn with cv2 (matplotlib is not a dependency): one group per row, one bar per
-method, with +- std whiskers.
+method labelled with its mean, with +- std whiskers where a cell has several runs.
 """
 
 from __future__ import annotations
