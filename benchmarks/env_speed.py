@@ -14,7 +14,6 @@ import functools
 import json
 import logging
 import os
-import platform
 import shlex
 import sys
 import time
@@ -27,6 +26,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info
 
 logger = logging.getLogger("env_speed")
 
@@ -84,32 +84,8 @@ def _collector(task: str, frames: int, image_size: int, workers: int) -> dict[st
 
 
 def _machine() -> dict[str, Any]:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import mujoco
-    import robosuite
-    import tensordict
-    import torchrl
-
-    return {
-        "platform": platform.platform(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "robosuite": robosuite.__version__,
-        "mujoco": mujoco.__version__,
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
-        "load_average": list(os.getloadavg()),
-    }
+    """:func:`viola_rl.hardware.machine_info` plus the rendering backend."""
+    return {**machine_info(), "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
 
 
 def _markdown(report: dict[str, Any]) -> str:

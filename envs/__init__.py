@@ -14,8 +14,9 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from .core import TASKS, VARIANTS, TaskEnv, make_task  # noqa: E402
+from .meshes import RENDER_QUALITIES  # noqa: E402
 
-__all__ = ["TASKS", "VARIANTS", "TaskEnv", "make_task"]
+__all__ = ["RENDER_QUALITIES", "TASKS", "VARIANTS", "TaskEnv", "make_task"]
 
 # The Gymnasium registration lives in envs/gym_env.py; only skip it while that module does not exist,
 # so that real import errors inside it are not hidden.

@@ -53,6 +53,8 @@ from robosuite.models.objects import MujocoObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
+from .meshes import DEFAULT_FACE_BUDGET, LowPolyReport, use_low_poly_visuals, validate_render_quality
+
 logger = logging.getLogger(__name__)
 
 TABLE_FULL_SIZE = (1.0, 0.8, 0.05)
@@ -62,6 +64,11 @@ AGENTVIEW_QUAT = (0.63802, 0.30485, 0.30485, 0.63802)
 DEFAULT_AGENTVIEW_POSE = ((0.45613, 0.0, 1.35035), AGENTVIEW_QUAT)
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 N_JITTER_POSES = 5
+#: geom group that "fast" rendering parks the geoms outside a camera's view in while it renders (switched off)
+CULL_GROUP = 5
+#: subdivisions of primitive geoms in "fast" quality (MuJoCo's defaults: 4 quads per box side, 28 slices,
+#: 16 stacks): the table, boxes and bottle cost more triangles than their silhouettes need at these sizes
+FAST_PRIMITIVE_QUALITY = {"numquads": 1, "numslices": 16, "numstacks": 8}
 
 Region = tuple[float, float, float, float]  # (x_lo, x_hi, y_lo, y_hi) in the table frame
 
@@ -152,6 +159,9 @@ class ViolaTableEnv(ManipulationEnv):
         image_size: square image size of both cameras.
         control_freq: control rate in Hz.
         seed: seed of the placement / initial-joint-noise generator (re-seeded by `TaskEnv.reset`).
+        render_quality: "fast" (visual meshes over ``face_budget`` faces replaced by decimated copies,
+            `viola_envs.meshes`; physics unchanged) or "full" (robosuite's meshes as they are).
+        face_budget: faces a visual mesh may keep in "fast" quality.
     """
 
     TASK_NAME = "base"
@@ -168,12 +178,18 @@ class ViolaTableEnv(ManipulationEnv):
         image_size: int = 128,
         control_freq: float = 20,
         seed: int | None = None,
+        render_quality: str = "fast",
+        face_budget: int = DEFAULT_FACE_BUDGET,
     ):
         self.variant = variant
+        self.render_quality = validate_render_quality(render_quality)
+        self.face_budget = int(face_budget)
+        self.low_poly: LowPolyReport | None = None
         self.image_size = int(image_size)
         self.objects: dict[str, MujocoObject] = {}
         self.camera_pose_index: int | None = None
         self._render_sim_id: int | None = None
+        self._geom_group: np.ndarray | None = None
         self._seg_lut: np.ndarray | None = None
         self._box_instances: list[str] = []
         self._last_success = False
@@ -247,6 +263,8 @@ class ViolaTableEnv(ManipulationEnv):
         self.model = ManipulationTask(
             mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects
         )
+        if self.render_quality == "fast":
+            self.low_poly = use_low_poly_visuals(self.model.root, self.face_budget)
 
     def _setup_references(self) -> None:
         super()._setup_references()
@@ -354,19 +372,63 @@ class ViolaTableEnv(ManipulationEnv):
         self.sim.model.cam_quat[cid] = quat
 
     def _setup_fast_render(self) -> None:
-        """MSAA off (new context), collision geoms hidden, reflections off; once per MjSim."""
+        """MSAA off (new context), collision geoms hidden, reflections off; once per MjSim.
+
+        In "fast" quality also: primitives drawn with fewer subdivisions (`FAST_PRIMITIVE_QUALITY`), and the
+        group that `_render_camera` parks culled geoms in is switched off."""
         if self._render_sim_id == id(self.sim):
             return
-        self.sim.model.vis.quality.offsamples = 0
-        self.sim.model.vis.global_.offwidth = max(self.image_size, 64)
-        self.sim.model.vis.global_.offheight = max(self.image_size, 64)
+        model = self.sim.model
+        model.vis.quality.offsamples = 0
+        if self.render_quality == "fast":
+            for name, value in FAST_PRIMITIVE_QUALITY.items():
+                setattr(model.vis.quality, name, value)
+            if np.any(model.geom_group == CULL_GROUP):
+                raise RuntimeError(
+                    f"{self.TASK_NAME}: geom group {CULL_GROUP} is reserved for frustum culling"
+                )
+        model.vis.global_.offwidth = max(self.image_size, 64)
+        model.vis.global_.offheight = max(self.image_size, 64)
         # free the old context first: its destructor releases the current GL context
         self.sim._render_context_offscreen = None
         ctx = MjRenderContextOffscreen(self.sim, device_id=-1)
         ctx.vopt.geomgroup[0] = 0
         ctx.vopt.geomgroup[1] = 1
+        ctx.vopt.geomgroup[CULL_GROUP] = 0
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._render_sim_id = id(self.sim)
+        self._geom_group = np.array(model.geom_group)
+
+    def _outside_view(self, camera_id: int) -> np.ndarray:
+        """(ngeom,) bool: geoms whose bounding sphere lies wholly outside the camera's view frustum.
+
+        Conservative (a sphere that touches the frustum is kept), so culling them does not change a pixel
+        while no light casts shadows and reflections are off (both hold for these scenes). Planes (rbound 0)
+        are never culled."""
+        model, data = self.sim.model._model, self.sim.data._data
+        rot = data.cam_xmat[camera_id].reshape(3, 3)
+        local = (data.geom_xpos - data.cam_xpos[camera_id]) @ rot  # camera frame: looks along -z, y up
+        depth = -local[:, 2]
+        tan_y = np.tan(np.deg2rad(model.cam_fovy[camera_id]) / 2)  # square images: same half-angle in x
+        radius = model.geom_rbound
+        side = (np.abs(local[:, :2]) - depth[:, None] * tan_y) / np.sqrt(1 + tan_y**2)
+        behind = depth < model.vis.map.znear * model.stat.extent - radius
+        return (np.any(side > radius[:, None], axis=1) | behind) & (radius > 0)
+
+    def _render_camera(self, camera: str, segmentation: bool = False) -> np.ndarray:
+        """One upright frame of ``camera``; in "fast" quality, geoms outside its view are not drawn."""
+        s = self.image_size
+        if self.render_quality != "fast":
+            return self.sim.render(s, s, camera_name=camera, segmentation=segmentation)[::-1]
+        model = self.sim.model._model
+        if any(model.light_castshadow):
+            raise RuntimeError("frustum culling assumes no light casts shadows; use render_quality='full'")
+        culled = self._outside_view(self.sim.model.camera_name2id(camera))
+        model.geom_group[culled] = CULL_GROUP
+        try:
+            return self.sim.render(s, s, camera_name=camera, segmentation=segmentation)[::-1]
+        finally:
+            model.geom_group[:] = self._geom_group
 
     def _make_render_current(self) -> None:
         """Make this env's GL context current before rendering. robosuite's ``MjRenderContext.render`` does not,
@@ -382,17 +444,12 @@ class ViolaTableEnv(ManipulationEnv):
     def render_images(self) -> dict[str, np.ndarray]:
         """Upright (H, W, 3) uint8 images of both cameras at the current state."""
         self._make_render_current()
-        s = self.image_size
-        return {
-            f"{cam}_image": np.ascontiguousarray(self.sim.render(s, s, camera_name=cam)[::-1])
-            for cam in CAMERA_NAMES
-        }
+        return {f"{cam}_image": np.ascontiguousarray(self._render_camera(cam)) for cam in CAMERA_NAMES}
 
     def render_gt_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth agentview boxes: (N_MAX_BOXES, 4) float32 XYXY pixels and (N_MAX_BOXES,) bool."""
         self._make_render_current()
-        s = self.image_size
-        seg = self.sim.render(s, s, camera_name="agentview", segmentation=True)[::-1]
+        seg = self._render_camera("agentview", segmentation=True)
         geom = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)
         inst = self._seg_lut[geom]  # geom -1 -> last entry (-1)
         boxes = np.zeros((self.N_MAX_BOXES, 4), dtype=np.float32)

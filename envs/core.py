@@ -22,6 +22,7 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.utils.errors import robosuiteError  # noqa: E402
 
 from .base import ViolaTableEnv  # noqa: E402
+from .meshes import validate_render_quality  # noqa: E402
 
 robosuite.macros.IMAGE_CONVENTION = "opencv"
 
@@ -96,8 +97,10 @@ class TaskEnv:
         gt_boxes: bool = False,
         horizon: int | None = None,
         control_freq: float = 20,
+        render_quality: str = "fast",
     ):
         _validate(task, variant)
+        self.render_quality = validate_render_quality(render_quality)
         self.task = task
         self.variant = variant
         self.controller = controller
@@ -111,6 +114,7 @@ class TaskEnv:
             controller_configs=controller_config(controller),
             image_size=self.image_size,
             control_freq=control_freq,
+            render_quality=self.render_quality,
         )
         self._horizon_arg = horizon
         self.horizon = int(horizon) if horizon is not None else int(cls.HORIZONS[variant])
@@ -295,6 +299,7 @@ class TaskEnv:
                 "gt_boxes": self.gt_boxes,
                 "horizon": self._horizon_arg,
                 "control_freq": self.control_freq,
+                "render_quality": self.render_quality,
             },
         }
 
@@ -318,8 +323,12 @@ def make_task(
     gt_boxes: bool = False,
     horizon: int | None = None,
     control_freq: float = 20,
+    render_quality: str = "fast",
 ) -> TaskEnv:
-    """Build a `TaskEnv` for ``task`` in {"sorting", "stacking", "kitchen"} and one of `VARIANTS`."""
+    """Build a `TaskEnv` for ``task`` in {"sorting", "stacking", "kitchen"} and one of `VARIANTS`.
+
+    ``render_quality``: "fast" (decimated visual meshes, geoms outside a camera's view skipped, coarser
+    primitives; physics unchanged, `viola_envs.meshes`) or "full" (robosuite's meshes and settings)."""
     return TaskEnv(
         task,
         variant,
@@ -329,4 +338,5 @@ def make_task(
         gt_boxes=gt_boxes,
         horizon=horizon,
         control_freq=control_freq,
+        render_quality=render_quality,
     )

@@ -279,6 +279,25 @@ class ViolaEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+def check_render_quality(
+    trained: str | None, env: str, *, allow: bool = False, what: str = "the policy"
+) -> None:
+    """Refuse to pair ``what`` (made from frames of render quality ``trained``) with an env of quality ``env``.
+
+    Frames of the two qualities differ slightly (decimated meshes, coarser primitives: `viola_envs.meshes`),
+    and a policy is only evaluated on the images it was trained on. ``trained=None`` (unknown) passes.
+    ``allow=True`` turns the refusal into a warning, for deliberate cross-quality experiments."""
+    if trained is None or trained == env:
+        return
+    msg = (
+        f"{what} was made from render_quality={trained!r} frames but the env renders {env!r}; build the env "
+        f"with render_quality={trained!r} (or pass allow_render_mismatch=True to do this on purpose)"
+    )
+    if not allow:
+        raise ValueError(msg)
+    logger.warning(msg)
+
+
 def make_env(
     task: str,
     variant: str = "canonical",

@@ -23,7 +23,10 @@ FAKE = textwrap.dedent(
 
     class FakeEnv:
         action_dim = 4
-        def __init__(self, task, variant="canonical", image_size=32, controller="OSC_POSITION", camera_obs=True):
+        def __init__(
+            self, task, variant="canonical", image_size=32, controller="OSC_POSITION", camera_obs=True,
+            render_quality="fast",
+        ):  # fmt: skip
             self.size, self.camera_obs, self.task = image_size, camera_obs, task
             self.delay = float(os.environ.get("FAKE_DELAY", "0"))
         def _obs(self):

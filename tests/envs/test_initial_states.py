@@ -40,7 +40,9 @@ def test_regenerating_a_run_reproduces_the_shipped_file():
     fresh = ist.generate("sorting", "placement", runs=[2], env=env)
     env.close()
     np.testing.assert_array_equal(fresh.seeds, stored.seeds)
-    np.testing.assert_array_equal(fresh.states, stored.states)
+    # bit-equal on the CPU that wrote the file; another CPU's libm (sin/cos of the sampled yaws) may differ
+    # in the last bit, which is far below anything a scene depends on
+    np.testing.assert_allclose(fresh.states, stored.states, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("variant", ["canonical", "camera_jitter"])

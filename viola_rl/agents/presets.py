@@ -3,7 +3,7 @@
 A preset is a :class:`TrainConfig`. ``get_preset(name, task=..., **overrides)`` returns a validated copy;
 unknown override names raise ``TypeError`` listing the valid ones.
 
-Why the ``cpu`` preset is sized the way it is (2-core x86 machine with AVX-512/AMX-bf16, no GPU). The
+Why the ``cpu`` preset is sized the way it is (2-core x86 machine, no GPU). The
 whole of ``examples/bc_sorting.py`` (collect demos + proposals + train + evaluate 50 episodes) must finish in
 60 minutes from an empty cache:
 
@@ -26,9 +26,11 @@ whole of ``examples/bc_sorting.py`` (collect demos + proposals + train + evaluat
   the window halves the CNN and attention cost per sample and still spans 0.25 s at 20 Hz.
 * ``num_demos=None`` (every training demo of the dataset): the example collects 50, of which the file's
   split holds out 5; 45 demos are ~15.6k frames, ~20 passes of batch-16 x 5-step windows in 4000 steps.
-* The CNN trunks run under bf16 autocast with channels-last (``PolicyConfig.cnn_autocast``): 2.2x faster
-  forward+backward at batch 160 on this CPU (STACK.md). Do not run 2 torch threads on a loaded machine:
-  with other processes competing, 2 threads were ~80x slower than 1 here (OpenMP spinning).
+* Precision is not part of the preset: under ``precision="auto"`` the CNN trunks (channels-last) run under
+  bf16 autocast only on CPUs with native bf16 kernels (AMX or AVX-512-bf16), in fp32 on others, where bf16
+  is emulated and slower than fp32 (:func:`viola_rl.hardware.autocast_dtype`, decided when the policy runs,
+  so a checkpoint acts in the precision of the machine that loads it). Do not run 2 torch threads on a
+  loaded machine: with other processes competing, 2 threads were ~80x slower than 1 here (OpenMP spinning).
 
 The ``paper`` preset keeps every number from the paper and the authors' configuration (128 px, K=20, history
 10, 100 demos, 50 epochs, cosine restarted every epoch, checkpoint every 5 epochs); it is GPU-sized.
@@ -88,10 +90,12 @@ class TrainConfig:
     """Random erasing on both images (VIOLA and its variants; off for BC / BC-RNN)."""
     seed: int = 7
     precision: Precision = "auto"
-    """"auto": on CUDA bf16 autocast (fp16 + grad scaler where bf16 is unsupported); on CPU no outer autocast,
-    the CNN trunks autocast themselves (PolicyConfig.cnn_autocast). "bf16"/"fp16"/"fp32" force it."""
+    """"auto": chosen from the hardware (:mod:`viola_rl.hardware`): on CUDA bf16 autocast (fp16 + grad scaler
+    where bf16 is unsupported); on CPU no outer autocast, and the CNN trunks run bf16 only where the CPU has
+    bf16 kernels (AMX / AVX-512-bf16), else fp32 (``PolicyConfig.cnn_autocast=None``, decided at run time).
+    "bf16"/"fp16"/"fp32" force it (the trunks: bf16 / under the step's fp16 autocast / fp32)."""
     channels_last: bool = True
-    """Store conv weights and images channels-last (faster on CPU with bf16)."""
+    """Store conv weights and images channels-last (the fast convolution layout on CPU, fp32 or bf16)."""
     compile: bool = False
     """Wrap the loss module in torch.compile."""
     device: str = "auto"

@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from viola_rl import hardware
 from viola_rl.agents.presets import TrainConfig
 from viola_rl.atomic import atomic_torch_save as atomic_save  # this module's name for it, kept for importers
 
@@ -65,19 +66,10 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
 
 def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for ``precision`` on ``device`` (None = full fp32)."""
-    if precision == "fp32":
-        return None
-    if precision == "fp16":
-        return torch.float16
-    if precision == "bf16":
-        return torch.bfloat16
-    # auto
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    # CPU: bf16 pays off for the conv trunks only (STACK.md: 2.2x there, nothing for the transformer), and
-    # the encoder autocasts those itself; the transformer and the GMM likelihood stay in fp32.
-    return None
+    """The autocast dtype around a training step for ``precision`` on ``device`` (None = full fp32):
+    :func:`viola_rl.hardware.step_autocast_dtype`, where the hardware decision lives (on a CPU under "auto"
+    none; the CNN trunks pick theirs from the hardware)."""
+    return hardware.step_autocast_dtype(device, precision)
 
 
 def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:

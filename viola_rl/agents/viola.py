@@ -71,6 +71,39 @@ _BUILDERS = {
 }
 
 
+#: ``PolicyConfig.cnn_autocast`` for each ``TrainConfig.precision``. "auto" leaves it to the hardware at run time
+#: (:func:`viola_rl.hardware.autocast_dtype`); "fp16" runs the trunks under the training step's fp16 autocast
+#: rather than a nested bf16 one that would override it.
+_CNN_AUTOCAST: dict[str, bool | None] = {"auto": None, "fp32": False, "bf16": True, "fp16": False}
+
+
+def cnn_autocast_for(precision: str) -> bool | None:
+    """The ``PolicyConfig.cnn_autocast`` a run with ``TrainConfig.precision`` gets unless it sets one."""
+    if precision not in _CNN_AUTOCAST:
+        raise ValueError(f"precision must be one of {sorted(_CNN_AUTOCAST)}, got {precision!r}")
+    return _CNN_AUTOCAST[precision]
+
+
+def saved_policy_config(data: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``policy_config`` of a :meth:`VIOLA.save` payload, ready to rebuild the policy from, without a
+    ``cnn_autocast`` that was only derived from the training precision (so the loading agent derives it again,
+    from its own precision: under "auto" the hardware it runs on decides).
+
+    Files saved before precision was chosen at run time (no ``cnn_autocast_at_runtime`` key) hold
+    ``precision != "fp32"`` there: True for every "auto" run, whatever the machine. That value is dropped, so
+    such a checkpoint acts in fp32 on a CPU without bf16 kernels and in bf16 on one with them. A value that
+    differs from the derived one was set on purpose and is kept."""
+    config = dict(data["policy_config"])
+    precision = dict(data.get("train_config") or {}).get("precision", "auto")
+    if data.get("cnn_autocast_at_runtime"):
+        derived = _CNN_AUTOCAST.get(precision)
+    else:
+        derived = precision != "fp32"  # the rule those files were written with
+    if "cnn_autocast" in config and config["cnn_autocast"] == derived:
+        config.pop("cnn_autocast")
+    return config
+
+
 @dataclass
 class PolicyState:
     """Per-environment acting memory (what ``predict`` returns as ``state``).
@@ -105,6 +138,18 @@ def saved_proposal_source(data: Mapping[str, Any]) -> str | None:
     if source is None and dataset is not None and Path(dataset).exists():
         source = _dataset_info(dataset).get("proposal_source")
     return source
+
+
+def saved_render_quality(data: Mapping[str, Any]) -> str | None:
+    """The render quality a :meth:`VIOLA.save` payload was trained on; files saved before checkpoints recorded
+    it take their dataset's (``"full"``, the only quality then, when the dataset is gone too)."""
+    quality = data.get("render_quality")
+    if quality is None and "render_quality" not in data:
+        dataset = data.get("dataset")
+        if dataset is not None and Path(dataset).exists():
+            quality = _dataset_info(dataset).get("render_quality")
+        quality = quality or "full"
+    return quality
 
 
 def _split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -144,6 +189,10 @@ def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
             "num_proposals": int(obs["proposals"].shape[1]) if "proposals" in obs else None,
             "proposal_source": _attr_str(f["data"].attrs.get("proposal_source")),
             "task": env_args.get("env_kwargs", {}).get("task"),
+            # datasets written before render qualities existed were rendered with robosuite's full meshes
+            "render_quality": env_args.get("env_kwargs", {}).get("render_quality", "full")
+            if env_args
+            else None,
         }
 
 
@@ -190,6 +239,8 @@ class VIOLA:
         #: where the training demos' proposals came from (``viola-rl propose``'s ``proposal_source``, e.g.
         #: ``"sim_rpn:<weights digest>"``); acting proposes with the same weights (:meth:`get_proposal_module`)
         self.proposal_source: str | None = self.info.get("proposal_source")
+        #: render quality of the training demos' frames (``viola_envs.meshes``); envs it acts in must match
+        self.render_quality: str | None = self.info.get("render_quality")
         self.logger_kind, self.log_dir = logger, Path(log_dir)
         self.exp_name = (
             exp_name or f"{self.task or 'viola'}_{self.config.policy}_{time.strftime('%Y%m%d_%H%M%S')}"
@@ -210,7 +261,7 @@ class VIOLA:
         # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
         kwargs.setdefault("random_erasing", cfg.random_erasing and cfg.policy in ("viola", "patch"))
         kwargs.setdefault("channels_last", cfg.channels_last)
-        kwargs.setdefault("cnn_autocast", cfg.precision != "fp32")
+        kwargs.setdefault("cnn_autocast", cnn_autocast_for(cfg.precision))
         for key in ("action_dim", "joint_dim", "gripper_dim"):
             if key in self.info:
                 kwargs.setdefault(key, self.info[key])
@@ -481,6 +532,9 @@ class VIOLA:
             "task": self.task,
             "dataset": None if self.dataset is None else str(self.dataset),
             "proposal_source": self.proposal_source,
+            "render_quality": self.render_quality,
+            # policy_config's cnn_autocast follows cnn_autocast_for (None = decided from the hardware at run time)
+            "cnn_autocast_at_runtime": True,
             "best": None
             if self.trainer is None
             else {"step": self.trainer.best_step, "loss": self.trainer.best_loss},
@@ -491,7 +545,11 @@ class VIOLA:
     def load(
         cls, path: str | os.PathLike, env: Any = None, *, device: str | None = None, **kwargs: Any
     ) -> VIOLA:
-        """Rebuild an agent saved with :meth:`save` (``env`` for evaluation; ``device`` overrides)."""
+        """Rebuild an agent saved with :meth:`save` (``env`` for evaluation; ``device`` overrides).
+
+        ``kwargs`` override saved settings, e.g. ``precision="fp32"`` or ``cnn_autocast=False`` to act in fp32
+        whatever the hardware. The CNN trunks' precision is not taken from the file unless it was set there
+        on purpose (:func:`saved_policy_config`): by default the machine that loads the policy decides."""
         data = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise ValueError(f"{path} is not a VIOLA.save() file (format {FORMAT!r})")
@@ -502,11 +560,12 @@ class VIOLA:
             env if env is not None else data.get("task"),
             None,
             TrainConfig.from_dict(train),
-            **{**data["policy_config"], **kwargs},
+            **{**saved_policy_config(data), **kwargs},
         )
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
         agent.proposal_source = saved_proposal_source(data)
+        agent.render_quality = saved_render_quality(data)
         return agent
 
     # ------------------------------------------------------------------ evaluation
@@ -518,7 +577,12 @@ class VIOLA:
         if env is None:
             import viola_envs
 
-            env = viola_envs.make_task(self.task, variant=variant, image_size=self.policy_config.image_size)
+            env = viola_envs.make_task(
+                self.task,
+                variant=variant,
+                image_size=self.policy_config.image_size,
+                render_quality=self.render_quality or "fast",
+            )
             self.env = env
         n = self.config.eval_episodes if n_eval_episodes is None else n_eval_episodes
         kwargs.setdefault("horizon", self.config.eval_horizon)
@@ -724,7 +788,12 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     task = args.task or model.task
     if task is None:
         raise SystemExit("the model does not record its task; pass --task")
-    env = viola_envs.make_task(task, variant=args.variant, image_size=model.policy_config.image_size)
+    env = viola_envs.make_task(
+        task,
+        variant=args.variant,
+        image_size=model.policy_config.image_size,
+        render_quality=model.render_quality or "fast",
+    )
     scenes = initial_states.load(task, args.variant).run(args.run)
     result = evaluate_policy(
         model, env, args.episodes, deterministic=args.deterministic, initial_states=scenes,

@@ -84,6 +84,7 @@ def _init_worker(cfg: dict[str, Any]) -> None:
         image_size=cfg["image_size"],
         controller=cfg["controller"],
         camera_obs=cfg["render"] == "online",
+        render_quality=cfg["render_quality"],
     )
     _W["make_expert"] = _resolve(cfg["expert_factory"], "viola_envs.experts:make_expert")
     _W["cfg"] = cfg
@@ -199,7 +200,17 @@ def _next_needed(ok: set[int], failed: set[int], pending: set[int], n: int, max_
 
 
 def _check_config(parts: Path, cfg: dict[str, Any]) -> None:
-    keys = ("task", "variant", "seed", "noise", "image_size", "controller", "drop_first", "color_aug")
+    keys = (
+        "task",
+        "variant",
+        "seed",
+        "noise",
+        "image_size",
+        "controller",
+        "drop_first",
+        "color_aug",
+        "render_quality",
+    )
     mine = {k: cfg[k] for k in keys}
     cfg_file = parts / "collect.json"
     if cfg_file.exists():
@@ -292,11 +303,13 @@ def collect_demos(
     max_attempts: int | None = None,
     expert_factory: str | Callable | None = None,
     env_factory: str | Callable | None = None,
+    render_quality: str = "fast",
 ) -> CollectStats:
     """Collect ``n_demos`` successful expert demonstrations into ``path`` (resumable, crash-safe).
 
     ``expert_factory(env, noise=, seed=)`` defaults to ``viola_envs.experts.make_expert`` and
-    ``env_factory(task, variant=, image_size=, controller=, camera_obs=)`` to ``viola_envs.make_task``;
+    ``env_factory(task, variant=, image_size=, controller=, camera_obs=, render_quality=)`` to
+    ``viola_envs.make_task``;
     both may be ``"module:function"`` strings (they must be importable by the spawned workers).
     ``max_attempts`` (default ``3 * n_demos + 10``) bounds the attempt indices tried overall.
     """
@@ -316,7 +329,7 @@ def collect_demos(
     cfg = dict(
         task=task, variant=variant, image_size=image_size, controller=controller, noise=float(noise), seed=int(seed),
         drop_first=int(drop_first), color_aug=bool(color_aug), render=render, parts_dir=str(writer.parts_dir),
-        expert_factory=expert_factory, env_factory=env_factory,
+        expert_factory=expert_factory, env_factory=env_factory, render_quality=render_quality,
     )  # fmt: skip
     _check_config(writer.parts_dir, cfg)
     max_attempts = max_attempts if max_attempts is not None else 3 * n_demos + 10
@@ -346,6 +359,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--drop-first", type=int, default=5, help="zero-motion steps after reset, not stored")
     p.add_argument("--no-color-aug", action="store_true", help="skip the per-demo colour jitter")
     p.add_argument("--render", choices=("after", "online"), default="after")
+    p.add_argument(
+        "--render-quality", choices=("fast", "full"), default="fast",
+        help="fast: decimated visual meshes (physics unchanged); full: robosuite's meshes (default: fast)",
+    )  # fmt: skip
     p.add_argument("--max-attempts", type=int, default=None)
     p.add_argument("--expert", default=None, help="expert factory as module:function")
     p.add_argument("--env-factory", default=None, help="env factory as module:function")
@@ -355,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.task, a.n_demos, a.path, variant=a.variant, workers=a.workers, image_size=a.image_size,
         controller=a.controller, noise=a.noise, seed=a.seed, drop_first=a.drop_first,
         color_aug=not a.no_color_aug, render=a.render, max_attempts=a.max_attempts,
-        expert_factory=a.expert, env_factory=a.env_factory,
+        expert_factory=a.expert, env_factory=a.env_factory, render_quality=a.render_quality,
     )  # fmt: skip
     log.info("stats: %s", json.dumps(asdict(stats)))
     return 0

@@ -62,6 +62,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from viola_rl.atomic import atomic_path, atomic_write_json
+from viola_rl.envs import check_render_quality
 from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, write_video
 
 __all__ = [
@@ -532,6 +533,7 @@ def _env_fn(
     queue: list[EpisodeSpec],
     proposal_module: torch.nn.Module | None = None,
     num_proposals: int | None = None,
+    render_quality: str = "fast",
 ) -> Callable:
     """The worker's env factory; with ``proposal_module`` the worker also proposes the boxes of every frame (so
     the proposal network runs in the env workers, one frame each, instead of in the policy's process)."""
@@ -547,7 +549,7 @@ def _env_fn(
     )
     make = functools.partial(
         make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
-        horizon=horizon,
+        horizon=horizon, render_quality=render_quality,
     )  # fmt: skip
     if proposal_module is None:
         return make
@@ -593,8 +595,13 @@ def evaluate_parallel(
     progress_bar: bool = False,
     proposals_in_workers: bool = False,
     inference_threads: int | None = None,
+    render_quality: str | None = None,
+    allow_render_mismatch: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (a :class:`viola_rl.VIOLA`) on the stored scenes; resumable (see the module doc).
+
+    ``render_quality``: of the envs (default: the one the agent's demos were rendered with, ``"fast"`` if it
+    does not say); another one than the agent's is refused unless ``allow_render_mismatch``.
 
     ``episodes``: the first N scenes of each run, or explicit scene ids. ``horizon``: policy steps (default:
     TASKS.md's per variant). ``video_episodes``: scene ids whose agentview frames go to
@@ -616,6 +623,9 @@ def evaluate_parallel(
     wanted = set(video_episodes)
     timing: dict[str, dict] = {}
     props = worker_proposals(agent) if proposals_in_workers else None
+    trained_quality = getattr(agent, "render_quality", None)
+    quality = render_quality or trained_quality or "fast"
+    check_render_quality(trained_quality, quality, allow=allow_render_mismatch)
     for variant in variants:
         todo = [s for s in _scenes(task, variant, runs, episodes) if (variant, s.run, s.episode) not in done]
         if not todo:
@@ -624,7 +634,15 @@ def evaluate_parallel(
         h = task_horizon(task, variant) if horizon is None else int(horizon)
         queues = _deal(todo, num_workers)
         fns = [
-            _env_fn(task, variant, agent.policy_config.image_size, h + WARMUP_STEPS, q, *(props or ()))
+            _env_fn(
+                task,
+                variant,
+                agent.policy_config.image_size,
+                h + WARMUP_STEPS,
+                q,
+                *(props or (None, None)),
+                render_quality=quality,
+            )
             for q in queues
         ]
         torch.manual_seed(seed + 1000 * list(variants).index(variant) + len(done))

@@ -124,6 +124,7 @@ def evaluate_policy(
     video_episodes: int = 1,
     progress_bar: bool = False,
     callback: Callable[[int, bool, int], None] | None = None,
+    allow_render_mismatch: bool = False,
 ) -> EvalResult:
     """Roll out ``model`` for ``n_eval_episodes`` episodes and report the success rate and lengths.
 
@@ -139,10 +140,18 @@ def evaluate_policy(
         seed: seeds random scenes when ``initial_states`` is None.
         video_path: write the agentview frames of the first ``video_episodes`` episodes (MP4 or GIF).
         callback: called as ``callback(episode, success, length)`` when an episode ends.
+        allow_render_mismatch: act in envs of another render quality than the model's demos (refused
+            otherwise, :func:`viola_rl.envs.check_render_quality`).
     """
     from tqdm.auto import tqdm
 
+    from viola_rl.envs import check_render_quality
+
     envs = [_task_env(e) for e in (env if isinstance(env, (list, tuple)) else [env])]
+    for e in envs:
+        quality = getattr(e, "render_quality", None)
+        if quality is not None:
+            check_render_quality(getattr(model, "render_quality", None), quality, allow=allow_render_mismatch)
     fixed = as_initial_states(initial_states)
     n = len(envs)
     limit = [int(horizon if horizon is not None else e.horizon) for e in envs]

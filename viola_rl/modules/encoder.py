@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from viola_rl import hardware
 from viola_rl.fusion import InferenceCopy
 from viola_rl.modules.temporal import TemporalCode
 from viola_rl.modules.tokens import KeypointToken, RegionTokens
@@ -25,6 +26,7 @@ __all__ = [
     "ImageProprioNet",
     "ProprioNorm",
     "grid_boxes",
+    "set_cnn_autocast",
     "OBS_KEYS",
 ]
 
@@ -85,18 +87,51 @@ class ProprioNorm(nn.Module):
 
 
 class _CnnRunner(nn.Module):
-    """Runs a trunk on uint8 (or [0, 1] float) images with channels_last + bf16 autocast when enabled."""
+    """Runs a trunk on uint8 (or [0, 1] float) images, channels-last when enabled, under autocast when the
+    precision calls for it.
 
-    def __init__(self, trunk: nn.Module, image_size: int, channels_last: bool, autocast: bool) -> None:
+    ``autocast``: True = bf16 autocast on every device, False = never, None = decided per device from its
+    hardware (:func:`viola_rl.hardware.autocast_dtype` with ``"auto"``: bf16 on a CPU with AMX / AVX-512-bf16,
+    fp32 on other CPUs, bf16 or fp16 on CUDA). The decision is made on the first forward on a device and kept
+    (a plain dict, outside the state dict; setting ``autocast`` or copying / pickling the module clears it), so
+    it costs nothing per step and is never written into a checkpoint.
+    """
+
+    def __init__(self, trunk: nn.Module, image_size: int, channels_last: bool, autocast: bool | None) -> None:
         super().__init__()
         self.trunk, self.image_size = trunk, image_size
-        self.channels_last, self.autocast = channels_last, autocast
+        self.channels_last = channels_last
+        self._dtypes: dict[str, torch.dtype | None] = {}
+        self.autocast = autocast
         if channels_last:
             self.trunk.to(memory_format=torch.channels_last)
         # acting in fp32 (eval mode, no gradients) runs a copy with BatchNorm folded into the convs: the same
-        # features up to float rounding. Not under bf16 autocast: there the folded weights round differently
-        # (features 0.16% apart), so acting would no longer compute what training and validation compute
+        # features up to float rounding. Not under autocast: there the folded weights round differently, so
+        # acting would no longer compute what training and validation compute
         self._inference = InferenceCopy(channels_last)
+
+    @property
+    def autocast(self) -> bool | None:
+        return self._autocast
+
+    @autocast.setter
+    def autocast(self, value: bool | None) -> None:
+        if value is not None and not isinstance(value, bool):
+            raise TypeError(f"autocast must be True, False or None (decide from the hardware), got {value!r}")
+        self._autocast = value
+        self._dtypes = {}
+
+    def autocast_dtype(self, device: torch.device) -> torch.dtype | None:
+        """The autocast dtype this trunk runs under on ``device`` (None: fp32), decided once per device."""
+        key = str(device)
+        if key not in self._dtypes:
+            precision = "auto" if self._autocast is None else ("bf16" if self._autocast else "fp32")
+            self._dtypes[key] = hardware.autocast_dtype(device, precision)
+        return self._dtypes[key]
+
+    def __getstate__(self) -> dict:  # a copy or another process decides again, on its own hardware
+        state = super().__getstate__()
+        return {**state, "_dtypes": {}}
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.shape[-3:] != (3, self.image_size, self.image_size):
@@ -109,18 +144,29 @@ class _CnnRunner(nn.Module):
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
+        dtype = self.autocast_dtype(x.device)
         ctx = (
-            torch.autocast(device_type=x.device.type, dtype=torch.bfloat16)
-            if self.autocast
+            torch.autocast(device_type=x.device.type, dtype=dtype)
+            if dtype is not None
             else contextlib.nullcontext()
         )
-        folded = not self.autocast and not self.training and not torch.is_grad_enabled()
+        folded = dtype is None and not self.training and not torch.is_grad_enabled()
         trunk = self._inference(self.trunk) if folded else self.trunk
         with ctx:
             feat = trunk(x)
         # keep the trunk's memory format: a contiguous (NCHW) gradient arriving at a channels_last bf16 conv
-        # makes its backward take a slow path (measured 10x slower on CPU)
+        # makes its backward take a slow path on CPU
         return feat.float().reshape(*lead, *feat.shape[1:])
+
+
+def set_cnn_autocast(module: nn.Module, autocast: bool | None) -> int:
+    """Set the precision of every CNN trunk inside ``module``: True = bf16 autocast, False = fp32, None =
+    decided from the hardware (see :class:`_CnnRunner`). Returns how many trunks were set. Acting only: the
+    module's :class:`~viola_rl.modules.PolicyConfig` (and so what a checkpoint records) is left as it is."""
+    runners = [m for m in module.modules() if isinstance(m, _CnnRunner)]
+    for runner in runners:
+        runner.autocast = autocast
+    return len(runners)
 
 
 class ViolaEncoderNet(nn.Module):

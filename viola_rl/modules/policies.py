@@ -69,8 +69,10 @@ class PolicyConfig:
     min_std: float = 1e-4
     roi_impl: Literal["grid_sample", "torchvision"] = "grid_sample"
     channels_last: bool = True
-    cnn_autocast: bool = True
-    """bf16 autocast for the CNN trunks (on CPU only worth it with AMX/AVX-512 bf16)."""
+    cnn_autocast: bool | None = None
+    """Precision of the CNN trunks. None (default): decided at run time from the hardware of the device the
+    trunks run on (:func:`viola_rl.hardware.autocast_dtype`: bf16 on CPUs with AMX / AVX-512-bf16 and on
+    CUDA, fp32 on other CPUs, where bf16 is emulated and slower). True: always bf16 autocast; False: fp32."""
     # ablation switches (MODEL.md ladder); all True = VIOLA
     temporal_window: bool = True
     """False: each step attends to its own tokens only (transformer on the current step)."""
@@ -121,6 +123,10 @@ class PolicyConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.cnn_autocast is not None and not isinstance(self.cnn_autocast, bool):
+            raise ValueError(
+                f"PolicyConfig.cnn_autocast must be True, False or None (hardware), got {self.cnn_autocast!r}"
+            )
         self.mlp_dims = tuple(self.mlp_dims)
         if any((not isinstance(h, int)) or h <= 0 for h in self.mlp_dims):
             raise ValueError(f"PolicyConfig.mlp_dims must be positive ints, got {self.mlp_dims!r}")
