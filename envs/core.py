@@ -22,6 +22,7 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.utils.errors import robosuiteError  # noqa: E402
 
 from .base import ViolaTableEnv  # noqa: E402
+from .fast_osc import enable_fast_osc  # noqa: E402
 from .meshes import validate_render_quality  # noqa: E402
 
 robosuite.macros.IMAGE_CONVENTION = "opencv"
@@ -98,6 +99,7 @@ class TaskEnv:
         horizon: int | None = None,
         control_freq: float = 20,
         render_quality: str = "fast",
+        fast_controller: bool = True,
     ):
         _validate(task, variant)
         self.render_quality = validate_render_quality(render_quality)
@@ -116,6 +118,9 @@ class TaskEnv:
             control_freq=control_freq,
             render_quality=self.render_quality,
         )
+        # robosuite's OSC, gripper and control bookkeeping with the same torques bit for bit and far less
+        # Python per substep (`viola_envs.fast_osc`); False where a configuration is not reproduced exactly
+        self.fast_controller = bool(fast_controller) and enable_fast_osc(self.env)
         self._horizon_arg = horizon
         self.horizon = int(horizon) if horizon is not None else int(cls.HORIZONS[variant])
         self.action_dim = int(self.env.action_dim)
@@ -324,11 +329,13 @@ def make_task(
     horizon: int | None = None,
     control_freq: float = 20,
     render_quality: str = "fast",
+    fast_controller: bool = True,
 ) -> TaskEnv:
     """Build a `TaskEnv` for ``task`` in {"sorting", "stacking", "kitchen"} and one of `VARIANTS`.
 
     ``render_quality``: "fast" (decimated visual meshes, geoms outside a camera's view skipped, coarser
-    primitives; physics unchanged, `viola_envs.meshes`) or "full" (robosuite's meshes and settings)."""
+    primitives; physics unchanged, `viola_envs.meshes`) or "full" (robosuite's meshes and settings).
+    ``fast_controller``: compute robosuite's OSC torques with `viola_envs.fast_osc` (identical numbers)."""
     return TaskEnv(
         task,
         variant,
@@ -339,4 +346,5 @@ def make_task(
         horizon=horizon,
         control_freq=control_freq,
         render_quality=render_quality,
+        fast_controller=fast_controller,
     )

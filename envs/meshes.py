@@ -40,8 +40,10 @@ logger = logging.getLogger(__name__)
 RENDER_QUALITIES = ("fast", "full")
 #: faces a visual mesh may keep in ``"fast"`` quality; larger ones are decimated to this many
 DEFAULT_FACE_BUDGET = 800
+#: faces a connected piece of a mesh keeps at least (a closed box has 12; see `decimate`)
+MIN_PIECE_FACES = 12
 #: bump when the decimation or the file format changes, so old cache entries are not reused
-CACHE_VERSION = 1
+CACHE_VERSION = 3
 _HEADER = "# viola_envs decimated mesh"
 _KEEP = "keep"  # cache marker: the source is within the budget, use it as it is
 
@@ -120,14 +122,28 @@ def _is_intact(path: Path) -> bool:
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric decimation of a triangle mesh to at most about ``budget`` faces, unused vertices dropped."""
-    import fast_simplification
+    """Quadric decimation of a triangle mesh to about ``budget`` faces, piece by piece.
 
-    v, f = fast_simplification.simplify(vertices, faces.astype(np.int32), target_count=int(budget))
-    f = np.asarray(f, dtype=np.int64)
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
-    used, inverse = np.unique(f.ravel(), return_inverse=True)
-    return np.asarray(v, dtype=np.float64)[used], inverse.reshape(-1, 3)
+    Each connected piece gets a share of the budget in proportion to its faces, and never fewer than
+    `MIN_PIECE_FACES` (or all it has): decimating a mesh of many small open pieces as one (robosuite's mount
+    pedestal) collapses the small pieces first and leaves visible holes."""
+    import fast_simplification
+    import trimesh
+
+    pieces = trimesh.Trimesh(vertices, faces, process=False).split(only_watertight=False)
+    out_v, out_f, offset = [], [], 0
+    for piece in pieces:
+        v, f = np.asarray(piece.vertices, dtype=np.float64), np.asarray(piece.faces, dtype=np.int64)
+        target = max(int(np.ceil(budget * len(f) / len(faces))), min(len(f), MIN_PIECE_FACES))
+        if len(f) > target:
+            v, f = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
+            f = np.asarray(f, dtype=np.int64)
+            f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        used, inverse = np.unique(f.ravel(), return_inverse=True)
+        out_v.append(np.asarray(v, dtype=np.float64)[used])
+        out_f.append(inverse.reshape(-1, 3) + offset)
+        offset += len(used)
+    return np.concatenate(out_v), np.concatenate(out_f)
 
 
 def low_poly_copy(
