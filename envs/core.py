@@ -182,8 +182,24 @@ class TaskEnv:
             self.reset(seed=0)
         self.env.sim.set_state_from_flattened(state)
         self.env.sim.forward()
+        self._restart_controllers()
         self.env.restore_task_state()
         return self._begin()
+
+    def _restart_controllers(self) -> None:
+        """Make the controllers start from the loaded state, as after a reset that sampled it.
+
+        robosuite's reset builds the controllers at the pose it samples: the OSC's orientation goal (held
+        fixed by OSC_POSITION) and its nullspace posture are that pose. Loading a state afterwards would keep
+        the goals of the scene the reset drew (a random one when no seed is given), so the same stored scene
+        would play out differently from one call to the next. The solver's warm start is cleared too, as a
+        reset clears it."""
+        data = self.env.sim.data
+        data.qacc_warmstart[:] = 0
+        for robot in self.env.robots:
+            for controller in robot.composite_controller.part_controllers.values():
+                if hasattr(controller, "update_initial_joints") and hasattr(controller, "qpos_index"):
+                    controller.update_initial_joints(np.array(data.qpos[controller.qpos_index]))
 
     def _begin(self) -> dict[str, np.ndarray]:
         self._step = 0

@@ -194,3 +194,28 @@ def test_rendering_survives_a_second_env_in_the_same_process():
     np.testing.assert_array_equal(a.reset_to(state)["agentview_image"], reference)
     a.close()
     c.close()
+
+
+def test_a_stored_scene_plays_out_the_same_every_time():
+    """reset(initial_state=...) restarts the controllers at the loaded pose: the same actions from the same
+    stored scene give the same trajectory, whatever scene the env held before, and the trajectory of a reset
+    that sampled that scene from its seed (to solver round-off)."""
+    from viola_envs import initial_states
+
+    scenes = initial_states.load("sorting", "canonical").run(0)
+    env = viola_envs.make_task("sorting", camera_obs=False)
+    actions = np.random.default_rng(0).uniform(-1, 1, (15, env.action_dim))
+
+    def play(**reset_kwargs):
+        env.reset(**reset_kwargs)
+        for a in actions:
+            env.step(a)
+        return env.get_state()
+
+    sampled = play(seed=int(scenes.seeds[0, 0]))
+    first = play(initial_state=scenes.states[0, 0])
+    play(seed=123)  # another scene in between
+    second = play(initial_state=scenes.states[0, 0])
+    env.close()
+    np.testing.assert_array_equal(first, second)
+    np.testing.assert_allclose(first, sampled, rtol=0, atol=1e-6)
