@@ -1,10 +1,13 @@
 """Environment throughput: TorchRL env steps/s in one process, and collector frames/s with 2 workers.
 
-    MUJOCO_GL=egl python benchmarks/env_speed.py --task sorting --steps 200 --collector-frames 400
+    MUJOCO_GL=egl python benchmarks/env_speed.py --task sorting --image-size 64 --steps 200 --collector-frames 400
 
-Cases (random actions, episodes reset when done): (a) two 128x128 cameras, (b) no cameras,
-(c) cameras + ground-truth boxes, (d) a ``MultiSyncCollector`` with 2 worker processes
-(``OMP_NUM_THREADS=1``) and cameras. Writes ``results/env_speed.json`` and ``results/env_speed.md``.
+Two settings, side by side in one run: ``before`` = robosuite's meshes and robosuite's OSC
+(``render_quality="full", fast_controller=False``, what every env was before both options existed) and
+``default`` = ``render_quality="fast"`` with `viola_envs.fast_osc` (today's defaults). Cases (random actions,
+episodes reset when done): (a) two cameras, (b) no cameras, (c) cameras + ground-truth boxes, in one process,
+the settings alternating over ``--rounds``; (d) a ``MultiSyncCollector`` with 2 worker processes
+(``OMP_NUM_THREADS=1``) and cameras, once per setting. Writes ``results/env_speed.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -31,33 +34,47 @@ from viola_rl.hardware import machine_info
 logger = logging.getLogger("env_speed")
 
 
-def _single(task: str, steps: int, image_size: int, **kwargs: Any) -> dict[str, float]:
+SETTINGS: dict[str, dict[str, Any]] = {
+    "before": {"render_quality": "full", "fast_controller": False},
+    "default": {"render_quality": "fast", "fast_controller": True},
+}
+CASES: dict[str, dict[str, Any]] = {
+    "cameras": {"camera_obs": True},
+    "no_cameras": {"camera_obs": False},
+    "cameras_gt_boxes": {"camera_obs": True, "gt_boxes": True},
+}
+
+
+def _single(task: str, steps: int, image_size: int, rounds: int, **kwargs: Any) -> dict[str, dict[str, Any]]:
+    """steps/s of each setting in one process; the settings alternate over ``rounds`` (same load for both)."""
     from viola_rl.envs import make_env
 
-    t0 = time.perf_counter()
-    env = make_env(task, image_size=image_size, seed=0, **kwargs)
-    env.reset()
-    build_s = time.perf_counter() - t0
-    env.rollout(5, break_when_any_done=False)  # warm-up
-    t0 = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False, auto_reset=True)
-    elapsed = time.perf_counter() - t0
-    env.close()
-    return {
-        "steps": steps,
-        "seconds": round(elapsed, 3),
-        "steps_per_s": round(steps / elapsed, 2),
-        "build_s": round(build_s, 2),
-    }
+    envs, out = {}, {}
+    for name, setting in SETTINGS.items():
+        t0 = time.perf_counter()
+        envs[name] = make_env(task, image_size=image_size, seed=0, **setting, **kwargs)
+        envs[name].reset()
+        out[name] = {"build_s": round(time.perf_counter() - t0, 2), "rounds_steps_per_s": []}
+        envs[name].rollout(5, break_when_any_done=False)  # warm-up
+    for r in range(rounds):
+        for name in SETTINGS if r % 2 == 0 else list(SETTINGS)[::-1]:
+            t0 = time.perf_counter()
+            envs[name].rollout(steps, break_when_any_done=False, auto_reset=True)
+            out[name]["rounds_steps_per_s"].append(round(steps / (time.perf_counter() - t0), 2))
+    for name, env in envs.items():
+        env.close()
+        out[name]["steps_per_s"] = round(sum(out[name]["rounds_steps_per_s"]) / rounds, 2)
+    out["ratio"] = round(out["default"]["steps_per_s"] / out["before"]["steps_per_s"], 2)
+    return out
 
 
-def _collector(task: str, frames: int, image_size: int, workers: int) -> dict[str, float]:
+def _collector(task: str, frames: int, image_size: int, workers: int, **setting: Any) -> dict[str, float]:
     from torchrl.collectors import MultiSyncCollector
 
     from viola_rl.envs import make_env
 
     per_batch = 50 * workers
-    fn = functools.partial(make_env, task, image_size=image_size)
+    fn = functools.partial(make_env, task, image_size=image_size, **setting)
     t0 = time.perf_counter()
     collector = MultiSyncCollector(
         [fn] * workers,
@@ -91,22 +108,34 @@ def _machine() -> dict[str, Any]:
 def _markdown(report: dict[str, Any]) -> str:
     r, m = report["results"], report["machine"]
     lines = [
-        "# Environment throughput",
+        "# Environment throughput: robosuite's meshes and OSC (`before`) vs today's defaults",
         "",
         f"Task `{report['task']}`, {report['image_size']}x{report['image_size']} images, random actions. "
-        f"Command: `{report['command']}`",
+        f'Command: `{report["command"]}` at commit `{m.get("git_commit")}`. `before` = `render_quality="full", '
+        'fast_controller=False`; `default` = `render_quality="fast"` + `viola_envs.fast_osc`.',
         "",
-        "| case | rate |",
-        "|---|---|",
-        f"| (a) one process, two cameras | {r['cameras']['steps_per_s']} steps/s |",
-        f"| (b) one process, no cameras | {r['no_cameras']['steps_per_s']} steps/s |",
-        f"| (c) one process, cameras + gt boxes | {r['cameras_gt_boxes']['steps_per_s']} steps/s |",
-        f"| (d) MultiSyncCollector, {r['collector']['workers']} workers, cameras | "
-        f"{r['collector']['frames_per_s']} frames/s (start-up {r['collector']['startup_s']} s) |",
+        "| case | before | default | ratio |",
+        "|---|---|---|---|",
+    ]
+    labels = {
+        "cameras": "(a) one process, two cameras",
+        "no_cameras": "(b) one process, no cameras",
+        "cameras_gt_boxes": "(c) one process, cameras + gt boxes",
+    }
+    for case, label in labels.items():
+        row = r[case]
+        lines.append(
+            f"| {label} | {row['before']['steps_per_s']} steps/s | {row['default']['steps_per_s']} steps/s | "
+            f"**{row['ratio']}x** |"
+        )
+    c = r["collector"]
+    lines += [
+        f"| (d) MultiSyncCollector, {c['before']['workers']} workers, cameras | {c['before']['frames_per_s']} "
+        f"frames/s | {c['default']['frames_per_s']} frames/s | **{c['ratio']}x** |",
         "",
-        f"Machine: {m['cpu']} ({m['cpu_count']} cores), {m['platform']}, MUJOCO_GL={m['MUJOCO_GL']}; "
-        f"torch {m['torch']}, torchrl {m['torchrl']}, robosuite {m['robosuite']}, mujoco {m['mujoco']}. "
-        f"Load average at the end: {', '.join(f'{x:.2f}' for x in m['load_average'])}.",
+        f"Machine: {m['cpu']} ({m['cpu_count']} cores, bf16 hardware {m['cpu_has_bf16']}), {m['platform']}, "
+        f"MUJOCO_GL={m['MUJOCO_GL']}; torch {m['torch']}, torchrl {m['torchrl']}, robosuite {m['robosuite']}, "
+        f"mujoco {m['mujoco']}. Load average at the end: {', '.join(f'{x:.2f}' for x in m['load_average'])}.",
         "",
         f"Caveat: {report['caveat']}",
         "",
@@ -123,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "--collector-frames", type=int, default=400, help="timed frames of the collector case"
     )
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds per single-process case")
     parser.add_argument("--out", default="results", help="directory for env_speed.json / env_speed.md")
     parser.add_argument(
         "--caveat", default="measured while other jobs shared the CPU; treat as lower bounds."
@@ -130,16 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
-    results = {}
-    for name, kwargs in (
-        ("cameras", {"camera_obs": True}),
-        ("no_cameras", {"camera_obs": False}),
-        ("cameras_gt_boxes", {"camera_obs": True, "gt_boxes": True}),
-    ):
-        results[name] = _single(args.task, args.steps, args.image_size, **kwargs)
+    results: dict[str, Any] = {}
+    for name, kwargs in CASES.items():
+        results[name] = _single(args.task, args.steps, args.image_size, args.rounds, **kwargs)
         logger.info("%s: %s", name, results[name])
-    results["collector"] = _collector(args.task, args.collector_frames, args.image_size, args.workers)
-    logger.info("collector: %s", results["collector"])
+    results["collector"] = {
+        name: _collector(args.task, args.collector_frames, args.image_size, args.workers, **setting)
+        for name, setting in SETTINGS.items()
+    }
+    c = results["collector"]
+    c["ratio"] = round(c["default"]["frames_per_s"] / c["before"]["frames_per_s"], 2)
+    logger.info("collector: %s", c)
     report = {
         "task": args.task,
         "image_size": args.image_size,

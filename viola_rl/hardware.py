@@ -220,3 +220,36 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "auto") ->
         "load_average": _load_average(),
         "git_commit": _git_commit(),
     }
+
+
+#: ``PolicyConfig.cnn_autocast`` for each ``TrainConfig.precision``. "auto" leaves it to the hardware at run time
+#: (:func:`viola_rl.hardware.autocast_dtype`); "fp16" runs the trunks under the training step's fp16 autocast
+#: rather than a nested bf16 one that would override it.
+_CNN_AUTOCAST: dict[str, bool | None] = {"auto": None, "fp32": False, "bf16": True, "fp16": False}
+
+
+def cnn_autocast_for(precision: str) -> bool | None:
+    """The ``PolicyConfig.cnn_autocast`` a run with ``TrainConfig.precision`` gets unless it sets one."""
+    if precision not in _CNN_AUTOCAST:
+        raise ValueError(f"precision must be one of {sorted(_CNN_AUTOCAST)}, got {precision!r}")
+    return _CNN_AUTOCAST[precision]
+
+
+def saved_policy_config(data: dict[str, Any]) -> dict[str, Any]:
+    """The ``policy_config`` of a :meth:`VIOLA.save` payload, ready to rebuild the policy from, without a
+    ``cnn_autocast`` that was only derived from the training precision (so the loading agent derives it again,
+    from its own precision: under "auto" the hardware it runs on decides).
+
+    Files saved before precision was chosen at run time (no ``cnn_autocast_at_runtime`` key) hold
+    ``precision != "fp32"`` there: True for every "auto" run, whatever the machine. That value is dropped, so
+    such a checkpoint acts in fp32 on a CPU without bf16 kernels and in bf16 on one with them. A value that
+    differs from the derived one was set on purpose and is kept."""
+    config = dict(data["policy_config"])
+    precision = dict(data.get("train_config") or {}).get("precision", "auto")
+    if data.get("cnn_autocast_at_runtime"):
+        derived = _CNN_AUTOCAST.get(precision)
+    else:
+        derived = precision != "fp32"  # the rule those files were written with
+    if "cnn_autocast" in config and config["cnn_autocast"] == derived:
+        config.pop("cnn_autocast")
+    return config

@@ -47,6 +47,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import CatFrames, Compose, StepCounter, Transform, UnsqueezeTransform
 
+from viola_rl.hardware import saved_policy_config
 from viola_rl.modules.encoder import EMBEDDING_KEY, OBS_KEYS, ObjectCentricEncoder
 from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
 
@@ -113,7 +114,7 @@ def load_encoder(
         raise ValueError(
             f"{path} holds a {kind!r} policy, which has no object-centric encoder; use a 'viola' or 'patch' one"
         )
-    config = PolicyConfig(**data["policy_config"])
+    config = PolicyConfig(**saved_policy_config(data))
     actor = make_viola_actor(config, proposal_module) if kind == "viola" else make_patch_actor(config)
     actor.load_state_dict(data["policy"])
     encoder = find_module(actor, ObjectCentricEncoder)
