@@ -4,7 +4,7 @@ Two resumable stages under ``--out`` (default ``runs/rpn_pretrain``):
 1. render ``--frames`` frames of :mod:`viola_envs.random_scenes` in chunks (``scenes/chunk_*.npz``; existing
    chunks are kept), each frame with ground-truth boxes from instance segmentation, plus ``--small-frames``
    frames whose objects are mostly small / fixture-like (``scenes_small/``, ``small_object_frac``);
-2. train :class:`~viola_rl.proposals.rpn.SimRPN` for ``--steps`` steps (AdamW, cosine schedule, bf16 autocast,
+2. train :class:`~viola_rl.proposals.rpn.SimRPN` for ``--steps`` steps (AdamW, cosine schedule, bf16 autocast where the CPU has bf16 hardware,
    horizontal flips + colour jitter), checkpointing to ``ckpt.pt`` every ``--ckpt-every`` steps.
 At the end the weights (plain state dict) and a JSON card are written to ``--weights``.
 """
@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
 from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
+from viola_rl.hardware import autocast_dtype
 from viola_rl.proposals.base import NMS_IOU
 from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
@@ -304,7 +305,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--ckpt-every", type=int, default=100)
-    p.add_argument("--no-bf16", dest="bf16", action="store_false")
+    p.add_argument(
+        "--precision", choices=("auto", "bf16", "fp32"), default="auto",
+        help="autocast of the training step; auto: bf16 only on a CPU with bf16 hardware (default: auto)",
+    )  # fmt: skip
+    p.add_argument("--no-bf16", dest="bf16", action="store_false", help="same as --precision fp32")
     p.add_argument(
         "--export-only", action="store_true", help="write --weights from the current checkpoint and stop"
     )
@@ -314,6 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    # bf16 autocast is several times slower than fp32 on CPUs without bf16 hardware: the hardware decides
+    args.bf16 = args.bf16 and autocast_dtype("cpu", args.precision) == torch.bfloat16
     args.argv = argv
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
