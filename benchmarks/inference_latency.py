@@ -15,7 +15,6 @@ does not depend on them). The machine's load average is recorded: other processe
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -29,6 +28,8 @@ from tensordict import TensorDict
 
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
+from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.hardware import machine_info
 
 TARGET_MS = 25.0
 OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
@@ -69,7 +70,7 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
     agent.proposal_module, source = proposal_module(cfg.num_proposals, cfg.image_size)
     frames = sim_frames(cfg.image_size, min(steps + warmup, 60))
     t = cfg.history
-    cached, full = [], []
+    cached, full, prep = [], [], []
     window: list[TensorDict] = []
     with torch.no_grad():
         for i in range(steps + warmup):
@@ -81,6 +82,7 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
             # re-encode path: proposals on the new frame, then the full actor over the last T frames
             t0 = time.perf_counter()
             td = agent.prepare_observation(obs)  # runs the proposal module
+            dt_prep = time.perf_counter() - t0
             window = (window + [td])[-t:]
             pad = [window[0]] * (t - len(window))
             batch = torch.stack(pad + window, dim=1)  # (1, T)
@@ -90,8 +92,9 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
             if i >= warmup:
                 cached.append(dt_cached * 1e3)
                 full.append(dt_full * 1e3)
+                prep.append(dt_prep * 1e3)
     stats = {}
-    for name, xs in (("cached", cached), ("reencode", full)):
+    for name, xs in (("cached", cached), ("reencode", full), ("observation_and_proposals", prep)):
         stats[name] = {
             "median_ms": statistics.median(xs),
             "p90_ms": float(np.percentile(xs, 90)),
@@ -118,18 +121,29 @@ def write_markdown(result: dict, path: Path) -> None:
         f"{TARGET_MS:.0f} ms. Torch threads: {result['threads']}; load average at start: "
         f"{result['load_average']}. Command: `{result['command']}`.",
         "",
-        "| preset | image | K | T | cached median (p90) ms | re-encode median (p90) ms | speed-up | <= target |",
-        "|---|---|---|---|---|---|---|---|",
+        "| preset | image | K | T | cached median (p90) ms | of which observation + proposals | re-encode median "
+        "(p90) ms | speed-up | <= target |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["runs"]:
         lines.append(
             f"| {r['preset']} | {r['image_size']} | {r['num_proposals']} | {r['history']} | "
             f"{r['cached']['median_ms']:.1f} ({r['cached']['p90_ms']:.1f}) | "
+            f"{r['observation_and_proposals']['median_ms']:.1f} | "
             f"{r['reencode']['median_ms']:.1f} ({r['reencode']['p90_ms']:.1f}) | {r['speedup_median']:.1f}x | "
             f"{'yes' if r['meets_target'] else 'no'} |"
         )
-    lines += [""] + [f"Proposals ({r['preset']}): {r['proposals']}." for r in result["runs"]] + [""]
-    path.write_text("\n".join(lines))
+    lines += [""] + [f"Proposals ({r['preset']}): {r['proposals']}." for r in result["runs"]]
+    m = result.get("machine")
+    if m:
+        lines += [
+            "",
+            f"CPU: {m['cpu']} ({m['cpu_count']} cores), bf16 hardware: {m['cpu_has_bf16']} (so the CNN trunks ran "
+            f"{'under bf16 autocast' if m['cpu_has_bf16'] else 'in fp32, channels-last'}); commit `{m['git_commit']}`; "
+            f"load average at the end {', '.join(f'{x:.1f}' for x in m['load_average'])}.",
+        ]
+    lines += [""]
+    atomic_write_text(path, "\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,9 +167,9 @@ def main(argv: list[str] | None = None) -> int:
         "target_ms": TARGET_MS,
         "runs": [measure(name, args.steps, args.warmup) for name in args.presets],
     }
+    result["machine"] = machine_info()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "inference_latency.json").write_text(json.dumps(result, indent=2))
+    atomic_write_json(out / "inference_latency.json", result)
     write_markdown(result, out / "inference_latency.md")
     for r in result["runs"]:
         print(
