@@ -26,9 +26,7 @@ import hashlib
 import io
 import json
 import logging
-import os
 import sys
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +35,8 @@ from typing import Any
 import numpy as np
 
 from viola_envs.core import TASKS, VARIANTS, TaskEnv, make_task
+
+from .atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -149,20 +149,6 @@ def generate(
     return InitialStates(task, variant, array, episode_index, seeds)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; these files are shipped with the package
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _read_manifest(directory: Path) -> dict[str, Any]:
     path = directory / MANIFEST
     if not path.exists():
@@ -177,7 +163,7 @@ def save(scenes: InitialStates, directory: str | Path | None = None) -> Path:
     np.savez_compressed(buffer, states=scenes.states, episode_index=scenes.episode_index, seeds=scenes.seeds)
     data = buffer.getvalue()
     path = directory / _file_name(scenes.task, scenes.variant)
-    _atomic_write(path, data)
+    atomic_write_bytes(path, data)
     manifest = _read_manifest(directory)
     manifest["files"][path.name] = {
         "task": scenes.task,
@@ -188,7 +174,7 @@ def save(scenes: InitialStates, directory: str | Path | None = None) -> Path:
         **_versions(),
     }
     manifest["files"] = dict(sorted(manifest["files"].items()))
-    _atomic_write(directory / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+    atomic_write_bytes(directory / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
     logger.info("wrote %s (%d bytes)", path, len(data))
     return path
 

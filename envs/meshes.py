@@ -27,13 +27,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 import threading
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -77,20 +78,6 @@ def _file_digest(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -168,10 +155,10 @@ def low_poly_copy(
         logger.warning("decimated mesh %s is damaged (digest mismatch); rebuilding it", out)
     vertices, faces = _load_mesh(source)
     if len(faces) <= budget:
-        _atomic_write(keep, f"{source}\n{len(faces)} faces\n".encode())
+        atomic_write_bytes(keep, f"{source}\n{len(faces)} faces\n".encode())
         return None
     v, f = decimate(vertices, faces, budget)
-    _atomic_write(out, _obj_bytes(v, f))
+    atomic_write_bytes(out, _obj_bytes(v, f))
     logger.debug("decimated %s: %d -> %d faces (%s)", source.name, len(faces), len(f), out)
     return out
 
