@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -242,3 +243,32 @@ def test_acting_proposes_with_the_weights_the_demos_were_proposed_with(tmp_path,
     with caplog.at_level("WARNING"):
         unknown.get_proposal_module()
     assert "none of the shipped RPN weights" in caplog.text
+
+
+def _set_env_kwargs(path: Path, **env_kwargs) -> None:
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "sorting", "type": 1, "env_kwargs": env_kwargs})
+
+
+def test_render_quality_travels_from_dataset_to_checkpoint_to_evaluation(dataset, tmp_path):
+    import viola_envs
+    from viola_rl.evaluation.rollout import evaluate_policy
+
+    path = tmp_path / "full.hdf5"
+    path.write_bytes(dataset.read_bytes())
+    _set_env_kwargs(path, task="sorting", render_quality="full")
+    agent = make_agent(path, tmp_path)
+    assert agent.render_quality == "full"
+    loaded = VIOLA.load(agent.save(tmp_path / "m.pt"))
+    assert loaded.render_quality == "full"
+    env = viola_envs.make_task("sorting", image_size=SIZE, render_quality="fast")
+    with pytest.raises(ValueError, match="render_quality='full' frames but the env renders 'fast'"):
+        evaluate_policy(loaded, env, 1, horizon=2)
+    result = evaluate_policy(loaded, env, 1, horizon=2, allow_render_mismatch=True)
+    env.close()
+    assert result.n_episodes == 1
+    # a file of one of the tasks from before render qualities existed was rendered with full meshes
+    _set_env_kwargs(path, task="sorting")
+    assert make_agent(path, tmp_path).render_quality == "full"
+    # another env's file: unknown, nothing to compare
+    assert make_agent(dataset, tmp_path).render_quality is None

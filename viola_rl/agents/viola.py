@@ -137,6 +137,18 @@ def _split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[
     return train, model
 
 
+def _render_quality(env_kwargs: Mapping[str, Any]) -> str | None:
+    """The render quality a dataset's frames were made with: its ``env_kwargs`` say; a file of one of the
+    project's tasks written before render qualities existed was rendered with robosuite's full meshes; for
+    other envs it is unknown (None)."""
+    from viola_envs.core import TASKS
+
+    quality = env_kwargs.get("render_quality")
+    if quality is None and env_kwargs.get("task") in TASKS:
+        quality = "full"
+    return quality
+
+
 def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
     """Image size, action/proprio sizes, K and split names of a robomimic HDF5 file."""
     from viola_rl.data.hdf5 import demo_names, open_dataset
@@ -157,10 +169,7 @@ def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
             "num_proposals": int(obs["proposals"].shape[1]) if "proposals" in obs else None,
             "proposal_source": _attr_str(f["data"].attrs.get("proposal_source")),
             "task": env_args.get("env_kwargs", {}).get("task"),
-            # datasets written before render qualities existed were rendered with robosuite's full meshes
-            "render_quality": env_args.get("env_kwargs", {}).get("render_quality", "full")
-            if env_args
-            else None,
+            "render_quality": _render_quality(env_args.get("env_kwargs", {})),
         }
 
 
