@@ -232,7 +232,13 @@ class OnlineConfig:
 
 
 def make_collector_env(
-    task: str, variant: str, image_size: int, horizon: int | None, seed: int, proprio_keys: Sequence[str]
+    task: str,
+    variant: str,
+    image_size: int,
+    horizon: int | None,
+    seed: int,
+    proprio_keys: Sequence[str],
+    render_quality: str = "fast",
 ):
     """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history), with the
     evaluation protocol's warm-up after every reset (5 zero-motion steps, gripper open: without it the cpu
@@ -245,7 +251,7 @@ def make_collector_env(
 
     kwargs = {} if horizon is None else {"horizon": horizon}
     env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed,
-                   warmup_steps=WARMUP_STEPS, **kwargs)  # fmt: skip
+                   warmup_steps=WARMUP_STEPS, render_quality=render_quality, **kwargs)  # fmt: skip
     return TransformedEnv(env, InitTracker())
 
 
@@ -421,6 +427,11 @@ class OnlineFinetuner:
         """Set by :meth:`warm_start` (None until it ran); saved in the checkpoint, so it runs once."""
         self._proposal_module = None
         self._eval_policy: IBRLPolicy | None = None
+
+    @property
+    def render_quality(self) -> str | None:
+        """The render quality of the BC policy's demos: roll-outs and evaluations use envs of it."""
+        return getattr(self.bc, "render_quality", None)
 
     @property
     def demos_loaded(self) -> bool:
@@ -731,9 +742,12 @@ class OnlineFinetuner:
         from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg, pc = self.config, self.bc.policy_config
+        # roll out in envs of the quality the BC policy's demos were rendered in (unknown: the default)
+        quality = self.render_quality or "fast"
         fns = [
             functools.partial(make_collector_env, self.task, cfg.variant, pc.image_size, cfg.horizon,
-                              cfg.seed + 1000 * self.episodes + w, ("robot0_joint_pos", "robot0_gripper_qpos"))
+                              cfg.seed + 1000 * self.episodes + w, ("robot0_joint_pos", "robot0_gripper_qpos"),
+                              quality)
             for w in range(cfg.num_workers)
         ]  # fmt: skip
         if cfg.num_workers == 1:
