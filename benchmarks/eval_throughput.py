@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -34,8 +33,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.hardware import machine_info
 
 log = logging.getLogger("eval_throughput")
+#: the envs as they were before render qualities and the fast controller (the issue's "today's")
+FULL = {"render_quality": "full", "fast_controller": False}
 
 
 def _case(
@@ -49,12 +51,15 @@ def _case(
     props=None,
     threads: int | None = None,
     spin_wait: bool | None = None,
+    env: dict | None = None,
 ) -> dict:
     from viola_rl.evaluation.parallel import WARMUP_STEPS, _deal, _env_fn, _scenes, run_episodes
 
     specs = _scenes(task, variant, [0], episodes)
     queues = _deal(specs, workers)
-    fns = [_env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ())) for q in queues]
+    fns = [
+        _env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ()), **(env or {})) for q in queues
+    ]
     records: list[dict] = []
     timed = _Timed(policy)
     props_timer = getattr(policy, "proposal_module", None)
@@ -128,6 +133,9 @@ def main() -> None:
         "viola_proposals_in_workers": (agent, "VIOLA, proposals in the env workers", {"props": worker_proposals(agent)}),
         "viola_before": (agent, "VIOLA, as evaluated until 2026-12-14 (spin-wait, 1 thread)",
                          {"spin_wait": True, "threads": 1}),
+        "env_only_full": (rand, "env only, robosuite's meshes and OSC (before render quality / fast OSC)",
+                          {"env": FULL}),
+        "viola_full": (agent, "VIOLA, evaluate_parallel's defaults, robosuite's meshes and OSC", {"env": FULL}),
     }  # fmt: skip
     # time the parent's proposals (after worker_proposals above took the module itself for the workers' case)
     agent.proposal_module = _TimedModule(agent.get_proposal_module())
@@ -174,8 +182,9 @@ def main() -> None:
         "ratio_before_vs_spin_env_only": round(
             measured["viola_before"]["steps_per_s"] / measured["env_only_spin_wait"]["steps_per_s"], 3),
         "speedup_vs_before": round(measured["viola"]["steps_per_s"] / measured["viola_before"]["steps_per_s"], 3),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": threads0,
-                    "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+        "speedup_vs_full_envs": round(measured["viola"]["steps_per_s"] / measured["viola_full"]["steps_per_s"], 3),
+        "machine": {**machine_info(), "torch_threads": threads0, "loadavg_start": load0,
+                    "loadavg_end": os.getloadavg()},
         "note": args.note or "CPU shared with other processes; see loadavg",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }  # fmt: skip
@@ -196,12 +205,14 @@ def main() -> None:
         f"Ratio with policy (evaluate_parallel's defaults) / env only: **{ratio:.2f}** (target >= 0.80: "
         f"{'met' if ratio >= 0.8 else 'NOT met'}). Against the evaluator as it was before this change: "
         f"{result['speedup_vs_before']:.2f}x the env steps/s (its own ratio against its own env-only rate: "
-        f"{result['ratio_before_vs_spin_env_only']:.2f}).",
+        f"{result['ratio_before_vs_spin_env_only']:.2f}). Against the same evaluator in envs with robosuite's "
+        f"meshes and OSC (`render_quality=\"full\", fast_controller=False`): **{result['speedup_vs_full_envs']:.2f}x**.",
         f"Lock step (the workers wait for the policy): a batched step took {env_round_ms:.1f} ms env only and "
         f"{policy_round_ms:.1f} ms more with the policy, whose call took {budget['policy_call_ms']:.1f} ms "
         f"({budget['proposal_ms'] or 0:.1f} of it proposals). 0.80 would leave the policy "
         f"{budget['policy_budget_ms_for_target']:.1f} ms (a quarter of the env step).",
-        f"Machine: {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
+        f"Machine: {result['machine']['cpu']}, bf16 hardware {result['machine']['cpu_has_bf16']}, commit "
+        f"`{result['machine']['git_commit']}`, {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
         f"({result['note']}).",
         "",
         f"Each case ran {args.repeats} times, the rounds in alternating order; steps/s is over all rounds.",

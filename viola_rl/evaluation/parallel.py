@@ -534,9 +534,11 @@ def _env_fn(
     proposal_module: torch.nn.Module | None = None,
     num_proposals: int | None = None,
     render_quality: str = "fast",
+    **env_kwargs: Any,
 ) -> Callable:
     """The worker's env factory; with ``proposal_module`` the worker also proposes the boxes of every frame (so
-    the proposal network runs in the env workers, one frame each, instead of in the policy's process)."""
+    the proposal network runs in the env workers, one frame each, instead of in the policy's process).
+    ``env_kwargs`` go to :func:`viola_rl.envs.make_env` (e.g. ``fast_controller``)."""
     from viola_envs.initial_states import InitialStates
     from viola_rl.envs import make_env
 
@@ -549,7 +551,7 @@ def _env_fn(
     )
     make = functools.partial(
         make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
-        horizon=horizon, render_quality=render_quality,
+        horizon=horizon, render_quality=render_quality, **env_kwargs,
     )  # fmt: skip
     if proposal_module is None:
         return make
