@@ -383,6 +383,10 @@ class ViolaTableEnv(ManipulationEnv):
         if self.render_quality == "fast":
             for name, value in FAST_PRIMITIVE_QUALITY.items():
                 setattr(model.vis.quality, name, value)
+            if np.any(model.light_castshadow):
+                raise RuntimeError(
+                    "frustum culling assumes no light casts shadows; use render_quality='full'"
+                )
             if np.any(model.geom_group == CULL_GROUP):
                 raise RuntimeError(
                     f"{self.TASK_NAME}: geom group {CULL_GROUP} is reserved for frustum culling"
@@ -421,8 +425,6 @@ class ViolaTableEnv(ManipulationEnv):
         if self.render_quality != "fast":
             return self.sim.render(s, s, camera_name=camera, segmentation=segmentation)[::-1]
         model = self.sim.model._model
-        if any(model.light_castshadow):
-            raise RuntimeError("frustum culling assumes no light casts shadows; use render_quality='full'")
         culled = self._outside_view(self.sim.model.camera_name2id(camera))
         model.geom_group[culled] = CULL_GROUP
         try:
