@@ -81,7 +81,11 @@ class TrainConfig:
     checkpoint_every: int | None = None
     """Steps between eval-mode loss passes over the training data (None: every 5 epochs)."""
     checkpoint_batches: int = 32
-    """Batches in each checkpoint-selection loss pass (fixed windows, same every time)."""
+    """Batches in each checkpoint-selection loss pass (fixed windows, same every time); the held-out loss
+    pass (the dataset's ``mask/valid`` demos, when it has them) uses as many."""
+    snapshot_every: int | None = None
+    """Also keep the weights of every N-th step as ``checkpoints/step_<N>.pt`` (candidates of a training-length
+    choice, see ``docs/evaluation.md``); the held-out loss is then measured at those steps too. None: none."""
     log_every: int = 10
     """Steps between logged scalars."""
     crop_pad: int = 4
@@ -139,6 +143,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.epochs={self.epochs!r} must be > 0")
         if self.num_demos is not None and self.num_demos < 1:
             raise ValueError(f"TrainConfig.num_demos={self.num_demos!r} must be >= 1 or None")
+        if self.snapshot_every is not None and self.snapshot_every < 1:
+            raise ValueError(f"TrainConfig.snapshot_every={self.snapshot_every!r} must be >= 1 or None")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
         if self.total_steps is None and self.epochs is None:

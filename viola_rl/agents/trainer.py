@@ -175,6 +175,10 @@ class Trainer:
         extra: plain data stored in every checkpoint (e.g. the model config for rebuilding).
         generators: private ``torch.Generator`` s the sampler or augmentation draw from (their states are
             checkpointed, and seeded for the checkpoint-selection pass); the global RNGs always are.
+        heldout_sample: returns a batch of held-out windows (demos the run does not train on); when given, the
+            eval-mode loss on ``checkpoint_batches`` fixed held-out windows is measured at every selection
+            pass and snapshot (``curve["heldout_step"]`` / ``curve["heldout_loss"]``, logged as
+            ``val/heldout_loss``). It is recorded, not used for the selection of ``best.pt``.
     """
 
     def __init__(
@@ -190,8 +194,10 @@ class Trainer:
         checkpoint_dir: str | os.PathLike | None = None,
         extra: dict[str, Any] | None = None,
         generators: Sequence[torch.Generator] = (),
+        heldout_sample: Callable[[], TensorDictBase] | None = None,
     ) -> None:
         self.config = config
+        self.heldout_sample = heldout_sample
         self.generators = list(generators)
         self.device = resolve_device(config.device)
         self.policy = policy
@@ -217,7 +223,9 @@ class Trainer:
         self.best_loss = math.inf
         self.best_step = -1
         self.best_state: dict[str, torch.Tensor] | None = None
-        self.curve: dict[str, list[float]] = {"step": [], "loss": [], "ckpt_step": [], "ckpt_loss": []}
+        self.curve: dict[str, list[float]] = {
+            "step": [], "loss": [], "ckpt_step": [], "ckpt_loss": [], "heldout_step": [], "heldout_loss": []
+        }  # fmt: skip
 
     # ---- configuration
     def _total_steps(self) -> int:
@@ -279,15 +287,14 @@ class Trainer:
 
     # ---- checkpoint selection
     @torch.no_grad()
-    def selection_loss(self) -> float:
-        """Eval-mode loss averaged over ``checkpoint_batches`` fixed windows of the training data."""
+    def _fixed_windows_loss(self, sample: Callable[[], TensorDictBase], seed: int) -> float:
         was_training = self.loss_module.training
         self.loss_module.eval()
         total, count = 0.0, 0
         try:
-            with seeded(self.config.seed + 1, self.generators):
+            with seeded(seed, self.generators):
                 for _ in range(self.config.checkpoint_batches):
-                    batch = self.sample().to(self.device)
+                    batch = sample().to(self.device)
                     with self._autocast():
                         loss, _ = _sum_losses(self._forward(batch))
                     total += float(loss)
@@ -296,8 +303,54 @@ class Trainer:
             self.loss_module.train(was_training)
         return total / max(count, 1)
 
+    def selection_loss(self) -> float:
+        """Eval-mode loss averaged over ``checkpoint_batches`` fixed windows of the training data."""
+        return self._fixed_windows_loss(self.sample, self.config.seed + 1)
+
+    def heldout_loss(self) -> float | None:
+        """Eval-mode loss over ``checkpoint_batches`` fixed held-out windows (None without held-out data).
+
+        The windows depend only on the config's seed, so every step (and every run of a tuning grid with the
+        same seed and data) is measured on the same ones."""
+        if self.heldout_sample is None:
+            return None
+        return self._fixed_windows_loss(self.heldout_sample, self.config.seed + 2)
+
+    def _record_heldout(self) -> float | None:
+        if self.curve["heldout_step"] and self.curve["heldout_step"][-1] == float(self.step):
+            return self.curve["heldout_loss"][-1]
+        loss = self.heldout_loss()
+        if loss is None:
+            return None
+        self.curve["heldout_step"].append(float(self.step))
+        self.curve["heldout_loss"].append(loss)
+        if self.logger is not None:
+            self.logger.log_scalar("val/heldout_loss", loss, step=self.step)
+        return loss
+
+    def snapshot_path(self, step: int) -> Path:
+        if self.checkpoint_dir is None:
+            raise ValueError("snapshots need a checkpoint_dir")
+        return self.checkpoint_dir / f"step_{int(step):06d}.pt"
+
+    def _snapshot(self) -> None:
+        """Keep the current weights as ``checkpoints/step_<N>.pt`` (same layout as ``best.pt``)."""
+        if self.checkpoint_dir is None:
+            return
+        heldout = self._record_heldout()
+        state = {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()}
+        payload = {
+            "policy": state,
+            "config": self.config.to_dict(),
+            "step": self.step,
+            "loss": heldout,
+            "extra": copy.deepcopy(self.extra),
+        }
+        atomic_save(payload, self.snapshot_path(self.step))
+
     def _select(self) -> float:
         loss = self.selection_loss()
+        self._record_heldout()
         self.curve["ckpt_step"].append(float(self.step))
         self.curve["ckpt_loss"].append(loss)
         if loss < self.best_loss:
@@ -342,6 +395,9 @@ class Trainer:
                     lr=f"{metrics['train/lr']:.1e}",
                     pred_s=f"{metrics['charts/predictions_per_s']:.0f}",
                 )
+                snap = self.config.snapshot_every
+                if snap and self.step % snap == 0:
+                    self._snapshot()  # before last.pt: a resume from last.pt never misses a snapshot
                 if self.step % self.checkpoint_every == 0 or self.step == end:
                     self._select()
                     if self.checkpoint_dir is not None:
@@ -402,6 +458,8 @@ class Trainer:
         self.best_step = int(state["best_step"])
         self.best_state = state["best_state"]
         self.curve = {k: list(v) for k, v in state["curve"].items()}
+        for key in ("heldout_step", "heldout_loss"):  # checkpoints from before the held-out loss
+            self.curve.setdefault(key, [])
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_save(self.state_dict(), path)

@@ -160,8 +160,10 @@ def _dataset_info(path: str | os.PathLike) -> dict[str, Any]:
         if missing:
             raise KeyError(f"{path}: demos lack observation keys {missing} (have {sorted(obs.keys())})")
         env_args = json.loads(f["data"].attrs.get("env_args", "{}") or "{}")
+        valid = demo_names(f, "valid") if "mask" in f and "valid" in f["mask"] else []
         return {
             "names": names,
+            "valid_names": [n for n in valid if n not in set(names)],
             "image_size": int(obs[IMAGE_KEYS[0]].shape[1]),
             "action_dim": int(f["data"][names[0]]["actions"].shape[-1]),
             "joint_dim": int(obs[PROPRIO_KEYS[0]].shape[-1]),
@@ -235,6 +237,9 @@ class VIOLA:
         kwargs.setdefault("image_size", cfg.image_size)
         kwargs.setdefault("num_proposals", cfg.num_proposals)
         kwargs.setdefault("history", cfg.history)
+        # BC-RNN trains on windows as long as the chunks it acts in (robomimic: seq_length = rnn.horizon); one
+        # number, the window length T, unless rnn_horizon is set on purpose
+        kwargs.setdefault("rnn_horizon", cfg.history)
         # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
         kwargs.setdefault("random_erasing", cfg.random_erasing and cfg.policy in ("viola", "patch"))
         kwargs.setdefault("channels_last", cfg.channels_last)
@@ -287,9 +292,23 @@ class VIOLA:
         return self.encoder is not None and self.encoder.uses_proposals
 
     # ------------------------------------------------------------------ training
-    def _training_data(self):
+    @property
+    def window_length(self) -> int:
+        """Steps per training window: T (``history``), or the BC-RNN's ``rnn_horizon`` (its acting chunks)."""
+        if self.config.policy == "bc_rnn":
+            return int(self.policy_config.rnn_horizon)
+        return int(self.config.history)
+
+    def _sequence_data(self, names: Sequence[str]):
         from viola_rl.data.sampler import SequenceDataset
 
+        keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if self.uses_proposals else [])
+        # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
+        return SequenceDataset(
+            self.dataset, keys, split=list(names), seq_len=self.window_length, batch_size=self.config.batch_size
+        )
+
+    def _training_data(self):
         if self.dataset is None:
             raise ValueError("VIOLA.learn() needs a dataset: VIOLA(task, dataset='path/to/demos.hdf5')")
         names = self._training_names()
@@ -297,24 +316,28 @@ class VIOLA:
             log.warning(
                 "dataset has %d training demos, fewer than num_demos=%d", len(names), self.config.num_demos
             )
-        keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if self.uses_proposals else [])
-        # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
-        return SequenceDataset(
-            self.dataset, keys, split=names, seq_len=self.config.history, batch_size=self.config.batch_size
-        )
+        return self._sequence_data(names)
+
+    def _heldout_data(self):
+        """The dataset's ``mask/valid`` demos as windows, or None when it has none."""
+        names = self.info.get("valid_names") or []
+        return self._sequence_data(names) if names else None
 
     def _make_trainer(self) -> Trainer:
         from viola_rl.data.augment import make_augmentation
         from viola_rl.objectives import ViolaBCLoss
 
         data = self._training_data()
+        heldout = self._heldout_data()
         k = self.policy_config.num_proposals
 
-        def sample() -> TensorDictBase:
-            td = data.sample()
+        def top_k(td: TensorDictBase) -> TensorDictBase:
             if "proposals" in td.keys():
                 td.set("proposals", td.get("proposals")[..., :k, :].contiguous())  # top-K by score
             return td
+
+        def sample() -> TensorDictBase:
+            return top_k(data.sample())
 
         erase = self.policy_config.random_erasing
         augment = make_augmentation(
@@ -333,6 +356,7 @@ class VIOLA:
             logger=logger,
             checkpoint_dir=run_dir / "checkpoints",
             extra={"policy_config": self._policy_config_dict(), "task": self.task},
+            heldout_sample=None if heldout is None else (lambda: top_k(heldout.sample())),
         )
 
     def learn(
@@ -545,6 +569,34 @@ class VIOLA:
         agent.render_quality = saved_render_quality(data)
         return agent
 
+    def load_weights(self, path: str | os.PathLike) -> dict[str, Any]:
+        """Put the policy weights of ``path`` into this agent: a trainer snapshot (``checkpoints/step_<N>.pt``),
+        ``best.pt``, ``last.pt`` or a :meth:`save` file of the same architecture. Returns the file's
+        ``{"step", "loss"}`` (None where it has none), e.g. to save the model of a chosen training step::
+
+            agent = VIOLA.load("model.pt")
+            agent.load_weights("runs/sorting_viola/checkpoints/step_002000.pt")
+            agent.save("model_step2000.pt")
+        """
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(data, dict) or not isinstance(data.get("policy"), Mapping):
+            raise ValueError(f"{path} holds no policy weights (expected a VIOLA.save or Trainer checkpoint)")
+        saved = data.get("policy_config") or (data.get("extra") or {}).get("policy_config")
+        if saved is not None:
+            mine = self._policy_config_dict()
+            differ = sorted(
+                k for k in set(saved) | set(mine)
+                if k != "cnn_autocast" and saved.get(k) != mine.get(k)
+            )  # fmt: skip
+            if differ:
+                raise ValueError(
+                    f"{path} was trained with another policy config ({', '.join(differ)} differ); "
+                    "load it with the model file of its own run"
+                )
+        self.policy.load_state_dict(data["policy"])
+        self.reset()
+        return {"step": data.get("step"), "loss": data.get("loss")}
+
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_eval_episodes: int | None = None, variant: str = "canonical", **kwargs: Any):
         """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task)."""
@@ -703,8 +755,14 @@ def _train_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, help="where to save the model (default: <run>/model.pt)")
     p.add_argument(
-        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="any hyperparameter, JSON values"
-    )
+        "--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+        help="any hyperparameter, JSON values (repeatable: --set lr=3e-4 --set snapshot_every=1000)",
+    )  # fmt: skip
+    p.add_argument(
+        "--seed", type=int, default=None,
+        help="training seed: initialisation, data order and augmentation (default: the preset's, 7)",
+    )  # fmt: skip
+    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -721,6 +779,10 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         hp[key] = _parse_value(value)
     if args.policy:
         hp["policy"] = args.policy
+    if args.seed is not None:
+        hp["seed"] = args.seed
+    if args.lr is not None:
+        hp["lr"] = args.lr
     if args.device:
         hp["device"] = args.device
     logger = None if args.logger == "none" else args.logger

@@ -64,6 +64,7 @@ from tensordict import TensorDict, TensorDictBase
 from viola_rl.atomic import atomic_path, atomic_write_json
 from viola_rl.envs import check_render_quality
 from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, write_video
+from viola_rl.evaluation.splits import SPLITS, runs_for, split_of
 
 __all__ = [
     "ABLATION_FLAGS",
@@ -651,7 +652,8 @@ def evaluate_parallel(
 
         def on_episode(spec: EpisodeSpec, rec: dict, variant: str = variant, h: int = h) -> None:
             results.add(
-                {"task": task, "variant": variant, "run": spec.run, "episode": spec.episode,
+                {"task": task, "variant": variant, "run": spec.run, "split": split_of(spec.run),
+                 "episode": spec.episode,
                  "episode_index": spec.episode_index, "horizon": h, "method": header["method"],
                  "model_sha256": header["model_sha256"], "ablation": header["ablation"], **rec}
             )  # fmt: skip
@@ -693,7 +695,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
     p.add_argument("--task", default=None, help="default: the task the model records")
     p.add_argument("--variants", default="canonical", help="comma list, or 'all'")
-    p.add_argument("--runs", default="0", help="runs of stored scenes, e.g. 0,1,2 or 0-2")
+    p.add_argument(
+        "--split", choices=sorted(SPLITS), default=None,
+        help="scenes of a split: val (run 0, for choices) or test (runs 1,2, for reported numbers); "
+        "see docs/evaluation.md. Default: val",
+    )  # fmt: skip
+    p.add_argument("--runs", default=None, help="runs of stored scenes, e.g. 1,2 or 0-2 (within --split if given)")
     p.add_argument("--episodes", type=int, default=100, help="first N scenes of each run")
     p.add_argument(
         "--episode-ids", default=None, help="explicit scene ids instead of --episodes, e.g. 0-9,20"
@@ -727,8 +734,12 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
     variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
+    try:
+        runs = runs_for(args.split, _ints(args.runs) if args.runs else None)
+    except ValueError as e:
+        raise SystemExit(f"viola-rl eval: {e}") from None
     summary = evaluate_parallel(
-        agent, task, variants, _ints(args.runs), _ints(args.episode_ids) if args.episode_ids else args.episodes,
+        agent, task, variants, runs, _ints(args.episode_ids) if args.episode_ids else args.episodes,
         results_path=results, num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic,
         seed=args.seed, model_path=args.model, method=args.method, video_dir=args.video_dir,
         video_episodes=_ints(args.video_episodes), progress_bar=not args.no_progress,

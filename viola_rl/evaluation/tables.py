@@ -25,6 +25,7 @@ import numpy as np
 
 from viola_rl.atomic import atomic_write_image, atomic_write_text
 from viola_rl.evaluation.parallel import ResultsFile, summarize
+from viola_rl.evaluation.splits import SPLITS, require_split
 
 __all__ = ["collect", "markdown_table", "bar_chart", "tables_main", "PAPER_METHOD_ORDER"]
 
@@ -72,14 +73,19 @@ def _rank(value: str, order: Sequence[str]) -> tuple[int, str]:
     return (order.index(value) if value in order else len(order), value)
 
 
-def collect(paths: Iterable[str | os.PathLike]) -> tuple[Cells, list[str]]:
-    """``({(task, variant): {method: summary}}, methods in table order)`` from results files or folders."""
+def collect(paths: Iterable[str | os.PathLike], split: str | None = None) -> tuple[Cells, list[str]]:
+    """``({(task, variant): {method: summary}}, methods in table order)`` from results files or folders.
+
+    ``split`` (``"test"`` for a reported table): every episode must come from that split's scenes
+    (:mod:`viola_rl.evaluation.splits`); one that does not stops the table with a :class:`SplitError`."""
     grouped: dict[tuple[str, str], dict[tuple, dict]] = {}
     for path in _files(paths):
         rf = ResultsFile(path)
         if rf.header is None:
             log.warning("%s has no header line; skipped", path)
             continue
+        if split is not None:
+            require_split(rf.episodes, split, what=f"a {split} table ({path})")
         key = (rf.header.get("method", "?"), rf.header.get("task", "?"))
         episodes = grouped.setdefault(key, {})
         for r in rf.episodes:  # the same episode in two files (a copied file) counts once
@@ -192,9 +198,17 @@ def tables_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--md", default="results/table1.md", help="Markdown output")
     p.add_argument("--png", default="results/table1.png", help="bar chart output ('' for none)")
     p.add_argument("--methods", default=None, help="comma list: columns and their order (default: all)")
+    p.add_argument(
+        "--split", choices=sorted(SPLITS), default="test",
+        help="the split every episode must come from (default test: a table reports numbers; val for a "
+        "table that informs a choice)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cells, methods = collect(args.paths)
+    try:
+        cells, methods = collect(args.paths, split=args.split)
+    except ValueError as e:
+        raise SystemExit(f"viola-rl tables: {e}") from None
     if args.methods:
         wanted = args.methods.split(",")
         unknown = [m for m in wanted if m not in methods]
