@@ -5,12 +5,15 @@
 
 Every argument ``name=path`` is a results file of ``viola-rl eval`` / ``evaluate_parallel`` (one JSONL line
 per episode, keyed by variant, run and episode), or ``table.json#eval_x.jsonl``: the episodes a committed
-results table keeps of such a file (``benchmarks/sorting_table.py``'s JSON). Only the episodes that every
+results table keeps of such a file (the JSON of a table such as ``results/sorting_table_cpu.json``). Only the episodes that every
 file has are compared (within ``--scenes``, ``start:stop`` of the episode index, and ``--variant``), so each
 pair of methods is scored on the same initial states. Per method: successes, rate, its binomial standard error and a 95 % Wilson interval.
 Per pair: the scenes that only one of them solved, and the exact two-sided McNemar p-value (a binomial test
 of those discordant scenes at 1/2), which is the test that uses the pairing; the gain over ``--baseline``.
 The statistics are ``viola_rl.evaluation.stats``. Writes ``<out>.json`` and ``<out>.md``.
+
+``--split`` says what the comparison is for (``docs/evaluation.md``): ``val`` (run 0) when it informs a choice,
+``test`` (runs 1, 2) when it reports; an episode of the other split stops it.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import argparse
 from pathlib import Path
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.evaluation.splits import SPLITS, split_of
 from viola_rl.evaluation.stats import format_p, paired_comparison, read_successes
 
 
@@ -57,6 +61,10 @@ def main() -> None:
     p.add_argument(
         "files", nargs="+", help="name=path of per-episode results files (.jsonl, or table.json#file.jsonl)"
     )
+    p.add_argument(
+        "--split", choices=sorted(SPLITS), required=True,
+        help="val: the comparison informs a choice (run 0 only); test: it reports (runs 1, 2 only)",
+    )  # fmt: skip
     p.add_argument("--variant", default="canonical")
     p.add_argument("--scenes", default="0:1000000", help="start:stop of the episode numbers to compare")
     p.add_argument("--baseline", default=None, help="name whose rate the gains are measured from")
@@ -76,12 +84,21 @@ def main() -> None:
         files[name] = path
     try:
         scenes = range(start, stop)
-        report = paired_comparison(
-            {n: read_successes(f, a.variant, scenes) for n, f in files.items()}, a.baseline
-        )
+        results = {n: read_successes(f, a.variant, scenes) for n, f in files.items()}
+        for name, res in results.items():
+            stray = sorted(k for k in res if split_of(k[0]) != a.split)
+            if stray:
+                raise SystemExit(
+                    f"{name}: {len(stray)} episodes outside the {a.split!r} split (first: run {stray[0][0]}, "
+                    f"episode {stray[0][1]}); a {a.split} comparison reads runs {list(SPLITS[a.split])} only"
+                )
+        report = paired_comparison(results, a.baseline)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(str(e)) from None
-    report.update(files=files, selection=f"variant {a.variant}, episode numbers {start}..{stop - 1}")
+    report.update(
+        files=files, split=a.split,
+        selection=f"split {a.split}, variant {a.variant}, episode numbers {start}..{stop - 1}",
+    )  # fmt: skip
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), report)
     atomic_write_text(out.with_suffix(".md"), markdown(report, a.title, a.note))

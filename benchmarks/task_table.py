@@ -17,7 +17,9 @@ One resumable command (``docs/evaluation.md`` has the protocol; :mod:`viola_rl.e
 
 Work order (most informative first): VIOLA and BC-RNN tuned and evaluated on Canonical and Placement, their
 seeds 1 and 2 on the same two variants, then BC and VIOLA-Patch, then Distractor and Camera-Jitter for every
-trained seed. ``--baseline-seeds`` gives BC and VIOLA-Patch more seeds, last.
+trained seed; the paper's Table 2 ablations (VIOLA's tuned setting with one part off, seed 0) on Canonical
+and Placement come before those, on the other two variants last. ``--baseline-seeds`` gives BC and
+VIOLA-Patch more seeds. ``results/<task>_ablations.{md,json}`` is rebuilt with the table.
 
 Resuming: a training run continues from its ``last.pt`` (exact: the trainer checkpoints its RNG states); a
 results file skips the episodes it holds. Training runs that do not depend on each other (the learning rates
@@ -66,6 +68,16 @@ PAPER = {
         ("bc_rnn", "canonical"): 62.8,
     },
 }
+#: the paper's Table 2 rows: VIOLA with one switch of ``PolicyConfig`` / ``TrainConfig`` off, same setting as VIOLA
+ABLATIONS = {
+    "temporal_window": "w/o temporal observation (each step attends to its own tokens)",
+    "temporal_code": "w/o temporal positional code",
+    "region_visual": "w/o region visual features",
+    "region_position": "w/o region positional features",
+    "random_erasing": "w/o random erasing",
+}
+ABLATION_METHODS = tuple(f"viola-{flag}" for flag in ABLATIONS)
+NAMES.update({f"viola-{flag}": f"VIOLA -{flag}" for flag in ABLATIONS})
 #: targets of the issue this table answers (VIOLA's own floors, per task and variant)
 VIOLA_FLOORS = {"sorting": {"canonical": 80.0, "placement": 40.0}}
 
@@ -98,6 +110,8 @@ def work_plan(seeds: dict[str, int]) -> list[Item]:
             items += [Item("eval", m, (s,), v) for s in more for v in first]
     for m in ("bc", "patch"):
         items += [Item("tune", m), *(Item("eval", m, (0,), v) for v in first)]
+    for m in ABLATION_METHODS:  # Table 2: one seed on the first two variants
+        items += [Item("train", m, (0,)), *(Item("eval", m, (0,), v) for v in first)]
     for v in rest:
         items += [Item("eval", m, (s,), v) for m in METHODS for s in range(seeds[m] if m in ("viola", "bc_rnn") else 1)]
     for m in ("bc", "patch"):
@@ -105,7 +119,17 @@ def work_plan(seeds: dict[str, int]) -> list[Item]:
         if more:
             items.append(Item("train", m, more))
             items += [Item("eval", m, (s,), v) for s in more for v in VARIANTS]
+    items += [Item("eval", m, (0,), v) for v in rest for m in ABLATION_METHODS]
     return items
+
+
+def policy_of(method: str) -> str:
+    """The ``--policy`` a method trains: an ablation is a VIOLA with one switch off."""
+    return "viola" if method in ABLATION_METHODS else method
+
+
+def switch_overrides(method: str) -> list[str]:
+    return ["--set", f"{method.split('-', 1)[1]}=false"] if method in ABLATION_METHODS else []
 
 
 # ---------------------------------------------------------------------------------------------- the runner
@@ -158,7 +182,8 @@ class Table:
         run = self.run_dir(method, lr, seed)
         return [
             sys.executable, "-m", "viola_rl", "train", "--task", self.task, "--dataset", str(self.dataset),
-            "--preset", self.args.preset, "--policy", method, "--total-steps", str(self.grid.steps),
+            "--preset", self.args.preset, "--policy", policy_of(method), "--total-steps", str(self.grid.steps),
+            *switch_overrides(method),
             "--lr", repr(lr), "--seed", str(seed), "--set", f"snapshot_every={self.grid.snapshot_every}",
             "--log-dir", str(run.parent), "--exp-name", run.name, "--resume", "--no-progress",
             "--out", str(run / "model.pt"),
@@ -213,7 +238,8 @@ class Table:
         return self.out / "tuning" / f"{method}.json"
 
     def choice(self, method: str) -> dict | None:
-        f = self.tuning_file(method)
+        """The method's tuned setting (an ablation uses VIOLA's, as the paper's Table 2 does)."""
+        f = self.tuning_file(policy_of(method))
         return json.loads(f.read_text()) if f.exists() else None
 
     def tune(self, method: str) -> dict:
@@ -283,14 +309,25 @@ class Table:
         n = sum(1 for r in ResultsFile(f).episodes if r["variant"] == item.variant)
         return n >= len(runs_of("test")) * self.args.episodes
 
-    def do(self, item: Item) -> None:
+    def _runs_of(self, item: Item) -> list[tuple[str, float, int]]:
+        c = self.choice(item.method)
+        if c is None:
+            raise RuntimeError(f"{item} before its method is tuned")
+        return [(item.method, c["chosen"]["lr"], s) for s in item.seeds]
+
+    def do(self, item: Item, plan: list[Item] = ()) -> None:
         if item.kind == "tune":
             self.tune(item.method)
         elif item.kind == "train":
-            c = self.choice(item.method)
-            if c is None:
-                raise RuntimeError(f"{item} before its method is tuned")
-            self.train_runs([(item.method, c["chosen"]["lr"], s) for s in item.seeds])
+            runs = self._runs_of(item)
+            # fill the parallel training slots with the runs of the next training items (their models are
+            # then ready when their turn comes)
+            for later in plan[plan.index(item) + 1:] if item in plan else []:
+                if len(runs) >= self.args.train_jobs:
+                    break
+                if later.kind == "train" and self.choice(later.method) is not None and not self.item_done(later):
+                    runs += self._runs_of(later)
+            self.train_runs(runs)
             for s in item.seeds:
                 self.model(item.method, s)
         else:
@@ -301,7 +338,7 @@ class Table:
         from viola_rl.evaluation.parallel import ResultsFile
 
         out: dict[str, dict[int, list[dict]]] = {}
-        for m in METHODS:
+        for m in (*METHODS, *ABLATION_METHODS):
             for s in range(max(self.seeds.values())):
                 f = self.eval_path(m, s)
                 if f.exists():
@@ -312,7 +349,9 @@ class Table:
 
     def write(self, plan: list[Item]) -> list[Path]:
         written = self._write_tuning()
-        eps = self.episodes()
+        all_eps = self.episodes()
+        written += self._write_ablations(all_eps, plan)
+        eps = {m: e for m, e in all_eps.items() if m in METHODS}
         cells = {m: seed_cells(by_seed, "test") for m, by_seed in eps.items()}
         n_target = len(runs_of("test")) * self.args.episodes
         lines = [f"# {self.task.capitalize()}: BC, BC-RNN, VIOLA-Patch and VIOLA on the results protocol", ""]
@@ -411,6 +450,54 @@ class Table:
                 verdicts.append(f"- {VARIANT_NAMES[v]}: VIOLA {got:.1f} % against the floor {floor:.0f} %: "
                                 f"{'met' if got >= floor else 'NOT met'}")  # fmt: skip
         return lines + ["", "Targets (judged on what is in so far):", "", *(verdicts or ["- nothing to judge yet"])]
+
+    def _write_ablations(self, eps: dict, plan: list[Item]) -> list[Path]:
+        from viola_rl.evaluation.stats import format_p
+
+        methods = ["viola", *ABLATION_METHODS]
+        cells = {m: seed_cells(eps[m], "test") for m in methods if m in eps}
+        todo = [str(i) for i in plan if i.method in ABLATION_METHODS and not self.item_done(i)]
+        choice = self.choice("viola")
+        setting = "not tuned yet" if choice is None else (
+            f"lr {choice['chosen']['lr']:g}, {choice['chosen']['step']} steps")
+        lines = [f"# {self.task.capitalize()}: the paper's Table 2 (VIOLA with one part switched off)", ""]
+        if todo:
+            lines += [f"**PARTIAL**: {len(todo)} ablation work items left (next: {', '.join(todo[:3])}).", ""]
+        lines += [
+            f"Success % on `test` scenes (runs {', '.join(map(str, runs_of('test')))}, scenes 0-"
+            f"{self.args.episodes - 1} of each), task horizons, sampled actions. Every row trains with VIOLA's "
+            f"tuned setting ({setting}; `results/{self.task}_tuning.md`), training seed 0; the VIOLA row is its "
+            "seed 0 (the main table has its mean over seeds). p: McNemar's exact test against VIOLA seed 0 on "
+            f"the same scenes. Made by `python benchmarks/task_table.py --task {self.task}` at commit "
+            f"`{self.commit}`.",
+            "",
+            "| Row | " + " | ".join(f"{VARIANT_NAMES[v]} | p" for v in VARIANTS) + " |",
+            "|---|" + "---:|---:|" * len(VARIANTS),
+        ]
+        for m in methods:
+            if m not in eps:
+                continue
+            row = []
+            for v in VARIANTS:
+                seed0 = [r for r in eps[m].get(0, []) if r["variant"] == v]
+                if not seed0:
+                    row += ["-", ""]
+                    continue
+                rate = 100 * sum(r["success"] for r in seed0) / len(seed0)
+                pv = ""
+                if m != "viola" and "viola" in eps:
+                    pairs = pooled_pairs({"viola": {0: eps["viola"].get(0, [])}, m: {0: eps[m][0]}}, v, ("viola", m))
+                    pv = format_p(pairs[0].p) if pairs else ""
+                row += [f"{rate:.1f} ({len(seed0)})", pv]
+            label = "VIOLA (seed 0)" if m == "viola" else ABLATIONS[m.split("-", 1)[1]]
+            lines.append(f"| {label} | " + " | ".join(row) + " |")
+        base = self.results / f"{self.task}_ablations"
+        atomic_write_text(base.with_suffix(".md"), "\n".join(lines) + "\n")
+        atomic_write_json(base.with_suffix(".json"), {"commit": self.commit, "cells": cells, "todo": todo,
+                                                      "episodes": {f"{m}_seed{s}": e for m in methods if m in eps
+                                                                   for s, e in eps[m].items()}},
+                          indent=1, sort_keys=True)  # fmt: skip
+        return [base.with_suffix(".md"), base.with_suffix(".json")]
 
     def _write_tuning(self) -> list[Path]:
         records = {m: self.choice(m) for m in METHODS}
@@ -524,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
             break
         log.info("work item: %s", item)
         t0 = time.perf_counter()
-        table.do(item)
+        table.do(item, plan)
         done_now += 1
         written = table.write(plan)
         log.info("%s done in %.1f min", item, (time.perf_counter() - t0) / 60)

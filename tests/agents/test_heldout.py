@@ -111,3 +111,25 @@ def test_bc_rnn_trains_on_windows_as_long_as_the_chunks_it_acts_in(dataset, kw, 
     assert agent.window_length == window
     batch = agent._training_data().sample()
     assert batch.shape[-1] == window
+
+
+def test_a_training_seed_reproduces_and_another_seed_changes_init_data_order_and_result(dataset, tmp_path):
+    def run(seed: int, name: str):
+        agent = make_agent(dataset, tmp_path / name, seed=seed, total_steps=3, checkpoint_every=3)
+        init = {k: v.clone() for k, v in agent.policy.state_dict().items()}
+        torch.manual_seed(1234)  # whatever the caller's RNG state, the run's own seed decides
+        agent = make_agent(dataset, tmp_path / name, seed=seed, total_steps=3, checkpoint_every=3)
+        assert all(torch.equal(v, agent.policy.state_dict()[k]) for k, v in init.items())
+        first = agent._training_data().sample()["robot0_joint_pos"][:, -1, 0]  # demo * 1000 + step
+        agent = make_agent(dataset, tmp_path / name, seed=seed, total_steps=3, checkpoint_every=3)
+        agent.learn(progress_bar=False)
+        return init, first, agent.policy.state_dict()
+
+    init_a, first_a, end_a = run(1, "a")
+    init_b, first_b, end_b = run(1, "b")
+    init_c, first_c, end_c = run(2, "c")
+    assert torch.equal(first_a, first_b) and not torch.equal(first_a, first_c)
+    for k in end_a:
+        assert torch.equal(end_a[k], end_b[k]), k
+    assert any(not torch.equal(init_a[k], init_c[k]) for k in init_a)
+    assert any(not torch.equal(end_a[k], end_c[k]) for k in end_a)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import cv2
+import pytest
 
 from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl.evaluation.splits import SplitError
 from viola_rl.evaluation.tables import bar_chart, collect, markdown_table, tables_main
 
 
@@ -26,14 +28,14 @@ def _write(path, method, task, outcomes):
 
 
 def test_table_and_chart(tmp_path):
-    _write(tmp_path / "viola_run0.jsonl", "VIOLA", "sorting", {("canonical", 0): [1, 1, 1, 0]})
-    _write(tmp_path / "viola_run1.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 1, 0, 0]})  # merged
+    _write(tmp_path / "viola_run1.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 1, 1, 0]})
+    _write(tmp_path / "viola_run2.jsonl", "VIOLA", "sorting", {("canonical", 2): [1, 1, 0, 0]})  # merged
     _write(
-        tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 0): [0, 0, 0, 1], ("placement", 0): [0] * 4}
+        tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 1): [0, 0, 0, 1], ("placement", 1): [0] * 4}
     )
-    cells, methods = collect([tmp_path])
+    cells, methods = collect([tmp_path], split="test")
     assert methods == ["BC", "VIOLA"]  # paper order
-    assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"0": 0.75, "1": 0.5}
+    assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"1": 0.75, "2": 0.5}
     table = markdown_table(cells, methods)
     lines = table.splitlines()
     assert lines[0] == "| Task | Variant | BC | VIOLA |"
@@ -68,3 +70,16 @@ def test_chart_tells_a_zero_cell_from_a_missing_one(tmp_path):
     cols = differ.any(axis=0).nonzero()[0]
     # the charts differ in one bar's width only: the 0 % bar's label, which the missing cell does not have
     assert cols.size and cols.max() - cols.min() < 18
+
+
+def test_a_test_table_refuses_val_episodes_and_names_the_fix(tmp_path, capsys):
+    """Run 0 (val) is where choices are made; a reported table must not count it."""
+    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 0], ("canonical", 0): [1, 1]})
+    with pytest.raises(SplitError, match=r"takes 'test' episodes .* got a 'val' one \(canonical, run 0"):
+        collect([tmp_path], split="test")
+    with pytest.raises(SystemExit, match="--split test"):
+        tables_main([str(tmp_path), "--md", str(tmp_path / "t.md"), "--png", ""])
+    assert not (tmp_path / "t.md").exists()
+    # a val-only table (one that informs a choice) is made on request
+    _write(tmp_path / "val" / "bc.jsonl", "BC", "sorting", {("canonical", 0): [1, 0]})
+    assert tables_main([str(tmp_path / "val"), "--split", "val", "--md", str(tmp_path / "v.md"), "--png", ""]) == 0

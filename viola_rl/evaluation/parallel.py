@@ -731,13 +731,13 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from viola_envs.core import VARIANTS
 
-    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
-    variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
-    results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
-    try:
+    try:  # bad arguments are refused before the model loads
         runs = runs_for(args.split, _ints(args.runs) if args.runs else None)
     except ValueError as e:
         raise SystemExit(f"viola-rl eval: {e}") from None
+    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
+    variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
+    results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
     summary = evaluate_parallel(
         agent, task, variants, runs, _ints(args.episode_ids) if args.episode_ids else args.episodes,
         results_path=results, num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic,

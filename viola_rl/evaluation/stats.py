@@ -54,7 +54,7 @@ def read_successes(path: str | os.PathLike, variant: str, scenes: range | None =
 
 def _table_successes(table: Path, member: str, variant: str, scenes: range | None) -> dict[Scene, bool]:
     """``table.json#eval_x.jsonl``: the episodes a results table JSON keeps of one results file (the form
-    ``benchmarks/sorting_table.py`` commits), read like the file itself."""
+    the former ``benchmarks/sorting_table.py`` committed), read like the file itself."""
     if not table.exists():
         raise FileNotFoundError(f"{table}: no such results table JSON")
     kept = json.loads(table.read_text()).get("episodes")
