@@ -19,7 +19,9 @@ Work order (most informative first): VIOLA and BC-RNN tuned and evaluated on Can
 seeds 1 and 2 on the same two variants, then BC and VIOLA-Patch, then Distractor and Camera-Jitter for every
 trained seed; the paper's Table 2 ablations (VIOLA's tuned setting with one part off, seed 0) on Canonical
 and Placement come before those, on the other two variants last. ``--baseline-seeds`` gives BC and
-VIOLA-Patch more seeds. ``results/<task>_ablations.{md,json}`` is rebuilt with the table.
+VIOLA-Patch more seeds. ``results/<task>_ablations.{md,json}`` is rebuilt with the table, and so is
+``results/<task>_rpn_retest.md``: VIOLA's seeds retrained on the same demos proposed by the other shipped RPN
+weights (after BC and VIOLA-Patch, before the ablations), which decides the weights the project ships.
 
 Resuming: a training run continues from its ``last.pt`` (exact: the trainer checkpoints its RNG states); a
 results file skips the episodes it holds. Training runs that do not depend on each other (the learning rates
@@ -44,7 +46,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -77,6 +78,11 @@ ABLATIONS = {
     "random_erasing": "w/o random erasing",
 }
 ABLATION_METHODS = tuple(f"viola-{flag}" for flag in ABLATIONS)
+#: the RPN retest: VIOLA, with VIOLA's tuned setting, on the same demos proposed by the other shipped weights
+#: (the main dataset of ``examples/bc_sorting.py`` is proposed with ``sim_rpn_v3.pt``; this one with the
+#: default ``sim_rpn.pt``)
+RPN_METHOD = "viola-rpn_default"
+NAMES[RPN_METHOD] = "VIOLA (default-RPN proposals)"
 NAMES.update({f"viola-{flag}": f"VIOLA -{flag}" for flag in ABLATIONS})
 #: targets of the issue this table answers (VIOLA's own floors, per task and variant)
 VIOLA_FLOORS = {"sorting": {"canonical": 80.0, "placement": 40.0}}
@@ -110,10 +116,16 @@ def work_plan(seeds: dict[str, int]) -> list[Item]:
             items += [Item("eval", m, (s,), v) for s in more for v in first]
     for m in ("bc", "patch"):
         items += [Item("tune", m), *(Item("eval", m, (0,), v) for v in first)]
+    items.append(Item("train", RPN_METHOD, tuple(range(seeds["viola"]))))  # the RPN retest, Canonical
+    items += [Item("eval", RPN_METHOD, (s,), "canonical") for s in range(seeds["viola"])]
     for m in ABLATION_METHODS:  # Table 2: one seed on the first two variants
         items += [Item("train", m, (0,)), *(Item("eval", m, (0,), v) for v in first)]
     for v in rest:
-        items += [Item("eval", m, (s,), v) for m in METHODS for s in range(seeds[m] if m in ("viola", "bc_rnn") else 1)]
+        items += [
+            Item("eval", m, (s,), v)
+            for m in METHODS
+            for s in range(seeds[m] if m in ("viola", "bc_rnn") else 1)
+        ]
     for m in ("bc", "patch"):
         more = tuple(range(1, seeds[m]))
         if more:
@@ -125,7 +137,7 @@ def work_plan(seeds: dict[str, int]) -> list[Item]:
 
 def policy_of(method: str) -> str:
     """The ``--policy`` a method trains: an ablation is a VIOLA with one switch off."""
-    return "viola" if method in ABLATION_METHODS else method
+    return "viola" if method in ABLATION_METHODS or method == RPN_METHOD else method
 
 
 def switch_overrides(method: str) -> list[str]:
@@ -164,6 +176,34 @@ class Table:
         self.commit = _git_commit_of(REPO)
         self.dataset = Path(args.dataset)
 
+    # ---- data
+    def dataset_of(self, method: str) -> Path:
+        """The demos a method trains on: the main dataset, or for the RPN retest its copy proposed with the
+        default shipped RPN weights (made here once: a copy, then ``viola-rl propose``, which resumes)."""
+        if method != RPN_METHOD:
+            return self.dataset
+        from viola_rl.proposals.rpn import DEFAULT_WEIGHTS
+
+        path = self.out / "data" / f"{self.dataset.stem}_rpn_default.hdf5"
+        if not path.exists():
+            import shutil
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp")
+            shutil.copyfile(self.dataset, tmp)
+            os.replace(tmp, path)
+        import h5py
+
+        from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
+        from viola_rl.proposals.rpn import pretrained_proposals
+
+        with h5py.File(path, "r") as f:
+            k = int(f["data"].attrs.get("proposal_k", 10))
+            size = int(f["data"][sorted(f["data"].keys())[0]]["obs"]["agentview_image"].shape[1])
+        propose_dataset(path, pretrained_proposals(size, k, DEFAULT_WEIGHTS), sim_rpn_source(DEFAULT_WEIGHTS), k=k,
+                        progress=False)  # fmt: skip
+        return path
+
     # ---- paths
     def exp_name(self, method: str, lr: float, seed: int) -> str:
         return f"{method}_lr{lr:g}_seed{seed}"
@@ -181,7 +221,7 @@ class Table:
     def _train_cmd(self, method: str, lr: float, seed: int) -> list[str]:
         run = self.run_dir(method, lr, seed)
         return [
-            sys.executable, "-m", "viola_rl", "train", "--task", self.task, "--dataset", str(self.dataset),
+            sys.executable, "-m", "viola_rl", "train", "--task", self.task, "--dataset", str(self.dataset_of(method)),
             "--preset", self.args.preset, "--policy", policy_of(method), "--total-steps", str(self.grid.steps),
             *switch_overrides(method),
             "--lr", repr(lr), "--seed", str(seed), "--set", f"snapshot_every={self.grid.snapshot_every}",
@@ -254,7 +294,9 @@ class Table:
             "criterion": "lowest loss on the dataset's held-out demos (mask/valid), fixed windows",
         }  # fmt: skip
         atomic_write_json(self.tuning_file(method), record, indent=1)
-        log.info("%s: chose lr %g, step %d (held-out loss %.4f)", method, best.lr, best.step, best.heldout_loss)
+        log.info(
+            "%s: chose lr %g, step %d (held-out loss %.4f)", method, best.lr, best.step, best.heldout_loss
+        )
         return record
 
     def model(self, method: str, seed: int):
@@ -322,10 +364,14 @@ class Table:
             runs = self._runs_of(item)
             # fill the parallel training slots with the runs of the next training items (their models are
             # then ready when their turn comes)
-            for later in plan[plan.index(item) + 1:] if item in plan else []:
+            for later in plan[plan.index(item) + 1 :] if item in plan else []:
                 if len(runs) >= self.args.train_jobs:
                     break
-                if later.kind == "train" and self.choice(later.method) is not None and not self.item_done(later):
+                if (
+                    later.kind == "train"
+                    and self.choice(later.method) is not None
+                    and not self.item_done(later)
+                ):
                     runs += self._runs_of(later)
             self.train_runs(runs)
             for s in item.seeds:
@@ -338,7 +384,7 @@ class Table:
         from viola_rl.evaluation.parallel import ResultsFile
 
         out: dict[str, dict[int, list[dict]]] = {}
-        for m in (*METHODS, *ABLATION_METHODS):
+        for m in (*METHODS, *ABLATION_METHODS, RPN_METHOD):
             for s in range(max(self.seeds.values())):
                 f = self.eval_path(m, s)
                 if f.exists():
@@ -351,13 +397,17 @@ class Table:
         written = self._write_tuning()
         all_eps = self.episodes()
         written += self._write_ablations(all_eps, plan)
+        written += self._write_rpn_retest(all_eps, plan)
         eps = {m: e for m, e in all_eps.items() if m in METHODS}
         cells = {m: seed_cells(by_seed, "test") for m, by_seed in eps.items()}
         n_target = len(runs_of("test")) * self.args.episodes
         lines = [f"# {self.task.capitalize()}: BC, BC-RNN, VIOLA-Patch and VIOLA on the results protocol", ""]
         todo = [str(i) for i in plan if not self.item_done(i)]
         if todo:
-            lines += [f"**PARTIAL**: {len(todo)} of {len(plan)} work items left (next: {', '.join(todo[:4])}).", ""]
+            lines += [
+                f"**PARTIAL**: {len(todo)} of {len(plan)} work items left (next: {', '.join(todo[:4])}).",
+                "",
+            ]
         lines += [
             f"Success % on `test` scenes only (runs {', '.join(map(str, runs_of('test')))}, scenes "
             f"0-{self.args.episodes - 1} of each: {n_target} per seed and cell), at the task's horizons, sampled "
@@ -392,7 +442,9 @@ class Table:
             for v in VARIANTS:
                 c = cells.get(m, {}).get(v)
                 if c:
-                    per = ", ".join(f"seed {s}: {100 * r:.0f} ({c['episodes'][s]})" for s, r in c["seeds"].items())
+                    per = ", ".join(
+                        f"seed {s}: {100 * r:.0f} ({c['episodes'][s]})" for s, r in c["seeds"].items()
+                    )
                     lines.append(f"- {NAMES[m]} {VARIANT_NAMES[v]}: {per}")
         lines += ["", "Models (sha256 of the file every episode records):", ""]
         for m, by_seed in eps.items():
@@ -449,7 +501,12 @@ class Table:
                 got = 100 * cells["viola"][v]["mean"]
                 verdicts.append(f"- {VARIANT_NAMES[v]}: VIOLA {got:.1f} % against the floor {floor:.0f} %: "
                                 f"{'met' if got >= floor else 'NOT met'}")  # fmt: skip
-        return lines + ["", "Targets (judged on what is in so far):", "", *(verdicts or ["- nothing to judge yet"])]
+        return lines + [
+            "",
+            "Targets (judged on what is in so far):",
+            "",
+            *(verdicts or ["- nothing to judge yet"]),
+        ]
 
     def _write_ablations(self, eps: dict, plan: list[Item]) -> list[Path]:
         from viola_rl.evaluation.stats import format_p
@@ -458,8 +515,11 @@ class Table:
         cells = {m: seed_cells(eps[m], "test") for m in methods if m in eps}
         todo = [str(i) for i in plan if i.method in ABLATION_METHODS and not self.item_done(i)]
         choice = self.choice("viola")
-        setting = "not tuned yet" if choice is None else (
-            f"lr {choice['chosen']['lr']:g}, {choice['chosen']['step']} steps")
+        setting = (
+            "not tuned yet"
+            if choice is None
+            else (f"lr {choice['chosen']['lr']:g}, {choice['chosen']['step']} steps")
+        )
         lines = [f"# {self.task.capitalize()}: the paper's Table 2 (VIOLA with one part switched off)", ""]
         if todo:
             lines += [f"**PARTIAL**: {len(todo)} ablation work items left (next: {', '.join(todo[:3])}).", ""]
@@ -486,7 +546,9 @@ class Table:
                 rate = 100 * sum(r["success"] for r in seed0) / len(seed0)
                 pv = ""
                 if m != "viola" and "viola" in eps:
-                    pairs = pooled_pairs({"viola": {0: eps["viola"].get(0, [])}, m: {0: eps[m][0]}}, v, ("viola", m))
+                    pairs = pooled_pairs(
+                        {"viola": {0: eps["viola"].get(0, [])}, m: {0: eps[m][0]}}, v, ("viola", m)
+                    )
                     pv = format_p(pairs[0].p) if pairs else ""
                 row += [f"{rate:.1f} ({len(seed0)})", pv]
             label = "VIOLA (seed 0)" if m == "viola" else ABLATIONS[m.split("-", 1)[1]]
@@ -498,6 +560,49 @@ class Table:
                                                                    for s, e in eps[m].items()}},
                           indent=1, sort_keys=True)  # fmt: skip
         return [base.with_suffix(".md"), base.with_suffix(".json")]
+
+    def _write_rpn_retest(self, eps: dict, plan: list[Item]) -> list[Path]:
+        from viola_rl.evaluation.stats import format_p
+
+        todo = [str(i) for i in plan if i.method == RPN_METHOD and not self.item_done(i)]
+        lines = [
+            f"# {self.task.capitalize()}: VIOLA on v3-RPN vs default-RPN proposals, over training seeds",
+            "",
+        ]
+        if todo:
+            lines += [f"**PARTIAL**: {len(todo)} work items left (next: {', '.join(todo[:3])}).", ""]
+        lines += [
+            "The same demos, proposed by the shipped `sim_rpn_v3.pt` (the main dataset, `examples/bc_sorting.py`'s "
+            "default) or by the default `sim_rpn.pt`; VIOLA's tuned setting for both, the same training seeds, "
+            "`test` scenes, Canonical. This retests `results/rpn_weights_policy.md`, whose 35/50 vs 13/50 was one "
+            "seed on run-0 scenes that also made the choice. Made by `python benchmarks/task_table.py "
+            f"--task {self.task}` at commit `{self.commit}`.",
+            "",
+            "| Proposals | " + " | ".join(VARIANT_NAMES[v] for v in VARIANTS) + " |",
+            "|---|" + "---:|" * len(VARIANTS),
+        ]
+        for m, label in (("viola", "v3 RPN (VIOLA)"), (RPN_METHOD, "default RPN")):
+            cells = seed_cells(eps[m], "test") if m in eps else {}
+            row = []
+            for v in VARIANTS:
+                c = cells.get(v)
+                row.append(
+                    "-"
+                    if c is None
+                    else f"{100 * c['mean']:.1f} ± {100 * c['std']:.1f} ({len(c['seeds'])} seeds)"
+                )
+            lines.append(f"| {label} | " + " | ".join(row) + " |")
+        lines += ["", "Paired over the pooled (seed, run, episode) keys both have:", ""]
+        for v in VARIANTS:
+            for p in pooled_pairs(
+                {k: eps[k] for k in ("viola", RPN_METHOD) if k in eps}, v, ("viola", RPN_METHOD)
+            ):
+                lines.append(f"- {VARIANT_NAMES[v]}: v3 {100 * p.rate_a:.0f} % vs default {100 * p.rate_b:.0f} % over "
+                             f"{p.pairs} pairs (seeds {p.seeds}); only v3 {p.only_a}, only default {p.only_b}; "
+                             f"McNemar p {format_p(p.p)}")  # fmt: skip
+        base = self.results / f"{self.task}_rpn_retest"
+        atomic_write_text(base.with_suffix(".md"), "\n".join(lines) + "\n")
+        return [base.with_suffix(".md")]
 
     def _write_tuning(self) -> list[Path]:
         records = {m: self.choice(m) for m in METHODS}
@@ -520,7 +625,9 @@ class Table:
                 chosen = r["chosen"]["lr"] == lr
                 vals = [by.get((lr, s)) for s in self.grid.candidate_steps]
                 cells = [
-                    ("**%.3f**" if chosen and s == r["chosen"]["step"] else "%.3f") % x if x is not None else "-"
+                    ("**%.3f**" if chosen and s == r["chosen"]["step"] else "%.3f") % x
+                    if x is not None
+                    else "-"
                     for s, x in zip(self.grid.candidate_steps, vals)
                 ]
                 pick = f"step {r['chosen']['step']}" if chosen else ""
@@ -570,7 +677,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", default=None,
                    help="demos with proposals (default: examples/bc_sorting.py's output for the task)")  # fmt: skip
     p.add_argument("--preset", default="cpu")
-    p.add_argument("--out", default=None, help="models, runs, per-episode files (default outputs/<task>_table)")
+    p.add_argument(
+        "--out", default=None, help="models, runs, per-episode files (default outputs/<task>_table)"
+    )
     p.add_argument("--results-dir", default=str(REPO / "results"))
     p.add_argument("--episodes", type=int, default=25, help="scenes per test run (2 test runs)")
     p.add_argument("--seeds", type=int, default=3, help="training seeds of VIOLA and BC-RNN")
@@ -616,7 +725,11 @@ def main(argv: list[str] | None = None) -> int:
         written = table.write(plan)
         log.info("%s done in %.1f min", item, (time.perf_counter() - t0) / 60)
         if args.git_commit:
-            _commit_results(Path(args.git_commit), written, f"results: {args.task} table, {item} (commit {table.commit[:12]})")
+            _commit_results(
+                Path(args.git_commit),
+                written,
+                f"results: {args.task} table, {item} (commit {table.commit[:12]})",
+            )
     return 0
 
 

@@ -28,17 +28,17 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "initial-states": ("viola_envs.initial_states", "main", "generate or check the fixed evaluation scenes"),
     "scenes": ("viola_envs.contact_sheet", "main", "write a contact sheet PNG of every task and variant"),
     "train": (
-        "viola_rl.agents.viola",
-        "train_main",
+        "viola_rl.commands.train",
+        "main",
         "train a VIOLA (or baseline) policy by behavioural cloning",
     ),
     "eval": (
-        "viola_rl.evaluation.parallel",
-        "eval_main",
+        "viola_rl.commands.eval",
+        "main",
         "evaluate a policy on fixed initial states (parallel, resumable)",
     ),
     "open-loop": (
-        "viola_rl.evaluation.open_loop",
+        "viola_rl.commands.open_loop",
         "main",
         "replay demos through a policy: per-dimension action error, gripper accuracy",
     ),
@@ -48,8 +48,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "collect results files into a Table-1 style Markdown table",
     ),
     "attention": (
-        "viola_rl.evaluation.attention",
-        "attention_main",
+        "viola_rl.commands.attention",
+        "main",
         "draw the top-3 attended regions of a rollout",
     ),
     "finetune": (

@@ -57,7 +57,11 @@ def test_snapshots_hold_the_weights_of_their_step_and_load_into_a_model(dataset,
     agent = make_agent(dataset, tmp_path / "a", snapshot_every=4, checkpoint_every=6, lr=3e-3)
     agent.learn(progress_bar=False)
     ckpts = tmp_path / "a/run/checkpoints"
-    assert sorted(p.name for p in ckpts.glob("step_*.pt")) == ["step_000004.pt", "step_000008.pt", "step_000012.pt"]
+    assert sorted(p.name for p in ckpts.glob("step_*.pt")) == [
+        "step_000004.pt",
+        "step_000008.pt",
+        "step_000012.pt",
+    ]
     # held-out loss at every snapshot step and every selection step (6, 12), once each
     assert agent.trainer.curve["heldout_step"] == [4.0, 6.0, 8.0, 12.0]
 

@@ -151,7 +151,7 @@ def test_unknown_hyperparameter_is_named(dataset, tmp_path):
 
 
 def test_train_main_cli(dataset, tmp_path, capsys):
-    from viola_rl.agents.viola import train_main
+    from viola_rl.commands.train import main as train_main
 
     argv = ["--dataset", str(dataset), "--preset", "quick", "--total-steps", "2", "--log-dir", str(tmp_path)]
     argv += ["--exp-name", "cli", "--logger", "none", "--no-progress", "--set", "history=2", "lr=0.001"]

@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-from viola_rl.evaluation.parallel import ResultsFile, eval_main
+from viola_rl.commands.eval import main as eval_main
+from viola_rl.evaluation.parallel import ResultsFile
 from viola_rl.evaluation.protocol import Candidate, TuningGrid, choose, pooled_pairs, seed_cells
 from viola_rl.evaluation.splits import (
     SplitError,
@@ -106,6 +107,7 @@ def test_work_plan_puts_the_informative_cells_first_and_covers_every_cell_once(l
     expected = {(m, s, v) for m, n in (("viola", 3), ("bc_rnn", 3), ("bc", 2), ("patch", 1))
                 for s in range(n) for v in tt.VARIANTS}  # fmt: skip
     expected |= {(m, 0, v) for m in tt.ABLATION_METHODS for v in tt.VARIANTS}  # Table 2: one seed
+    expected |= {(tt.RPN_METHOD, s, "canonical") for s in range(3)}  # the RPN retest: VIOLA's seeds
     assert len(evals) == len(set(evals)) and set(evals) == expected
     # a seed is evaluated only after the item that makes its model
     made: set[tuple[str, int]] = set()

@@ -82,4 +82,7 @@ def test_a_test_table_refuses_val_episodes_and_names_the_fix(tmp_path, capsys):
     assert not (tmp_path / "t.md").exists()
     # a val-only table (one that informs a choice) is made on request
     _write(tmp_path / "val" / "bc.jsonl", "BC", "sorting", {("canonical", 0): [1, 0]})
-    assert tables_main([str(tmp_path / "val"), "--split", "val", "--md", str(tmp_path / "v.md"), "--png", ""]) == 0
+    assert (
+        tables_main([str(tmp_path / "val"), "--split", "val", "--md", str(tmp_path / "v.md"), "--png", ""])
+        == 0
+    )

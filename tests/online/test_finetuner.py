@@ -5,29 +5,15 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests.online.tiny import ONLINE, tiny_bc
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
-from viola_rl.data.hdf5 import write_synthetic
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.policies import find_module
 
-TINY = dict(policy="patch", image_size=32, history=3, embed_dim=16, num_layers=1, num_heads=2, head_dim=8,
-            ff_dim=32, mlp_dims=(32,), patch_grid=2)  # fmt: skip
-ONLINE = dict(num_workers=1, frames_per_batch=8, batch_size=16, hidden=(32, 32), horizon=10, utd=0.5)
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return write_synthetic(tmp_path_factory.mktemp("d") / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
-
-
-def _bc() -> VIOLA:
-    torch.manual_seed(0)
-    return VIOLA("sorting", None, preset="quick", logger=None, **TINY)
-
 
 def test_encoder_is_shared_with_the_bc_actor(demos):
-    bc = _bc()
+    bc = tiny_bc()
     ft = OnlineFinetuner(bc, dataset=demos, finetune_encoder=True, **ONLINE)
     enc = find_module(bc.policy, ObjectCentricEncoder)
     assert ft.encoder is enc and ft.make_policy().encoder is enc
@@ -49,7 +35,7 @@ def test_encoder_is_shared_with_the_bc_actor(demos):
 
 @pytest.mark.slow  # ~90 s: real env steps, two agent builds
 def test_learn_updates_critic_then_kill_and_resume_restores_buffer(demos, tmp_path):
-    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE)
     assert ft.load_demos() == 21 and len(ft.demo_buffer) == 21
     critic0 = ft.loss.qvalue_network_params.clone()
 
@@ -83,7 +69,7 @@ def test_learn_updates_critic_then_kill_and_resume_restores_buffer(demos, tmp_pa
 @pytest.mark.slow  # ~25 s: two env worker processes
 def test_two_worker_collector_takes_updated_weights(demos):
     """The MultiSyncCollector path (atomic weight sync): updates run and each batch comes from the workers."""
-    ft = OnlineFinetuner(_bc(), dataset=demos, **{**ONLINE, "num_workers": 2})
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **{**ONLINE, "num_workers": 2})
     policy = ft.make_policy(explore=True)
     collector = ft._make_collector(policy, 32)
     try:
@@ -103,7 +89,7 @@ def test_parallel_evaluator_scores_a_finetuner_and_keys_results_by_its_weights(d
     so the results of two fine-tuned models never share a file."""
     from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
 
-    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE)
     path = tmp_path / "after.jsonl"
     summary = evaluate_parallel(
         ft, "sorting", ["canonical"], [0], 2, results_path=path, num_workers=1, horizon=4, deterministic=True
@@ -123,20 +109,20 @@ def test_parallel_evaluator_scores_a_finetuner_and_keys_results_by_its_weights(d
 
 def test_il_proposal_setting_reaches_the_target_and_the_acting_policy(demos):
     """``il_proposal`` decides the BC proposal both in the TD target (the loss's module) and when acting."""
-    ft = OnlineFinetuner(_bc(), dataset=demos, **ONLINE)
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE)
     assert ft.config.il_proposal == "sample"
     assert ft.loss.bc_proposal is ft.bc_proposal and ft.bc_proposal.module.sample
     assert ft.make_policy().il_sample
-    greedy = OnlineFinetuner(_bc(), dataset=demos, il_proposal="mode", **ONLINE)
+    greedy = OnlineFinetuner(tiny_bc(), dataset=demos, il_proposal="mode", **ONLINE)
     assert not greedy.bc_proposal.module.sample and not greedy.make_policy().il_sample
     with pytest.raises(ValueError, match="il_proposal"):
-        OnlineFinetuner(_bc(), dataset=demos, il_proposal="mean", **ONLINE)
+        OnlineFinetuner(tiny_bc(), dataset=demos, il_proposal="mean", **ONLINE)
 
 
 def test_warm_start_fits_the_actor_to_the_demos_and_runs_once(demos, tmp_path):
     """IBRL warm start: the RL actor's error on the demo actions falls, the target actor is the fitted actor,
     the critic moved, the selector scores with the new target critic; a saved and reloaded agent skips it."""
-    ft = OnlineFinetuner(_bc(), dataset=demos, actor_pretrain_steps=150, critic_pretrain_steps=5, lr=1e-3,
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, actor_pretrain_steps=150, critic_pretrain_steps=5, lr=1e-3,
                          actor_dropout=0.0, **{**ONLINE, "hidden": (64, 64)})  # fmt: skip
     ft.load_demos()
     demo = ft.demo_buffer[: len(ft.demo_buffer)]
@@ -197,7 +183,7 @@ def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):
     errors = {}
     for alpha in (None, 0.05):
         torch.manual_seed(0)
-        ft = OnlineFinetuner(_bc(), dataset=demos, actor_bc_alpha=alpha, lr=1e-3, actor_dropout=0.0,
+        ft = OnlineFinetuner(tiny_bc(), dataset=demos, actor_bc_alpha=alpha, lr=1e-3, actor_dropout=0.0,
                              **{**ONLINE, "hidden": (64, 64)})  # fmt: skip
         ft.load_demos()
         metrics = [ft.update() for _ in range(30)]
@@ -208,7 +194,7 @@ def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):
         errors[alpha] = float((pred - demo["action"].clamp(-1, 1)).pow(2).mean())
     assert errors[0.05] < errors[None], errors
     with pytest.raises(ValueError, match="actor_bc_alpha"):
-        OnlineFinetuner(_bc(), dataset=demos, actor_bc_alpha=0.0, **ONLINE)
+        OnlineFinetuner(tiny_bc(), dataset=demos, actor_bc_alpha=0.0, **ONLINE)
 
 
 def test_collector_envs_warm_up_like_the_evaluator():
@@ -228,7 +214,7 @@ def test_collector_envs_warm_up_like_the_evaluator():
 def test_residual_finetuner_starts_as_the_bc_policy_and_learns_a_bounded_correction(demos):
     """``residual_scale`` + ``bootstrap="td3"``: residual RL on the BC policy. Before any update its action is
     the BC policy's own sample; updates (with the TD3+BC term) change the correction, which stays in bounds."""
-    ft = OnlineFinetuner(_bc(), dataset=demos, residual_scale=0.2, bootstrap="td3", actor_bc_alpha=2.5,
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, residual_scale=0.2, bootstrap="td3", actor_bc_alpha=2.5,
                          lr=1e-3, **ONLINE)  # fmt: skip
     policy = ft.make_policy(explore=False)
     assert policy.mode == "rl" and ft.loss.residual
@@ -248,13 +234,13 @@ def test_residual_finetuner_starts_as_the_bc_policy_and_learns_a_bounded_correct
         corrected = ft.actor.module(emb, base)
     assert (corrected - base).abs().max() <= 0.2 + 1e-6
     with pytest.raises(ValueError, match="residual_scale"):
-        OnlineFinetuner(_bc(), dataset=demos, residual_scale=3.0, **ONLINE)
+        OnlineFinetuner(tiny_bc(), dataset=demos, residual_scale=3.0, **ONLINE)
 
 
 def test_episode_transitions_store_the_discounted_return_that_followed_each_step():
     from viola_rl.agents.online import episode_transitions
 
-    enc = find_module(_bc().policy, ObjectCentricEncoder)
+    enc = find_module(tiny_bc().policy, ObjectCentricEncoder)
     tokens = torch.randn(4, 5, 16)  # (L + 1, N_tok, D); stored as token windows, not encoded
     kw = dict(encoder=enc, history=3, n_step=2, gamma=0.9, store="tokens")
     td = episode_transitions(
@@ -267,7 +253,7 @@ def test_episode_transitions_store_the_discounted_return_that_followed_each_step
 
 
 def test_cql_finetuner_stores_returns_with_the_demos_and_reports_the_penalty(demos):
-    ft = OnlineFinetuner(_bc(), dataset=demos, cql_alpha=0.5, residual_scale=0.1, **ONLINE)
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, cql_alpha=0.5, residual_scale=0.1, **ONLINE)
     ft.load_demos()
     returns = ft.demo_buffer[: len(ft.demo_buffer)]["mc_return"].reshape(-1)
     assert returns.max() == 1.0 and 0 < returns.min() < 1  # every demo ends in success: gamma ** steps to go
@@ -280,8 +266,8 @@ def test_emaq_finetuner_trains_no_actor_and_self_imitation_steps_the_bc_head(dem
     self_imitation each update also takes the filtered-BC step on the (shared) GMM head. Acting draws
     il_samples proposals and takes one of them."""
     with pytest.raises(ValueError, match="rl_proposal"):
-        OnlineFinetuner(_bc(), dataset=demos, rl_proposal=False, actor_pretrain_steps=10, **ONLINE)
-    bc = _bc()
+        OnlineFinetuner(tiny_bc(), dataset=demos, rl_proposal=False, actor_pretrain_steps=10, **ONLINE)
+    bc = tiny_bc()
     ft = OnlineFinetuner(bc, dataset=demos, rl_proposal=False, il_samples=4, self_imitation=True, **ONLINE)
     assert set(ft.optimizers) == {"critic", "bc"} and ft.loss.il_samples == 4 and not ft.loss.rl_proposal
     assert {id(p) for g in ft.optimizers["bc"].param_groups for p in g["params"]} == {
@@ -298,14 +284,14 @@ def test_emaq_finetuner_trains_no_actor_and_self_imitation_steps_the_bc_head(dem
     assert any(not torch.equal(p, q) for p, q in zip(bc.head.parameters(), head0))
     pol = ft.make_policy(explore=True)
     assert pol.il_samples == 4 and not pol.rl_proposal
-    plain = OnlineFinetuner(_bc(), dataset=demos, il_proposal="mode", il_samples=4, **ONLINE)
+    plain = OnlineFinetuner(tiny_bc(), dataset=demos, il_proposal="mode", il_samples=4, **ONLINE)
     assert plain.loss.il_samples == 1 and "bc" not in plain.optimizers  # the mode is a single proposal
 
 
 def test_awr_finetuner_weights_every_episode_and_saves_its_value_critic(demos, tmp_path):
     """method='awr': the GMM head (shared with the BC agent) and a state-value critic train on demos and
     every online episode; it acts with the BC policy; the value critic survives save/load."""
-    bc = _bc()
+    bc = tiny_bc()
     ft = OnlineFinetuner(bc, dataset=demos, method="awr", critic_pretrain_steps=3, **ONLINE)
     assert set(ft.optimizers) == {"bc", "value"} and ft.make_policy().mode == "bc"
     from viola_rl.modules.gmm import GMMHead
@@ -325,4 +311,4 @@ def test_awr_finetuner_weights_every_episode_and_saves_its_value_critic(demos, t
         again.awr_loss.value_network_params.to_dict(), ft.awr_loss.value_network_params.to_dict()
     )
     with pytest.raises(ValueError, match="finetune_encoder"):
-        OnlineFinetuner(_bc(), dataset=demos, method="awr", finetune_encoder=True, **ONLINE)
+        OnlineFinetuner(tiny_bc(), dataset=demos, method="awr", finetune_encoder=True, **ONLINE)

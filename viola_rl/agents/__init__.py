@@ -5,7 +5,7 @@ from __future__ import annotations
 from viola_rl.agents.online import OnlineConfig, OnlineFinetuner
 from viola_rl.agents.presets import PRESETS, TrainConfig, get_preset
 from viola_rl.agents.trainer import Trainer
-from viola_rl.agents.viola import VIOLA, PolicyState, eval_main, train_main
+from viola_rl.agents.viola import VIOLA, PolicyState
 
 __all__ = [
     "OnlineConfig",
@@ -15,7 +15,5 @@ __all__ = [
     "TrainConfig",
     "Trainer",
     "VIOLA",
-    "eval_main",
     "get_preset",
-    "train_main",
 ]

@@ -24,7 +24,6 @@ window is left-padded with its first frame and masked, exactly as training windo
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -56,8 +55,9 @@ from viola_rl.modules import (
     make_patch_actor,
     make_viola_actor,
 )
+from viola_rl.proposals.rpn import saved_proposal_source
 
-__all__ = ["VIOLA", "PolicyState", "train_main", "eval_main"]
+__all__ = ["VIOLA", "PolicyState"]
 
 log = logging.getLogger(__name__)
 
@@ -96,16 +96,6 @@ def _attr_str(value: Any) -> str | None:
     if value is None:
         return None
     return value.decode() if isinstance(value, bytes) else str(value)
-
-
-def saved_proposal_source(data: Mapping[str, Any]) -> str | None:
-    """The ``proposal_source`` of a :meth:`VIOLA.save` payload; for files saved before checkpoints recorded it,
-    the one its training dataset still names (None when neither says)."""
-    source = data.get("proposal_source")
-    dataset = data.get("dataset")
-    if source is None and dataset is not None and Path(dataset).exists():
-        source = _dataset_info(dataset).get("proposal_source")
-    return source
 
 
 def saved_render_quality(data: Mapping[str, Any]) -> str | None:
@@ -305,7 +295,11 @@ class VIOLA:
         keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if self.uses_proposals else [])
         # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
         return SequenceDataset(
-            self.dataset, keys, split=list(names), seq_len=self.window_length, batch_size=self.config.batch_size
+            self.dataset,
+            keys,
+            split=list(names),
+            seq_len=self.window_length,
+            batch_size=self.config.batch_size,
         )
 
     def _training_data(self):
@@ -726,121 +720,3 @@ def _prepare_observation(
         else:
             out["proposals"] = propose(out[IMAGE_KEYS[0]]).float().to(device)
     return TensorDict(out, batch_size=[n], device=device)
-
-
-# ---------------------------------------------------------------------------- command line
-def _parse_value(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="viola-rl train", description="Train a VIOLA (or baseline) policy by BC."
-    )
-    p.add_argument("--dataset", required=True, help="robomimic HDF5 with obs/proposals")
-    p.add_argument("--task", default=None, help="task name (default: from the dataset's env_args)")
-    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "quick"])
-    p.add_argument("--policy", default=None, choices=["viola", "bc", "bc_rnn", "patch"])
-    p.add_argument("--total-steps", type=int, default=None)
-    p.add_argument("--epochs", type=float, default=None)
-    p.add_argument("--device", default=None)
-    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
-    p.add_argument("--log-dir", default="runs")
-    p.add_argument("--exp-name", default=None, help="run folder name (reuse it with --resume)")
-    p.add_argument(
-        "--resume", action="store_true", help="continue from <log-dir>/<exp-name>/checkpoints/last.pt"
-    )
-    p.add_argument("--out", default=None, help="where to save the model (default: <run>/model.pt)")
-    p.add_argument(
-        "--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
-        help="any hyperparameter, JSON values (repeatable: --set lr=3e-4 --set snapshot_every=1000)",
-    )  # fmt: skip
-    p.add_argument(
-        "--seed", type=int, default=None,
-        help="training seed: initialisation, data order and augmentation (default: the preset's, 7)",
-    )  # fmt: skip
-    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
-    p.add_argument("--no-progress", action="store_true")
-    return p
-
-
-def train_main(argv: Sequence[str] | None = None) -> int:
-    """``viola-rl train``: train on a dataset, save the model, print where it went."""
-    args = _train_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    hp: dict[str, Any] = {}
-    for item in args.set:
-        if "=" not in item:
-            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        hp[key] = _parse_value(value)
-    if args.policy:
-        hp["policy"] = args.policy
-    if args.seed is not None:
-        hp["seed"] = args.seed
-    if args.lr is not None:
-        hp["lr"] = args.lr
-    if args.device:
-        hp["device"] = args.device
-    logger = None if args.logger == "none" else args.logger
-    model = VIOLA(
-        args.task,
-        args.dataset,
-        args.preset,
-        logger=logger,
-        log_dir=args.log_dir,
-        exp_name=args.exp_name,
-        **hp,
-    )
-    model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
-    out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
-    model.save(out)
-    print(
-        f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step {model.trainer.best_step})"
-    )
-    return 0
-
-
-def eval_main(argv: Sequence[str] | None = None) -> int:
-    """``viola-rl eval``: evaluate a saved model on the fixed initial states; print and optionally write JSON."""
-    p = argparse.ArgumentParser(prog="viola-rl eval", description="Evaluate a saved policy (paper protocol).")
-    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
-    p.add_argument("--task", default=None)
-    p.add_argument("--variant", default="canonical")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--run", type=int, default=0, help="which of the 3 stored runs of initial states")
-    p.add_argument("--horizon", type=int, default=None, help="default: the task's evaluation horizon")
-    p.add_argument("--deterministic", action="store_true")
-    p.add_argument("--device", default=None)
-    p.add_argument("--video", default=None, help="MP4/GIF of the first episode")
-    p.add_argument("--json", default=None, help="write the result here")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import viola_envs
-    from viola_envs import initial_states
-    from viola_rl.evaluation.rollout import evaluate_policy
-
-    model = VIOLA.load(args.model, device=args.device)
-    task = args.task or model.task
-    if task is None:
-        raise SystemExit("the model does not record its task; pass --task")
-    env = viola_envs.make_task(
-        task,
-        variant=args.variant,
-        image_size=model.policy_config.image_size,
-        render_quality=model.render_quality or "fast",
-    )
-    scenes = initial_states.load(task, args.variant).run(args.run)
-    result = evaluate_policy(
-        model, env, args.episodes, deterministic=args.deterministic, initial_states=scenes,
-        horizon=args.horizon, video_path=args.video, progress_bar=True,
-    )  # fmt: skip
-    summary = {"task": task, "variant": args.variant, "run": args.run, **result.to_dict()}
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=2))
-    print(f"{task}/{args.variant}: success {result.success_rate:.3f} over {result.n_episodes} episodes")
-    return 0

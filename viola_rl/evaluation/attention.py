@@ -17,7 +17,6 @@ weights: ``softmax(q k^T / sqrt(head_dim))`` with the same boolean mask (dropout
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 from collections.abc import Sequence
@@ -29,9 +28,9 @@ import torch
 from torch import nn
 
 from viola_rl.atomic import atomic_write_image
-from viola_rl.evaluation.rollout import WARMUP_STEPS, load_agent_for_eval, warmup, write_video
+from viola_rl.evaluation.rollout import WARMUP_STEPS, warmup
 
-__all__ = ["AttentionRecorder", "draw_regions", "rollout_attention", "attention_main", "TOP_K"]
+__all__ = ["AttentionRecorder", "draw_regions", "rollout_attention", "TOP_K"]
 
 log = logging.getLogger(__name__)
 
@@ -169,44 +168,3 @@ def write_strip(frames: Sequence[np.ndarray], path: str | os.PathLike, n: int = 
     idx = np.unique(np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int))
     strip = np.concatenate([frames[i] for i in idx], axis=1)
     return atomic_write_image(path, cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
-
-
-def attention_main(argv: Sequence[str] | None = None) -> int:
-    """``viola-rl attention``: PNG strip + MP4 of the top-3 attended regions over one evaluation episode."""
-    p = argparse.ArgumentParser(
-        prog="viola-rl attention", description="Draw the action token's top-3 regions."
-    )
-    p.add_argument("model", help="file written by VIOLA.save / viola-rl train (VIOLA or VIOLA-Patch)")
-    p.add_argument("--task", default=None)
-    p.add_argument("--variant", default="canonical")
-    p.add_argument("--run", type=int, default=0)
-    p.add_argument("--episode", type=int, default=0, help="stored scene id")
-    p.add_argument("--steps", type=int, default=None, help="policy steps (default: the task's horizon)")
-    p.add_argument("--deterministic", action="store_true")
-    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the shipped ones)")
-    p.add_argument("--scale", type=int, default=4, help="upscaling of the drawn frames")
-    p.add_argument("--strip-frames", type=int, default=8)
-    p.add_argument("--out", default="results/attention", help="output folder")
-    p.add_argument("--device", default=None)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import viola_envs
-    from viola_envs import initial_states
-    from viola_rl.evaluation.parallel import task_horizon
-
-    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
-    steps = args.steps or task_horizon(task, args.variant)
-    env = viola_envs.make_task(
-        task, variant=args.variant, image_size=agent.policy_config.image_size, horizon=steps + WARMUP_STEPS
-    )
-    scenes = initial_states.load(task, args.variant)
-    out = rollout_attention(
-        agent, env, steps, initial_state=scenes.states[args.run, args.episode],
-        episode_index=int(scenes.episode_index[args.run, args.episode]), deterministic=args.deterministic,
-        scale=args.scale,
-    )  # fmt: skip
-    stem = Path(args.out) / f"{task}_{args.variant}_run{args.run}_ep{args.episode}_attention"
-    png = write_strip(out["frames"], stem.with_suffix(".png"), args.strip_frames)
-    mp4 = write_video(out["frames"], stem.with_suffix(".mp4"))
-    print(f"wrote {png} and {mp4} ({len(out['frames'])} steps, success={out['success']})")
-    return 0

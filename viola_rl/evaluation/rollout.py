@@ -28,7 +28,6 @@ __all__ = [
     "EvalResult",
     "evaluate_policy",
     "as_initial_states",
-    "load_agent_for_eval",
     "write_video",
     "WARMUP_STEPS",
 ]
@@ -254,24 +253,3 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int 
                 writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
             writer.release()
     return path
-
-
-def load_agent_for_eval(
-    model: str | Path, *, task: str | None = None, rpn: str | Path | None = None, device: str | None = None
-) -> tuple[Any, str]:
-    """A saved :class:`~viola_rl.VIOLA` and the task to evaluate it on (``task`` overrides the recorded one);
-    ``rpn`` replaces its proposal source by other sim-RPN weights (frames upsampled as the shipped ones)."""
-    from viola_rl.agents.viola import VIOLA
-
-    agent = VIOLA.load(model, device=device)
-    task = task or agent.task
-    if task is None:
-        raise SystemExit(f"{model} does not record its task; pass --task")
-    if rpn is not None:
-        from viola_rl.proposals.base import ProposalModule
-        from viola_rl.proposals.rpn import pretrained_proposals
-
-        cfg = agent.policy_config
-        agent.proposal_module = ProposalModule(pretrained_proposals(cfg.image_size, cfg.num_proposals, rpn))
-        agent.proposal_module.to(agent.device)
-    return agent, task

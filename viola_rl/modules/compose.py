@@ -137,13 +137,11 @@ def default_proposal_module(
     Raises ``FileNotFoundError`` when the weights are not installed.
     """
     from viola_rl.proposals.base import ProposalModule
-    from viola_rl.proposals.rpn import pretrained_proposals, weights_for_source
+    from viola_rl.proposals.rpn import pretrained_proposals, saved_proposal_source, weights_for_source
 
     weights = None
     if checkpoint is not None:
         path = Path(checkpoint)
-        from viola_rl.agents.viola import saved_proposal_source
-
         data = _read_viola_file(path / "bc.pt" if path.is_dir() else path)
         weights = weights_for_source(saved_proposal_source(data))
     return ProposalModule(pretrained_proposals(image_size, num_proposals, weights))

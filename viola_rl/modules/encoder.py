@@ -18,7 +18,7 @@ from viola_rl.modules.transformer import TemporalTransformer
 from viola_rl.modules.trunks import ResNet18Trunk, SpatialSoftmax
 
 if TYPE_CHECKING:
-    from viola_rl.modules.policies import PolicyConfig
+    from viola_rl.modules.config import PolicyConfig
 
 __all__ = [
     "ObjectCentricEncoder",

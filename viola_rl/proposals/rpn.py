@@ -240,6 +240,22 @@ def find_sim_rpn_weights(source: str, search: Sequence[str | Path] = ()) -> Path
     return None
 
 
+def saved_proposal_source(data: dict) -> str | None:
+    """The proposal source a saved policy was trained with: the ``proposal_source`` its checkpoint payload
+    records, else (files saved before checkpoints recorded it) the one its training dataset still names;
+    None when neither says. With :func:`weights_for_source` this is the one resolver from a checkpoint to
+    the RPN weights it acts with."""
+    source = data.get("proposal_source")
+    dataset = data.get("dataset")
+    if source is None and dataset is not None and Path(dataset).exists():
+        from viola_rl.data.hdf5 import open_dataset
+
+        with open_dataset(dataset) as f:
+            value = f["data"].attrs.get("proposal_source")
+        source = value.decode() if isinstance(value, bytes) else (None if value is None else str(value))
+    return source
+
+
 def weights_for_source(source: str | None) -> Path | None:
     """The shipped weights that produced proposals of ``source`` (a dataset's or checkpoint's
     ``proposal_source``); None means the current default: when ``source`` is None, or (with a warning) when it

@@ -1,0 +1,12 @@
+"""Fixtures of the online tests: a small synthetic demo file (two episodes, 32 px, 4-D actions)."""
+
+from __future__ import annotations
+
+import pytest
+
+from viola_rl.data.hdf5 import write_synthetic
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("d") / "demos.hdf5", [12, 9], image_size=32, action_dim=4)

@@ -1,0 +1,149 @@
+"""The layout of ``online.pt`` (what :meth:`OnlineFinetuner.save` writes beside ``bc.pt`` and ``buffers/``), and
+the reading of older layouts.
+
+Format 2 (``"viola_rl.online/2"``)::
+
+    format, method, config, task, dataset
+    networks        the method's own modules: IBRL {"loss": IBRLLoss}, AWR {"awr_loss": AWRLoss}, filtered BC {}
+    bc_head         the GMM head (shared with the BC agent; the fine-tuned one)
+    encoder         the encoder (fine-tuned with finetune_encoder=True; read by viola_rl.modules.compose too)
+    optimizers      {name: Adam state}, the method's own
+    counters, curve, rng
+    legacy_weights  None, or the inert tensors of a format-1 checkpoint (see :func:`upgrade`)
+
+Format 1 (``"viola_rl.online/1"``) had ``loss`` (IBRL's actor, twin critics and their targets) for EVERY
+method, and ``awr_loss`` (None unless AWR), in place of ``networks`` and ``legacy_weights``. Everything is a
+tensor, number, string, list or dict, so ``torch.load(weights_only=True)`` reads both.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from viola_rl.agents.trainer import atomic_save, get_rng_state, set_rng_state
+
+if TYPE_CHECKING:
+    from viola_rl.agents.online.base import OnlineFinetuner
+
+__all__ = ["FORMAT", "FORMAT_V1", "finetuner_state", "load_buffers", "read", "restore", "save", "upgrade"]
+
+FORMAT = "viola_rl.online/2"
+FORMAT_V1 = "viola_rl.online/1"
+#: the replay buffers saved under ``buffers/``: demos, all online episodes, successful online episodes
+BUFFER_NAMES = ("demos", "online", "success")
+
+
+def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, Any]:
+    """``state`` in format 2 (a format-2 state is returned as it is; a format-1 one is converted)."""
+    fmt = state.get("format") if isinstance(state, dict) else None
+    if fmt == FORMAT:
+        return state
+    if fmt != FORMAT_V1:
+        raise ValueError(
+            f"{where} is not an OnlineFinetuner checkpoint (format {fmt!r}, expected {FORMAT!r} or "
+            f"{FORMAT_V1!r}); pass the folder OnlineFinetuner.save() wrote"
+        )
+    method = state["config"]["method"]
+    new = {k: v for k, v in state.items() if k not in ("loss", "awr_loss")}
+    new.update(format=FORMAT, method=method, legacy_weights=None)
+    if method == "ibrl":
+        new["networks"] = {"loss": state["loss"]}
+        return new
+    new["networks"] = {"awr_loss": state["awr_loss"]} if method == "awr" else {}
+    # Format 1 built IBRL's actor, twin critics and target copies for awr and filtered_bc too, and saved them
+    # in "loss". Neither method reads them (both act with the GMM head; AWR learns a state-value critic of its
+    # own), so the new code builds no such networks and loads these weights into nothing, on purpose. They are
+    # kept as inert tensors for one reason: OnlineFinetuner.weights() hashed them, and that hash is the
+    # model_sha256 that keys results files, so dropping them would orphan the results of every old checkpoint.
+    new["legacy_weights"] = {f"online.{k}": v for k, v in state["loss"].items()}
+    return new
+
+
+def finetuner_state(ft: OnlineFinetuner) -> dict[str, Any]:
+    """``ft``'s ``online.pt`` in format 2 (the layout above)."""
+    return {
+        "format": FORMAT,
+        "method": ft.config.method,
+        "config": ft.config.to_dict(),
+        "task": ft.task,
+        "dataset": None if ft.dataset is None else str(ft.dataset),
+        "networks": ft._network_state(),
+        "bc_head": ft.bc_head.state_dict(),
+        "encoder": ft.encoder.state_dict(),
+        "optimizers": {k: v.state_dict() for k, v in ft.optimizers.items()},
+        "counters": {
+            "frames": ft.frames,
+            "updates": ft.updates,
+            "episodes": ft.episodes,
+            "update_debt": ft._update_debt,
+            "demos_loaded": ft._demos_loaded,
+            "pretrain": ft.pretrain_metrics,
+            "demo_capacity": ft.data.demo_capacity,
+        },
+        "curve": {k: list(v) for k, v in ft.curve.items()},
+        "rng": get_rng_state(),
+        "legacy_weights": ft._legacy_weights,
+    }
+
+
+def restore(ft: OnlineFinetuner, state: dict[str, Any]) -> None:
+    """Load ``state`` (format 2, or format 1) into ``ft``, a fine-tuner of the same method."""
+    state = upgrade(state)
+    if state["method"] != ft.config.method:
+        raise ValueError(
+            f"this state is of a method={state['method']!r} fine-tuner, not {ft.config.method!r}: load it with "
+            f"OnlineFinetuner.load(path), or into OnlineFinetuner(..., method={state['method']!r})"
+        )
+    ft._load_network_state(state["networks"])
+    ft._legacy_weights = state.get("legacy_weights")
+    ft.bc_head.load_state_dict(state["bc_head"])
+    ft.encoder.load_state_dict(state["encoder"])
+    for k, opt in ft.optimizers.items():
+        opt.load_state_dict(state["optimizers"][k])
+    c = state["counters"]
+    ft.frames, ft.updates, ft.episodes = int(c["frames"]), int(c["updates"]), int(c["episodes"])
+    ft._update_debt, ft._demos_loaded = float(c["update_debt"]), bool(c["demos_loaded"])
+    ft.pretrain_metrics = c.get("pretrain")
+    ft.curve = {k: list(v) for k, v in state["curve"].items()}
+    set_rng_state(state["rng"])
+
+
+def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = True) -> Path:
+    """Write ``path/`` = ``bc.pt`` (the BC agent), ``online.pt``, ``config.json`` and ``buffers/`` (replaced
+    whole: written beside, then swapped in)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    ft.bc.save(path / "bc.pt")
+    if include_buffer:
+        tmp = Path(tempfile.mkdtemp(prefix=".buffers.", dir=path))
+        for name, rb in zip(BUFFER_NAMES, ft.data.buffers()):
+            if len(rb):
+                rb.dumps(tmp / name)
+        old = path / "buffers"
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(tmp, old)
+    atomic_save(ft.state_dict(), path / "online.pt")
+    (path / "config.json").write_text(json.dumps(ft.config.to_dict(), indent=2))
+    return path
+
+
+def read(path: str | os.PathLike) -> dict[str, Any]:
+    """``path/online.pt`` in format 2 (read with ``weights_only=True``)."""
+    file = Path(path) / "online.pt"
+    return upgrade(torch.load(file, map_location="cpu", weights_only=True), str(file))
+
+
+def load_buffers(ft: OnlineFinetuner, path: str | os.PathLike, demo_capacity: int) -> None:
+    """Rebuild ``ft``'s buffers (the demo buffer sized ``demo_capacity``) and fill them from ``path/buffers``."""
+    ft.data.reset(demo_capacity)
+    for name, rb in zip(BUFFER_NAMES, ft.data.buffers()):
+        if (Path(path) / "buffers" / name).exists():
+            rb.loads(Path(path) / "buffers" / name)

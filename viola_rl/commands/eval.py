@@ -1,0 +1,115 @@
+"""``viola-rl eval``: parallel, resumable evaluation of a saved policy on the fixed scenes of a split."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from viola_rl.agents.viola import VIOLA
+from viola_rl.evaluation.parallel import evaluate_parallel, summary_line
+from viola_rl.evaluation.splits import SPLITS, runs_for
+
+__all__ = ["main", "load_agent_for_eval", "parse_ints"]
+
+
+def load_agent_for_eval(
+    model: str | Path, *, task: str | None = None, rpn: str | Path | None = None, device: str | None = None
+) -> tuple[Any, str]:
+    """A saved :class:`~viola_rl.VIOLA` and the task to evaluate it on (``task`` overrides the recorded one);
+    ``rpn`` replaces its proposal source by other sim-RPN weights (frames upsampled as the shipped ones)."""
+    agent = VIOLA.load(model, device=device)
+    task = task or agent.task
+    if task is None:
+        raise SystemExit(f"{model} does not record its task; pass --task")
+    if rpn is not None:
+        from viola_rl.proposals.base import ProposalModule
+        from viola_rl.proposals.rpn import pretrained_proposals
+
+        cfg = agent.policy_config
+        agent.proposal_module = ProposalModule(pretrained_proposals(cfg.image_size, cfg.num_proposals, rpn))
+        agent.proposal_module.to(agent.device)
+    return agent, task
+
+
+def parse_ints(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="viola-rl eval",
+        description="Evaluate a saved policy on the fixed initial states in parallel workers (resumable).",
+    )
+    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
+    p.add_argument("--task", default=None, help="default: the task the model records")
+    p.add_argument("--variants", default="canonical", help="comma list, or 'all'")
+    p.add_argument(
+        "--split", choices=sorted(SPLITS), default=None,
+        help="scenes of a split: val (run 0, for choices) or test (runs 1,2, for reported numbers); "
+        "see docs/evaluation.md. Default: val",
+    )  # fmt: skip
+    p.add_argument(
+        "--runs", default=None, help="runs of stored scenes, e.g. 1,2 or 0-2 (within --split if given)"
+    )
+    p.add_argument("--episodes", type=int, default=100, help="first N scenes of each run")
+    p.add_argument(
+        "--episode-ids", default=None, help="explicit scene ids instead of --episodes, e.g. 0-9,20"
+    )
+    p.add_argument("--workers", type=int, default=2, help="environment worker processes")
+    p.add_argument(
+        "--inference-threads", type=int, default=None,
+        help="torch threads for the policy (default: all cores; lower it beside other jobs)",
+    )  # fmt: skip
+    p.add_argument("--horizon", type=int, default=None, help="policy steps (default: TASKS.md per variant)")
+    p.add_argument("--deterministic", action="store_true", help="most probable mode's mean (paper: sampled)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the action sampling")
+    p.add_argument("--device", default=None)
+    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the shipped ones)")
+    p.add_argument("--method", default=None, help="method name in tables (default: from the model)")
+    p.add_argument(
+        "--results", default=None, help="JSONL results file (default: results/eval/<model>_<task>.jsonl)"
+    )
+    p.add_argument("--video-dir", default=None, help="write MP4s of --video-episodes here")
+    p.add_argument("--video-episodes", default="0", help="scene ids to film (with --video-dir)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``viola-rl eval``: parallel, resumable evaluation; prints the summary table."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from viola_envs.core import VARIANTS
+
+    try:  # bad arguments are refused before the model loads
+        runs = runs_for(args.split, parse_ints(args.runs) if args.runs else None)
+    except ValueError as e:
+        raise SystemExit(f"viola-rl eval: {e}") from None
+    agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
+    variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
+    results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
+    summary = evaluate_parallel(
+        agent, task, variants, runs, parse_ints(args.episode_ids) if args.episode_ids else args.episodes,
+        results_path=results, num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic,
+        seed=args.seed, model_path=args.model, method=args.method, video_dir=args.video_dir,
+        video_episodes=parse_ints(args.video_episodes), progress_bar=not args.no_progress,
+        inference_threads=args.inference_threads,
+    )  # fmt: skip
+    print(f"{summary.get('method', '?')} on {task} ({results}):")
+    for variant, s in summary["variants"].items():
+        print(f"  {variant:<14} {summary_line(s)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,89 @@
+"""``viola-rl train``: behavioural cloning of a VIOLA (or baseline) policy on a robomimic HDF5 dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from viola_rl.agents.viola import VIOLA
+
+__all__ = ["main"]
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="viola-rl train", description="Train a VIOLA (or baseline) policy by BC."
+    )
+    p.add_argument("--dataset", required=True, help="robomimic HDF5 with obs/proposals")
+    p.add_argument("--task", default=None, help="task name (default: from the dataset's env_args)")
+    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "quick"])
+    p.add_argument("--policy", default=None, choices=["viola", "bc", "bc_rnn", "patch"])
+    p.add_argument("--total-steps", type=int, default=None)
+    p.add_argument("--epochs", type=float, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
+    p.add_argument("--log-dir", default="runs")
+    p.add_argument("--exp-name", default=None, help="run folder name (reuse it with --resume)")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from <log-dir>/<exp-name>/checkpoints/last.pt"
+    )
+    p.add_argument("--out", default=None, help="where to save the model (default: <run>/model.pt)")
+    p.add_argument(
+        "--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+        help="any hyperparameter, JSON values (repeatable: --set lr=3e-4 --set snapshot_every=1000)",
+    )  # fmt: skip
+    p.add_argument(
+        "--seed", type=int, default=None,
+        help="training seed: initialisation, data order and augmentation (default: the preset's, 7)",
+    )  # fmt: skip
+    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``viola-rl train``: train on a dataset, save the model, print where it went."""
+    args = _train_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    hp: dict[str, Any] = {}
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        hp[key] = _parse_value(value)
+    if args.policy:
+        hp["policy"] = args.policy
+    if args.seed is not None:
+        hp["seed"] = args.seed
+    if args.lr is not None:
+        hp["lr"] = args.lr
+    if args.device:
+        hp["device"] = args.device
+    logger = None if args.logger == "none" else args.logger
+    model = VIOLA(
+        args.task,
+        args.dataset,
+        args.preset,
+        logger=logger,
+        log_dir=args.log_dir,
+        exp_name=args.exp_name,
+        **hp,
+    )
+    model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
+    out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
+    model.save(out)
+    print(
+        f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step {model.trainer.best_step})"
+    )
+    return 0
