@@ -45,7 +45,7 @@ class NoisyActions:
 
 
 def _successes(path: Path, scenes: set[int]) -> dict[int, bool]:
-    from viola_rl.evaluation.parallel import ResultsFile
+    from viola_rl.evaluation.results import ResultsFile
 
     return {int(e["episode"]): bool(e["success"]) for e in ResultsFile(path).episodes
             if e["episode"] in scenes and e["run"] == 0}  # fmt: skip

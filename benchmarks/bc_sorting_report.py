@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
-from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl.evaluation.results import ResultsFile
 from viola_rl.hardware import machine_info
 
 TARGET_MIN = 60.0

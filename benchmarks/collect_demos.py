@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from viola_rl.data.collect import collect_demos
-from viola_rl.data.hdf5 import validate
+from viola_rl.data.validation import validate
 
 
 def main(argv: list[str] | None = None) -> int:

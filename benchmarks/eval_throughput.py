@@ -53,12 +53,14 @@ def _case(
     spin_wait: bool | None = None,
     env: dict | None = None,
 ) -> dict:
-    from viola_rl.evaluation.parallel import WARMUP_STEPS, _deal, _env_fn, _scenes, run_episodes
+    from viola_rl.evaluation.engine import WARMUP_STEPS
+    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
 
-    specs = _scenes(task, variant, [0], episodes)
-    queues = _deal(specs, workers)
+    specs = stored_scenes(task, variant, [0], episodes)
+    queues = deal_scenes(specs, workers)
     fns = [
-        _env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ()), **(env or {})) for q in queues
+        worker_env_fn(task, variant, size, horizon + WARMUP_STEPS, q, *(props or ()), **(env or {}))
+        for q in queues
     ]
     records: list[dict] = []
     timed = _Timed(policy)
@@ -117,7 +119,8 @@ def main() -> None:
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from viola_rl.agents.viola import VIOLA
-    from viola_rl.evaluation.parallel import RandomPolicy, worker_proposals
+    from viola_rl.evaluation.engine import RandomPolicy
+    from viola_rl.evaluation.parallel import worker_proposals
 
     agent = VIOLA(args.task, None, args.preset, logger=None)
     k = agent.policy_config.num_proposals

@@ -88,7 +88,7 @@ def _command(folder: str, run: dict) -> str:
 
 
 def _episodes(path: Path) -> list[dict]:
-    from viola_rl.evaluation.parallel import ResultsFile
+    from viola_rl.evaluation.results import ResultsFile
 
     return ResultsFile(path).episodes
 

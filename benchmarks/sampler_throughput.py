@@ -3,7 +3,8 @@
 Builds a synthetic robomimic-layout dataset of realistic size (default 100 demos x 300 steps, about
 2.9 GB of images) in a scratch folder, loads it into a memory-mapped TorchRL storage and times
 ``SequenceDataset.sample()`` + ``make_augmentation()`` (shift + random erasing + box noise). The target is
->= 5 batches/s, i.e. >= 10x faster than one CPU training step (about 2 s, /work/shared/STACK.md).
+>= 5 batches/s, i.e. >= 10x faster than one CPU training step (about 2 s: an assumed typical CPU
+training step, not measured here).
 
     python benchmarks/sampler_throughput.py [--demos 100] [--steps 300] [--batches 50]
 
@@ -24,11 +25,11 @@ import torch
 
 from viola_rl.atomic import atomic_write_text
 from viola_rl.data.augment import make_augmentation
-from viola_rl.data.hdf5 import write_synthetic
 from viola_rl.data.sampler import SequenceDataset
+from viola_rl.data.synthetic import write_synthetic
 
 TARGET_BATCHES_PER_S = 5.0
-STEP_S = 2.0  # one CPU training step, STACK.md
+STEP_S = 2.0  # assumed typical CPU training step (s), not measured here
 
 
 def _time(ds: SequenceDataset, n: int, prefetch: int = 0) -> float:

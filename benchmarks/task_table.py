@@ -321,7 +321,8 @@ class Table:
 
     # ---- evaluation
     def evaluate(self, method: str, seed: int, variant: str) -> None:
-        from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel
+        from viola_rl.evaluation.parallel import evaluate_parallel
+        from viola_rl.evaluation.results import ResultsFile
 
         f = self.eval_path(method, seed)
         runs = runs_of("test")
@@ -343,7 +344,7 @@ class Table:
         if item.kind == "train":
             c = self.choice(item.method)
             return c is not None and all(self.model_path(item.method, s).exists() for s in item.seeds)
-        from viola_rl.evaluation.parallel import ResultsFile
+        from viola_rl.evaluation.results import ResultsFile
 
         f = self.eval_path(item.method, item.seeds[0])
         if not f.exists():
@@ -381,7 +382,7 @@ class Table:
 
     # ---- the tables
     def episodes(self) -> dict[str, dict[int, list[dict]]]:
-        from viola_rl.evaluation.parallel import ResultsFile
+        from viola_rl.evaluation.results import ResultsFile
 
         out: dict[str, dict[int, list[dict]]] = {}
         for m in (*METHODS, *ABLATION_METHODS, RPN_METHOD):
@@ -462,8 +463,9 @@ class Table:
         }  # fmt: skip
         atomic_write_json(base.with_suffix(".json"), data, indent=1, sort_keys=True)
         written += [base.with_suffix(".md"), base.with_suffix(".json")]
-        if cells:
-            written.append(self._chart(cells, base.with_suffix(".png")))
+        chart = self._chart(cells, base.with_suffix(".png")) if cells else None
+        if chart is not None:  # None: no matplotlib (the chart is skipped with a warning)
+            written.append(chart)
         return written
 
     def _pairs_and_targets(self, eps: dict, cells: dict) -> list[str]:
@@ -638,7 +640,7 @@ class Table:
         atomic_write_json(base.with_suffix(".json"), {"commit": self.commit, "methods": records}, indent=1)
         return [base.with_suffix(".md"), base.with_suffix(".json")]
 
-    def _chart(self, cells: dict, path: Path) -> Path:
+    def _chart(self, cells: dict, path: Path) -> Path | None:
         from viola_rl.evaluation.tables import bar_chart
 
         chart: dict = {}

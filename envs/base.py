@@ -28,7 +28,8 @@ Subclass hooks (override in a task class; see `viola_envs.sorting.SortingEnv` fo
 - ``_extra_object_state(self) -> np.ndarray``: optional, extra entries appended to the privileged
   ``object`` observation vector (e.g. stove state).
 - class attributes: ``AGENTVIEW_POSE = (pos(3), quat_wxyz(4))`` (default: the Sorting/Stacking pose of
-  TASKS.md), ``HORIZONS = {"canonical": ..., "placement": ..., "distractor": ..., "camera_jitter": ...}``,
+  docs/tasks.md),
+  ``HORIZONS = {"canonical": ..., "placement": ..., "distractor": ..., "camera_jitter": ...}``,
   ``TASK_NAME`` (str) and ``N_MAX_BOXES`` (default 16).
 
 Variants are a constructor argument (``variant=...``); ``self.variant`` is set before `_create_objects`
@@ -119,7 +120,8 @@ def yaw_quat(yaw: float) -> np.ndarray:
 def jitter_pose(
     base_pos: Sequence[float], base_quat: Sequence[float], index: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-jitter pose ``index mod 5`` (TASKS.md): quat[2]+0.03, quat[1]+0.03, x+0.05, z-0.05, z+0.05."""
+    """Camera-jitter pose ``index mod 5`` (docs/tasks.md):
+    quat[2]+0.03, quat[1]+0.03, x+0.05, z-0.05, z+0.05."""
     pos = np.array(base_pos, dtype=np.float64)
     quat = np.array(base_quat, dtype=np.float64)
     k = int(index) % N_JITTER_POSES

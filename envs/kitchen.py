@@ -1,14 +1,22 @@
-"""Kitchen: bread into the pot, pot onto the stove, stove on, pot to the serving region, stove off (TASKS.md).
+"""Kitchen: bread into the pot, pot onto the stove, stove on, pot to the serving region, stove off.
+
+The task, its numbers and its success check: docs/tasks.md.
 
 Fixtures (table frame, world x = -0.2 + x): stove at (0.23, 0.095), button at (0.06, 0.10), serving region
 centred at (0.345, -0.15). The stove is on while the button's hinge angle is >= 0 and off while it is < 0;
 the lever rests against either joint limit (+-0.3 rad) and is reset to -0.4 rad (off; the joint limit
 brings it back to -0.3 within a few steps).
 
-"The stove was on at some point" is kept both as a Python attribute and in the qpos of the button's
-force-free memory slide joint (0 = never, 1 = was on), so it is part of the flat MuJoCo state: a state
-restored with ``reset_to`` gives the same flag. ``restore_task_state`` reads it (and also sets it when the
-restored hinge angle is already >= 0).
+Success is the strict form of the task sentence (docs/tasks.md): a per-step state machine remembers
+``cooked`` = at some step the stove was on while the pot stood on the stove plate with the bread inside it;
+success = cooked and, now, the pot in the serving region with the bread inside it and the stove off.
+
+The task memory is kept both as Python attributes (``stove_ever_on``, ``cooked``) and in the qpos of the
+button's force-free memory slide joint, as a level: 0 = the stove was never on, 1 = it was on, 2 = cooked
+(which implies 1). So it is part of the flat MuJoCo state: a state restored with ``reset_to`` gives the same
+flags (a stored initial scene, taken right after a reset, has level 0). ``restore_task_state`` reads it (and
+also sets a flag when the restored state itself satisfies it: hinge angle >= 0, or cooking right now).
+States saved before ``cooked`` existed hold only 0 or 1 and load as not cooked.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from .kitchen_objects import (
     BURNER_OFF_RGBA,
     BURNER_ON_RGBA,
     POT_HALF,
+    POT_WALL,
     STOVE_HALF,
     ButtonObject,
     KitchenPotObject,
@@ -38,13 +47,22 @@ SERVING_SIZE = (0.14, 0.20)
 SERVING_TOLERANCE = np.array([0.05, 0.10, 0.05])
 BUTTON_RESET_ANGLE = -0.4
 N_DISTRACTOR_CUBES = 4
+# "bread in the pot": how far above the rim the bread's centre may be (bread leaning on the inner wall)
+BREAD_RIM_MARGIN = 0.01
+# "pot on the stove": how far the pot's base centre may be from the plate's top surface (m)
+POT_ON_STOVE_TOL = 0.01
+# memory joint levels
+MEMORY_NEVER_ON, MEMORY_WAS_ON, MEMORY_COOKED = 0.0, 1.0, 2.0
+# signs of the pot base's corners along its local x (row 0) and y (row 1)
+_BASE_CORNERS = np.array([[1.0, 1.0, -1.0, -1.0], [1.0, -1.0, 1.0, -1.0]])
 
 
 class KitchenEnv(ViolaTableEnv):
     """Kitchen task. Objects: ``pot``, ``bread``, ``stove`` (fixed), ``button`` (fixed, hinged lever),
     ``serving_region`` (visual marker) and, in the distractor variant, ``cube0`` .. ``cube3``.
 
-    Extra privileged state (`_extra_object_state`): [hinge angle, stove on, stove was on].
+    Extra privileged state (`_extra_object_state`): [hinge angle, stove on, stove was on] (``cooked`` is
+    not in it, so the observation size is unchanged; it is in the MuJoCo state).
     """
 
     TASK_NAME = "kitchen"
@@ -54,6 +72,7 @@ class KitchenEnv(ViolaTableEnv):
     def __init__(self, *args, **kwargs):
         self.stove_on = False
         self.stove_ever_on = False
+        self.cooked = False
         super().__init__(*args, **kwargs)
 
     # ------------------------------------------------------------------ model
@@ -113,9 +132,23 @@ class KitchenEnv(ViolaTableEnv):
         self._update_stove()
 
     def set_stove_ever_on(self, value: bool) -> None:
-        """Set the "stove was on at some point" flag (also written to the MuJoCo state)."""
+        """Set the "stove was on at some point" flag (also written to the MuJoCo state); False also clears
+        ``cooked``, which implies it."""
         self.stove_ever_on = bool(value)
-        self.sim.data.qpos[self._memory_qpos] = 1.0 if value else 0.0
+        if not value:
+            self.cooked = False
+        self._write_memory()
+
+    def set_cooked(self, value: bool) -> None:
+        """Set the ``cooked`` flag (also written to the MuJoCo state); True also sets ``stove_ever_on``."""
+        self.cooked = bool(value)
+        if value:
+            self.stove_ever_on = True
+        self._write_memory()
+
+    def _write_memory(self) -> None:
+        level = MEMORY_COOKED if self.cooked else MEMORY_WAS_ON if self.stove_ever_on else MEMORY_NEVER_ON
+        self.sim.data.qpos[self._memory_qpos] = level
 
     def _update_stove(self) -> None:
         self.stove_on = self.hinge_angle >= 0.0
@@ -123,19 +156,29 @@ class KitchenEnv(ViolaTableEnv):
             self.set_stove_ever_on(True)
         self.sim.model.geom_rgba[self._burner_geom] = BURNER_ON_RGBA if self.stove_on else BURNER_OFF_RGBA
 
+    def _update_cooked(self) -> None:
+        """Remember the cooking step: the stove on, the pot on the plate, the bread inside the pot."""
+        if not self.cooked and self.stove_on and self.pot_on_stove() and self.bread_in_pot():
+            self.set_cooked(True)
+
     def _post_step(self) -> None:
         self._update_stove()
+        self._update_cooked()
 
     def _reset_task_state(self) -> None:
         self.stove_ever_on = False
-        self.sim.data.qpos[self._memory_qpos] = 0.0
+        self.cooked = False
+        self.sim.data.qpos[self._memory_qpos] = MEMORY_NEVER_ON
         self.sim.data.qvel[self.sim.model.get_joint_qvel_addr(self.button.memory_joint)] = 0.0
         self.set_hinge_angle(BUTTON_RESET_ANGLE)
 
     def restore_task_state(self) -> None:
-        """Recompute the stove state from a loaded MuJoCo state (hinge angle and memory joint)."""
-        self.stove_ever_on = bool(self.sim.data.qpos[self._memory_qpos] > 0.5)
+        """Recompute the task state from a loaded MuJoCo state (hinge angle and memory joint)."""
+        level = float(self.sim.data.qpos[self._memory_qpos])
+        self.stove_ever_on = level > 0.5
+        self.cooked = level > 1.5
         self._update_stove()
+        self._update_cooked()
 
     def _extra_object_state(self) -> np.ndarray:
         return np.array([self.hinge_angle, float(self.stove_on), float(self.stove_ever_on)])
@@ -154,22 +197,52 @@ class KitchenEnv(ViolaTableEnv):
         return self.table_to_world(*BUTTON_XY, self.table_top_z)
 
     def pot_in_serving_region(self) -> bool:
+        """The pot's centre within (0.05, 0.10, 0.05) m of the serving region's centre (x, y, z)."""
         rel = self.body_pos("pot") - self.serving_center()
         return bool(np.all(np.abs(rel) < SERVING_TOLERANCE))
 
+    def _pot_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pot's world position and rotation matrix (columns: its local axes in world coordinates)."""
+        i = self._body_ids["pot"]
+        return np.array(self.sim.data.body_xpos[i]), np.array(self.sim.data.body_xmat[i]).reshape(3, 3)
+
     def bread_in_pot(self) -> bool:
-        """Bread touching the pot and its centre inside the pot's walls (used by the expert's sub-goal)."""
-        rel = self.body_pos("bread") - self.body_pos("pot")
-        inside = bool(np.all(np.abs(rel[:2]) < POT_HALF[:2]) and rel[2] < POT_HALF[2] + BREAD_HALF[2])
-        return inside and self.bread_touching_pot()
+        """The bread's centre, in the pot's frame, is inside the pot's inner walls, above its floor and below
+        its rim + ``BREAD_RIM_MARGIN`` (geometric; bread resting on the rim or against the outside is out)."""
+        pos, rot = self._pot_frame()
+        rel = rot.T @ (self.body_pos("bread") - pos)
+        return bool(
+            abs(rel[0]) < POT_HALF[0] - POT_WALL
+            and abs(rel[1]) < POT_HALF[1] - POT_WALL
+            and -POT_HALF[2] + POT_WALL < rel[2] < POT_HALF[2] + BREAD_RIM_MARGIN
+        )
+
+    def pot_on_stove(self) -> bool:
+        """The four corners of the pot's base are within the stove plate's xy footprint and the base centre is
+        within ``POT_ON_STOVE_TOL`` of the plate's top surface."""
+        pos, rot = self._pot_frame()
+        base = pos - rot[:, 2] * POT_HALF[2]
+        top = self.stove_center()
+        if abs(base[2] - top[2]) >= POT_ON_STOVE_TOL:
+            return False
+        corners = rot[:2, :2] @ (_BASE_CORNERS * POT_HALF[:2, None])
+        rel = base[:2, None] + corners - top[:2, None]
+        return bool(np.all(np.abs(rel) < STOVE_HALF[:2, None]))
 
     def bread_touching_pot(self) -> bool:
         return bool(self.check_contact(self.bread, self.pot))
 
-    def _check_success(self) -> bool:
+    def original_success(self) -> bool:
+        """The original authors' looser check, for comparison only (not the task's success): the pot in the
+        serving region, the stove off now, the bread touching the pot (inside or out) and the stove on at some
+        point (the pot need not have been on it)."""
         return (
             self.pot_in_serving_region()
             and not self.stove_on
             and self.bread_touching_pot()
             and self.stove_ever_on
         )
+
+    def _check_success(self) -> bool:
+        """Strict: cooked (see `_update_cooked`), and now the pot served with the bread inside, stove off."""
+        return self.cooked and not self.stove_on and self.pot_in_serving_region() and self.bread_in_pot()

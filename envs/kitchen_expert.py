@@ -5,7 +5,9 @@ Sequence: bread into the pot, pot (by its -y handle) onto the stove, push the bu
 waypoints whose targets are recomputed from the current object poses at every step; the end effector is
 driven toward the current waypoint by a clipped proportional law, so actions are smooth. The waypoint runner
 is this module's own rather than `viola_envs.experts.WaypointFollower` because it needs per-waypoint speed
-caps, completion predicates (the switch flipped) and completion callbacks (recording the grasp offset). A phase that ends
+caps, completion predicates (the switch flipped) and completion callbacks (recording the grasp offset). The
+sub-goals are the task's own predicates, the pieces of its strict success check (`KitchenEnv.bread_in_pot`,
+`KitchenEnv.pot_on_stove`, the stove on, `KitchenEnv.pot_in_serving_region`, the stove off). A phase that ends
 without its sub-goal (bread not in the pot, pot not on the stove, stove not switched) is retried (`MAX_TRIES` in
 all); bread found outside the pot when any later phase ends is put back (phase 0 again, into the pot wherever it
 stands, `MAX_BREAD_REPLACES` times at most) before the expert resumes the phase it was in.
@@ -108,7 +110,7 @@ class KitchenExpert:
         t = self.task
         return [
             (self._plan_bread, t.bread_in_pot),
-            (lambda: self._plan_pot(t.stove_center()[2]), self._pot_on_stove),
+            (lambda: self._plan_pot(t.stove_center()[2]), t.pot_on_stove),
             (lambda: self._plan_button(on=True), lambda: t.stove_on),
             (lambda: self._plan_pot(None), t.pot_in_serving_region),
             (lambda: self._plan_button(on=False), lambda: not t.stove_on),
@@ -202,10 +204,6 @@ class KitchenExpert:
     def _handle(self, side: int) -> np.ndarray:
         pos, quat = self.task.body_pos("pot"), self.task.body_quat("pot")
         return pos + _quat_to_mat(quat) @ KitchenPotObject.handle_offset(side)
-
-    def _pot_on_stove(self) -> bool:
-        rel = self.task.body_pos("pot") - self.task.stove_center()
-        return bool(np.all(np.abs(rel[:2]) < 0.05) and abs(rel[2] - POT_HALF[2]) < 0.02)
 
     # ------------------------------------------------------------------ plans
     def _plan_bread(self) -> list[Waypoint]:

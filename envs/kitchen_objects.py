@@ -240,8 +240,9 @@ class ButtonObject(MujocoXMLObject):
     """A fixed base with a lever on a hinge about x (range +-0.3 rad): the stove's on/off switch.
 
     It also carries a geometry-free body on a horizontal slide joint (``memory_joint``) that feels no force:
-    its qpos is a one-bit memory (0 or 1) the task uses for "the stove was on at some point", so that flag is
-    part of the flat MuJoCo state and survives ``get_state``/``reset_to``.
+    its qpos is a small memory the task writes as a level (0 = the stove was never on, 1 = it was on at some
+    point, 2 = cooked: on while the pot with the bread stood on it), so that memory is part of the flat MuJoCo
+    state and survives ``get_state``/``reset_to``.
 
     The MJCF is generated in memory and written to a temporary file only for robosuite's XML parser.
     """

@@ -1,4 +1,4 @@
-"""Sorting: put both grocery boxes (A "cream cheese", B "butter") into the open bin (TASKS.md)."""
+"""Sorting: put both grocery boxes (A "cream cheese", B "butter") into the open bin (docs/tasks.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Stacking: put each "top" grocery box onto the "base" box of the same type (TASKS.md)."""
+"""Stacking: put each "top" grocery box onto the "base" box of the same type (docs/tasks.md)."""
 
 from __future__ import annotations
 

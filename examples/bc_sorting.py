@@ -5,8 +5,8 @@
     python examples/bc_sorting.py --help
 
 Everything goes to ``--out-dir``; re-running reuses what exists (demos, proposals, the trained model and
-the evaluation) and redoes only what is missing. Outputs: ``results.json``, ``learning_curve.png``,
-``rollout.mp4``, ``model.pt``, training logs in ``runs/``.
+the evaluation) and redoes only what is missing. Outputs: ``results.json``, ``learning_curve.png``
+(with the ``plots`` extra, matplotlib), ``rollout.mp4``, ``model.pt``, training logs in ``runs/``.
 """
 
 from __future__ import annotations
@@ -21,16 +21,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import h5py
-import numpy as np
 import torch
 
+from viola_rl import plots
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
-from viola_rl.atomic import atomic_write_image, atomic_write_json
+from viola_rl.atomic import atomic_write_json
 from viola_rl.data.collect import collect_demos
-from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
+from viola_rl.evaluation.parallel import evaluate_parallel
+from viola_rl.evaluation.results import ResultsFile, model_record
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
@@ -102,35 +102,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return Args(**vars(parser.parse_args(argv)))
 
 
-def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title: str) -> None:
-    """A small loss-vs-step plot drawn with cv2 (matplotlib is not a dependency)."""
-    w, h, m = 640, 400, 50
-    img = np.full((h, w, 3), 255, np.uint8)
-    # a running mean makes the noisy per-batch loss readable; the axis follows it, not single-batch spikes
-    win = max(1, min(25, len(losses) // 5))
-    smooth = np.convolve(losses, np.ones(win) / win, mode="valid")
-    ys = np.asarray(list(smooth) + list(ckpt_losses), float)
-    lo, hi = (float(ys.min()), float(ys.max())) if ys.size else (0.0, 1.0)
-    hi = hi if hi > lo else lo + 1.0
-    x_max = max(max(steps, default=1), 1)
-
-    def px(s, v):
-        return int(m + (w - 2 * m) * s / x_max), int(h - m - (h - 2 * m) * (v - lo) / (hi - lo))
-
-    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
-    pts = np.array([px(s, v) for s, v in zip(steps[len(steps) - len(smooth) :], smooth)], np.int32)
-    cv2.polylines(img, [pts], False, (200, 100, 0), 2)
-    for s, v in zip(ckpt_steps, ckpt_losses):
-        cv2.circle(img, px(s, v), 4, (0, 0, 220), -1)
-    cv2.putText(img, title, (m, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
-    for v in (lo, hi):
-        cv2.putText(img, f"{v:.2f}", (2, px(0, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(
-        img, f"step {x_max:.0f}", (w - m - 60, h - m + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
-    )
-    cv2.putText(img, "blue: train NLL (smoothed)  red: eval-mode selection loss", (m, h - 10),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)  # fmt: skip
-    atomic_write_image(path, img)
+def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title: str) -> Path | None:
+    """Training loss against step (smoothed over the raw per-batch loss) with the eval-mode selection loss of
+    each checkpoint as points (:func:`viola_rl.plots.learning_curve`); None without matplotlib."""
+    checkpoints = plots.Series(ckpt_steps, ckpt_losses, label="eval-mode selection loss (checkpoints)")
+    return plots.learning_curve(steps, losses, path, points=checkpoints, title=title, ylabel="loss (NLL)",
+                                label="train NLL")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,8 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     times["train_s"] = time.perf_counter() - t0
     last = torch.load(out / "runs/viola/checkpoints/last.pt", weights_only=True)
     curve = last["curve"]
-    learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
-                       out / "learning_curve.png", f"VIOLA Sorting ({'quick' if args.quick else args.preset})")  # fmt: skip
+    curve_png = learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
+                                   out / "learning_curve.png", f"VIOLA Sorting ({'quick' if args.quick else args.preset})")  # fmt: skip
 
     # ---- 4. evaluate on the fixed Canonical initial states (5 zero-motion steps, then the policy), in
     # parallel env workers with batched inference; every finished episode is appended to a JSONL file, so an
@@ -246,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Sorting/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes{tag}"
     )
     print(
-        f"results: {out / 'results.json'}  curve: {out / 'learning_curve.png'}  video: {out / 'rollout.mp4'}"
+        f"results: {out / 'results.json'}  curve: {curve_png or f'not drawn ({plots.INSTALL_HINT})'}  "
+        f"video: {out / 'rollout.mp4'}"
     )
     print("stage times (s): " + ", ".join(f"{k}={v:.0f}" for k, v in times.items()))
     return 0

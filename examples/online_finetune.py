@@ -7,7 +7,7 @@ which lost every episode at this budget (``results/online_finetune_sorting.md``)
 Reads the checkpoint that examples/bc_sorting.py wrote (named in its ``results.json``; a quick one is trained
 when there is none),
 evaluates on fixed Canonical initial states, fine-tunes, evaluates on the same states again, and writes
-``results.json`` and ``success_vs_steps.png`` (drawn with cv2) into ``--out``.
+``results.json`` and ``success_vs_steps.png`` (with the ``plots`` extra, matplotlib) into ``--out``.
 
     python examples/online_finetune.py --quick        # smoke run
     python examples/online_finetune.py                # the default budget for a 2-core CPU
@@ -26,13 +26,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
-
+from viola_rl import plots
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
-from viola_rl.atomic import atomic_write_image, atomic_write_json, atomic_write_text
-from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
+from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.evaluation.parallel import evaluate_parallel
+from viola_rl.evaluation.results import ResultsFile, model_record
+from viola_rl.evaluation.stats import wilson_interval
 
 
 @dataclass
@@ -108,38 +108,31 @@ def parse_args() -> Args:
     return args
 
 
-def draw_curve(results: dict, path: Path) -> None:
-    """Success rate against env steps of fine-tuning, one colour per method: the online episodes' success
-    (moving average over 20 episodes, exploration on) as a line, and the evaluation on the fixed
-    scenes before (step 0) and after as filled dots."""
-    h, w, m = 360, 560, 50
-    img = np.full((h, w, 3), 255, np.uint8)
-    cv2.rectangle(img, (m, 20), (w - 20, h - m), (0, 0, 0), 1)
-    methods = results["methods"]
-    x_max = max([float(v["frames"]) for v in methods.values()] + [1.0])
+def _eval_point(x: float, result: dict, label: str) -> plots.Series:
+    """One fixed-scene evaluation as a point at ``x`` with the 95 % Wilson interval of its success rate."""
+    n = int(result["n_episodes"])
+    lo, hi = wilson_interval(round(result["success_rate"] * n), n)
+    return plots.Series([x], [result["success_rate"]], [lo], [hi], label=label)
 
-    def px(x: float, y: float) -> tuple[int, int]:
-        return int(m + x / x_max * (w - 20 - m)), int((h - m) - y * (h - m - 20))
 
-    colours = [(200, 60, 20), (20, 120, 220), (40, 160, 40)]
-    cv2.circle(img, px(0, results["bc_before"]["success_rate"]), 5, (0, 0, 0), -1)
-    for i, (name, v) in enumerate(methods.items()):
-        c = colours[i % 3]
+def draw_curve(results: dict, path: Path) -> Path | None:
+    """Success rate against env steps of fine-tuning (:func:`viola_rl.plots.success_curve`), one colour per
+    method: the online episodes' success (trailing mean over 20 episodes, exploration on) as a line, and the
+    evaluation on the fixed scenes before (step 0) and after as points with 95 % Wilson intervals. None
+    without matplotlib."""
+    before = results["bc_before"]
+    lines, points = {}, {"BC": _eval_point(0.0, before, "BC policy before fine-tuning (fixed-scene eval)")}
+    for name, v in results["methods"].items():
         x, y = v["train_curve"]["frames"], v["train_curve"]["success"]
-        if len(x) >= 2:  # trailing mean over the last (up to) 20 episodes
-            ys = [float(np.mean(y[max(0, i - 19) : i + 1])) for i in range(len(y))]
-            cv2.polylines(img, [np.array([px(a, b) for a, b in zip(x, ys)], np.int32)], False, c, 2)
-        cv2.circle(img, px(v["frames"], v["after"]["success_rate"]), 5, c, -1)
-        label = f"{name}: {100 * results['bc_before']['success_rate']:.0f}% -> {100 * v['after']['success_rate']:.0f}%"
-        cv2.putText(img, label, (m + 10, h - m - 60 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
-    cv2.putText(img, "line: online episodes (avg of 20); dots: fixed-scene eval", (m + 10, h - m - 10),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1)  # fmt: skip
-    cv2.putText(img, f"env steps of fine-tuning (max {int(x_max)})", (w // 2 - 110, h - 15),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)  # fmt: skip
-    for t in (0.0, 0.5, 1.0):
-        cv2.putText(img, f"{t:.1f}", (15, px(0, t)[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 0, 1)
-    cv2.putText(img, "success", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)
-    atomic_write_image(path, img)
+        if x:
+            lines[name] = plots.Series(
+                x, plots.running_mean(y, 20), label=f"{name}: online episodes (mean of 20)"
+            )
+        after = v["after"]["success_rate"]
+        label = f"{name}: fixed-scene eval, {100 * before['success_rate']:.0f}% -> {100 * after:.0f}%"
+        points[name] = _eval_point(float(v["frames"]), v["after"], label)
+    return plots.success_curve(lines, path, points=points, xlabel="env steps of fine-tuning",
+                               title="Online fine-tuning on Sorting Canonical")  # fmt: skip
 
 
 def markdown(results: dict) -> str:

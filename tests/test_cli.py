@@ -22,7 +22,7 @@ def test_unknown_command_names_valid_ones(capsys):
 
 @pytest.mark.parametrize("name", sorted(cli.COMMANDS))
 def test_every_command_resolves_to_a_function(name):
-    module_name, func_name, _ = cli.COMMANDS[name]
+    module_name, func_name, *_ = cli.COMMANDS[name]
     module = importlib.import_module(module_name)
     assert callable(getattr(module, func_name))
 

@@ -19,9 +19,10 @@ from tensordict import TensorDict
 from torch import nn
 
 from viola_rl import hardware
-from viola_rl.agents.trainer import resolve_precision
+from viola_rl.agents.runtime import resolve_precision
 from viola_rl.agents.viola import VIOLA
-from viola_rl.data.hdf5 import load_demos, write_synthetic
+from viola_rl.data.hdf5 import load_demos
+from viola_rl.data.synthetic import write_synthetic
 from viola_rl.hardware import cnn_autocast_for
 from viola_rl.modules import PolicyConfig
 from viola_rl.modules.encoder import ObjectCentricEncoder, _CnnRunner, set_cnn_autocast

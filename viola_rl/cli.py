@@ -7,63 +7,109 @@ only dispatches (lazily, so ``viola-rl --help`` does not import torch or MuJoCo)
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
-# subcommand -> (module, function, one-line help). Two-word commands are written "group sub".
-COMMANDS: dict[str, tuple[str, str, str]] = {
+# subcommand -> (module, function, one-line help, an example line for its --help). Two-word commands are
+# written "group sub".
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "collect": (
         "viola_rl.data.collect",
         "main",
         "collect scripted-expert demonstrations into a robomimic HDF5",
+        "viola-rl collect sorting 50 data/sorting.hdf5 --image-size 64 --noise 0.05",
     ),
-    "dataset info": ("viola_rl.data.hdf5", "info_main", "summarise and validate a robomimic HDF5 dataset"),
-    "propose": ("viola_rl.proposals.dataset", "main", "add object proposals to every demo of a dataset"),
+    "dataset info": (
+        "viola_rl.data.validation",
+        "info_main",
+        "summarise and validate a robomimic HDF5 dataset",
+        "viola-rl dataset info data/sorting.hdf5",
+    ),
+    "propose": (
+        "viola_rl.proposals.dataset",
+        "main",
+        "add object proposals to every demo of a dataset",
+        "viola-rl propose data/sorting.hdf5 --k 10",
+    ),
     "rpn pretrain": (
         "viola_rl.proposals.pretrain",
         "main",
         "pretrain the class-agnostic RPN on random scenes",
+        "viola-rl rpn pretrain --out runs/rpn",
     ),
-    "rpn recall": ("viola_rl.proposals.recall", "main", "proposal recall at IoU 0.5 on fresh task scenes"),
-    "initial-states": ("viola_envs.initial_states", "main", "generate or check the fixed evaluation scenes"),
-    "scenes": ("viola_envs.contact_sheet", "main", "write a contact sheet PNG of every task and variant"),
+    "rpn recall": (
+        "viola_rl.proposals.recall",
+        "main",
+        "proposal recall at IoU 0.5 on fresh task scenes",
+        "viola-rl rpn recall --tasks sorting --episodes 20",
+    ),
+    "initial-states": (
+        "viola_envs.initial_states",
+        "main",
+        "generate or check the fixed evaluation scenes",
+        "viola-rl initial-states verify",
+    ),
+    "scenes": (
+        "viola_envs.contact_sheet",
+        "main",
+        "write a contact sheet PNG of every task and variant",
+        "viola-rl scenes --out scenes.png",
+    ),
     "train": (
         "viola_rl.commands.train",
         "main",
         "train a VIOLA (or baseline) policy by behavioural cloning",
+        "viola-rl train --dataset data/sorting.hdf5 --preset cpu --policy viola --out runs/viola.pt",
     ),
     "eval": (
         "viola_rl.commands.eval",
         "main",
         "evaluate a policy on fixed initial states (parallel, resumable)",
+        "viola-rl eval runs/viola.pt --variants canonical --split test --episodes 25",
     ),
     "open-loop": (
         "viola_rl.commands.open_loop",
         "main",
         "replay demos through a policy: per-dimension action error, gripper accuracy",
+        "viola-rl open-loop runs/viola.pt data/sorting.hdf5",
     ),
     "tables": (
         "viola_rl.evaluation.tables",
         "tables_main",
         "collect results files into a Table-1 style Markdown table",
+        "viola-rl tables runs/eval --md table.md --png table.png",
     ),
     "attention": (
         "viola_rl.commands.attention",
         "main",
         "draw the top-3 attended regions of a rollout",
+        "viola-rl attention runs/viola.pt --episode 3 --out runs/attention",
     ),
     "finetune": (
         "viola_rl.agents.online",
         "finetune_main",
         "fine-tune a BC policy online (IBRL or filtered BC)",
+        "viola-rl finetune runs/viola.pt --dataset data/sorting.hdf5 --method awr --frames 20000 --out runs/ft",
     ),
 }
 
 
+#: global options, accepted before or after the command
+GLOBAL_FLAGS = {
+    "--verbose": "show robosuite's import-time notices (VIOLA_RL_VERBOSE=1)",
+    "--debug": "show the full traceback of an error instead of its one-line message",
+}
+#: errors a user can make at the command line (a wrong name, a missing or wrong file): one line, no traceback
+USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
 def _usage() -> str:
     width = max(len(name) for name in COMMANDS)
-    lines = ["usage: viola-rl <command> [options]", "", "commands:"]
-    lines += [f"  {name:<{width}}  {help_}" for name, (_, _, help_) in COMMANDS.items()]
+    lines = ["usage: viola-rl [--version] [--verbose] [--debug] <command> [options]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {c[2]}" for name, c in COMMANDS.items()]
+    lines += ["", "options:", f"  {'--version':<{width}}  print the version and exit"]
+    lines += [f"  {flag:<{width}}  {help_}" for flag, help_ in GLOBAL_FLAGS.items()]
     lines += ["", "Run `viola-rl <command> --help` for the options of one command."]
     return "\n".join(lines)
 
@@ -76,8 +122,26 @@ def _resolve(argv: Sequence[str]) -> tuple[str, list[str]] | None:
     return None
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("viola_rl")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        from viola_rl import __version__
+
+        return __version__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    flags = {flag for flag in GLOBAL_FLAGS if flag in argv}
+    argv = [a for a in argv if a not in GLOBAL_FLAGS]
+    if "--verbose" in flags:
+        os.environ["VIOLA_RL_VERBOSE"] = "1"  # read when viola_envs is imported, here and in workers
+    if argv[:1] == ["--version"]:
+        print(f"viola-rl {_version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
@@ -91,9 +155,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(_usage(), file=sys.stderr)
         return 2
     name, rest = resolved
-    module_name, func_name, _ = COMMANDS[name]
+    module_name, func_name, _, example = COMMANDS[name]
     func = getattr(importlib.import_module(module_name), func_name)
-    result = func(rest)
+    asks_help = any(a in ("-h", "--help") for a in rest)
+    try:
+        result = func(rest)
+    except SystemExit as e:  # argparse: --help (0) or a usage error (2, already printed)
+        if asks_help and not e.code:
+            print(f"\nexample:\n  {example}")
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except KeyboardInterrupt:
+        print(f"viola-rl {name}: interrupted", file=sys.stderr)
+        return 130
+    except USER_ERRORS as e:
+        if "--debug" in flags:
+            raise
+        message = " ".join(str(e).split()) or type(e).__name__
+        print(f"viola-rl {name}: error: {message} (--debug shows the traceback)", file=sys.stderr)
+        return 1
     return int(result or 0)
 
 

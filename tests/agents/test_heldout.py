@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from viola_rl.agents.viola import VIOLA
-from viola_rl.data.hdf5 import write_synthetic
+from viola_rl.data.synthetic import write_synthetic
 
 SIZE, K = 32, 4
 TARGET = np.array([0.5, -0.3, 0.2, 1.0], np.float32)

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from viola_rl.agents.presets import PRESETS, TrainConfig, get_preset
-from viola_rl.agents.trainer import Trainer, atomic_save, get_rng_state, seeded, set_rng_state
+from viola_rl.agents.rng import get_rng_state, seeded, set_rng_state
+from viola_rl.agents.trainer import Trainer
 from viola_rl.agents.viola import VIOLA
+from viola_rl.atomic import atomic_torch_save
 
 from .test_viola import make_dataset
 
@@ -18,7 +20,7 @@ from .test_viola import make_dataset
 def test_rng_state_round_trip_through_weights_only(tmp_path):
     gen = torch.Generator().manual_seed(3)
     torch.rand(1), np.random.rand(), random.random(), torch.rand(1, generator=gen)
-    atomic_save(get_rng_state([gen]), tmp_path / "rng.pt")
+    atomic_torch_save(get_rng_state([gen]), tmp_path / "rng.pt")
     expected = (
         torch.rand(3),
         np.random.rand(3),

@@ -12,7 +12,8 @@ import torch
 from tensordict import TensorDict
 
 from viola_rl.agents.viola import VIOLA
-from viola_rl.data.hdf5 import load_demos, write_synthetic
+from viola_rl.data.hdf5 import load_demos
+from viola_rl.data.synthetic import write_synthetic
 
 SIZE, K, T = 32, 4, 3
 TARGET = np.array([0.5, -0.3, 0.2, 1.0], np.float32)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from viola_rl.data.collect import attempt_seed, collect_demos
-from viola_rl.data.hdf5 import load_demos, validate
+from viola_rl.data.hdf5 import load_demos
+from viola_rl.data.validation import validate
 
 # A stand-in env/expert with TaskEnv's interface: fast, deterministic per seed, ~30 % failures.
 FAKE = textwrap.dedent(

@@ -8,15 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from viola_rl.data.hdf5 import (
-    DatasetError,
-    DemoWriter,
-    info,
-    info_main,
-    load_demos,
-    validate,
-    write_synthetic,
-)
+from viola_rl.data.hdf5 import DatasetError, load_demos
+from viola_rl.data.synthetic import write_synthetic
+from viola_rl.data.validation import info, info_main, validate
+from viola_rl.data.writer import DemoWriter
 
 LENGTHS = [5, 8, 3, 6, 4, 7, 5, 9, 6, 4, 5]
 

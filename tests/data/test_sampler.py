@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from viola_rl.data.hdf5 import write_synthetic
 from viola_rl.data.sampler import SequenceDataset
+from viola_rl.data.synthetic import write_synthetic
 
 # lengths shorter and longer than the window; demo_9 is the valid split
 LENGTHS = [3, 12, 25, 7, 10, 4, 15, 9, 30, 6]

@@ -1,4 +1,5 @@
-"""Kitchen task: stove/button logic, success rule, placement ranges, distractors, expert smoke run."""
+"""Kitchen task: stove/button logic, the strict success rule and its memory, placement ranges, distractors,
+expert smoke run."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ import numpy as np
 import pytest
 
 import viola_envs
+from viola_envs import initial_states as ist
 from viola_envs.kitchen import SERVING_XY, STOVE_XY
 from viola_envs.kitchen_expert import KitchenExpert
-from viola_envs.kitchen_objects import BREAD_HALF, POT_HALF, POT_WALL
+from viola_envs.kitchen_objects import BREAD_HALF, POT_HALF, POT_WALL, STOVE_HALF
 
 
 @pytest.fixture(scope="module")
@@ -62,35 +64,181 @@ def test_ever_on_survives_state_restore(env):
     assert task.stove_ever_on and not task.stove_on
 
 
-def _goal_configuration(env, ever_on: bool) -> None:
-    task = env.env
-    top = task.table_top_z
-    pot = task.table_to_world(*SERVING_XY, top + POT_HALF[2] + 0.0005)
-    _set_free_pose(task, "pot", pot)
-    bread = pot + np.array([0.0, 0.0, -POT_HALF[2] + POT_WALL + BREAD_HALF[2] - 0.0005])
-    _set_free_pose(task, "bread", bread, (np.cos(-np.pi / 4), 0.0, 0.0, np.sin(-np.pi / 4)))
-    task.set_hinge_angle(-0.3)
-    task.set_stove_ever_on(ever_on)
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
+BREAD_YAW = (np.cos(-np.pi / 4), 0.0, 0.0, np.sin(-np.pi / 4))  # long side along world x, as at reset
+
+
+def _stove_pot_pos(task) -> np.ndarray:
+    return task.table_to_world(*STOVE_XY, task.table_top_z + 2 * STOVE_HALF[2] + POT_HALF[2] + 0.0005)
+
+
+def _serving_pot_pos(task) -> np.ndarray:
+    return task.table_to_world(*SERVING_XY, task.table_top_z + POT_HALF[2] + 0.0005)
+
+
+def _place(task, pot_pos, bread: str | None = "inside") -> None:
+    """Pot (upright, yaw 0) at ``pot_pos``; bread on its floor (``inside``), on the table touching the
+    outside of its +x wall (``outside``, for a pot on the table) or left where it is (None)."""
+    pot_pos = np.asarray(pot_pos, dtype=np.float64)
+    _set_free_pose(task, "pot", pot_pos)
+    if bread == "inside":
+        pos = pot_pos + np.array([0.0, 0.0, -POT_HALF[2] + POT_WALL + BREAD_HALF[2] - 0.0005])
+        _set_free_pose(task, "bread", pos, BREAD_YAW)
+    elif bread == "outside":
+        x = pot_pos[0] + POT_HALF[0] + BREAD_HALF[0] - 0.0005  # identity quat: bread's x half is 0.015
+        _set_free_pose(task, "bread", [x, pot_pos[1], task.table_top_z + BREAD_HALF[2] + 0.0005], IDENTITY)
     task.sim.forward()
 
 
-def test_success_rule(env):
+def _tick(env, n: int = 3) -> dict:
+    """A few zero-action steps (the task's state machine runs once per step); the last info."""
+    info = {}
+    for _ in range(n):
+        _, _, terminated, _, info = env.step(np.zeros(env.action_dim))
+        if terminated:
+            break
+    return info
+
+
+def _cook(env) -> None:
+    """Bread in the pot, pot on the stove, stove on for a step, stove off again: ``cooked`` is set."""
+    task = env.env
+    _place(task, _stove_pot_pos(task))
+    assert task.pot_on_stove() and task.bread_in_pot()
+    task.set_hinge_angle(0.1)
+    _tick(env)
+    assert task.cooked
+    task.set_hinge_angle(-0.1)
+
+
+def test_bread_in_pot_is_geometric(env):
     env.reset(seed=3)
-    assert not env.env._check_success()
-    _goal_configuration(env, ever_on=True)
     task = env.env
-    assert task.pot_in_serving_region() and task.bread_touching_pot()
-    assert task._check_success()
-    # every clause is needed
-    _goal_configuration(env, ever_on=False)
-    assert not task._check_success()
-    _goal_configuration(env, ever_on=True)
-    task.set_hinge_angle(0.3)
-    assert not task._check_success()
-    _goal_configuration(env, ever_on=True)
-    _set_free_pose(task, "pot", task.table_to_world(*STOVE_XY, task.table_top_z + 0.04 + POT_HALF[2]))
+    pot = _serving_pot_pos(task)
+    _place(task, pot, "inside")
+    assert task.bread_in_pot() and task.bread_touching_pot()
+    _place(task, pot, "outside")
+    assert task.bread_touching_pot() and not task.bread_in_pot(), "touching the outside is not in the pot"
+    # lying across the rim: centre inside the walls' footprint but above rim + margin
+    _set_free_pose(
+        task, "bread", pot + np.array([0.0, 0.0, POT_HALF[2] + BREAD_HALF[0]]), (0.5, 0.5, 0.5, 0.5)
+    )
     task.sim.forward()
-    assert not task.pot_in_serving_region() and not task._check_success()
+    assert not task.bread_in_pot()
+    # under the pot's floor (the pot standing on it)
+    _set_free_pose(task, "bread", pot + np.array([0.0, 0.0, -POT_HALF[2] - 0.01]), BREAD_YAW)
+    task.sim.forward()
+    assert not task.bread_in_pot()
+    # the test is in the pot's frame: a tilted pot (being carried) still holds the bread
+    tilt = (np.cos(0.13), np.sin(0.13), 0.0, 0.0)  # 15 degrees about x
+    lifted = pot + np.array([0.0, 0.0, 0.1])
+    _set_free_pose(task, "pot", lifted, tilt)
+    task.sim.forward()
+    rot = task.sim.data.body_xmat[task._body_ids["pot"]].reshape(3, 3)
+    bread = lifted + rot @ np.array([0.0, 0.02, -POT_HALF[2] + POT_WALL + BREAD_HALF[0]])
+    _set_free_pose(task, "bread", bread, tilt)
+    task.sim.forward()
+    assert task.bread_in_pot()
+
+
+def test_pot_on_stove_needs_the_base_on_the_plate(env):
+    env.reset(seed=3)
+    task = env.env
+    on = _stove_pot_pos(task)
+    _place(task, on)
+    assert task.pot_on_stove()
+    for name, pos in [
+        ("held above the plate", on + np.array([0.0, 0.0, 0.03])),
+        ("a base corner off the plate", on + np.array([STOVE_HALF[0] - POT_HALF[0] + 0.005, 0.0, 0.0])),
+        ("on the table", _serving_pot_pos(task)),
+    ]:
+        _place(task, pos)
+        assert not task.pot_on_stove(), name
+    _place(task, on + np.array([STOVE_HALF[0] - POT_HALF[0] - 0.005, 0.0, 0.0]))
+    assert task.pot_on_stove(), "the whole base on the plate, near its edge"
+
+
+def test_success_rule_accepts_the_full_sequence(env):
+    env.reset(seed=3)
+    task = env.env
+    assert not task._check_success() and not task.cooked
+    _place(task, _stove_pot_pos(task))
+    _tick(env)
+    assert not task.cooked, "the stove is off: nothing is cooked"
+    task.set_hinge_angle(0.1)
+    _tick(env)
+    assert task.cooked and task.stove_on
+    # served while the stove is still on: not yet a success
+    _place(task, _serving_pot_pos(task))
+    info = _tick(env)
+    assert task.pot_in_serving_region() and not info["success"] and not task._check_success()
+    # stove off after serving: success at the next step
+    task.set_hinge_angle(-0.1)
+    info = _tick(env, 1)
+    assert info["success"] and task._check_success()
+
+
+def test_success_rule_refuses_the_loose_shortcuts(env):
+    # 1. bread touching the outside of the pot (cooking done properly before)
+    env.reset(seed=3)
+    task = env.env
+    _cook(env)
+    _place(task, _serving_pot_pos(task), "outside")
+    assert task.original_success(), "the original check lets this through"
+    assert not task._check_success() and not _tick(env)["success"]
+
+    # 2. the pot never on the stove while it was on (stove switched on with the pot on the table)
+    env.reset(seed=3)
+    _place(task, _serving_pot_pos(task))
+    task.set_hinge_angle(0.1)
+    _tick(env)
+    task.set_hinge_angle(-0.1)
+    _tick(env, 1)
+    assert task.stove_ever_on and not task.cooked
+    assert task.original_success(), "the original check lets this through"
+    assert not task._check_success()
+
+    # 3. the pot on the stove while it was on, but the bread put in only afterwards
+    env.reset(seed=3)
+    _place(task, _stove_pot_pos(task), bread=None)  # the bread stays on the table where it started
+    task.set_hinge_angle(0.1)
+    _tick(env)
+    assert task.stove_on and not task.cooked
+    task.set_hinge_angle(-0.1)
+    _place(task, _serving_pot_pos(task))
+    assert task.original_success(), "the original check lets this through"
+    assert not task._check_success() and not _tick(env)["success"]
+
+    # 4. stove still on when served (the original check refuses this one too)
+    env.reset(seed=3)
+    _cook(env)
+    task.set_hinge_angle(0.1)
+    _place(task, _serving_pot_pos(task))
+    assert not task.original_success() and not task._check_success()
+    assert not _tick(env)["success"]
+
+
+def test_cooked_memory_resets_and_restores(env):
+    env.reset(seed=5)
+    task = env.env
+    _cook(env)
+    state = env.get_state()
+    assert state[1 + task._memory_qpos] == 2.0, "cooked is in the flat MuJoCo state"
+    env.reset(seed=6)
+    assert not task.cooked and not task.stove_ever_on
+    env.reset_to(state)
+    assert task.cooked and task.stove_ever_on
+    # a stored evaluation scene starts uncooked, whatever the previous episode did
+    scene = ist.load("kitchen", "canonical", env=env).states[0, 0]
+    assert scene[1 + task._memory_qpos] == 0.0
+    env.reset(initial_state=scene, episode_index=0)
+    assert not task.cooked and not task.stove_ever_on
+    np.testing.assert_array_equal(env.get_state(), scene)
+    # a state from before ``cooked`` existed (memory level 1): was on, not cooked
+    old = state.copy()
+    old[1 + task._memory_qpos] = 1.0
+    env.reset_to(old)
+    assert task.stove_ever_on and not task.cooked
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from viola_rl.agents.viola import VIOLA
-from viola_rl.data.hdf5 import write_synthetic
+from viola_rl.data.synthetic import write_synthetic
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.rpn import SimRPN
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from viola_rl.data.augment import RandomErasing, RandomShift
-from viola_rl.evaluation.parallel import model_record
+from viola_rl.evaluation.results import model_record
 
 from ._helpers import SIZE, K, make_agent, make_dataset
 

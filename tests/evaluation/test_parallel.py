@@ -15,9 +15,10 @@ import pytest
 import torch
 
 from viola_rl.evaluation import parallel
-from viola_rl.evaluation.parallel import (
+from viola_rl.evaluation.engine import WARMUP_STEPS, RandomPolicy
+from viola_rl.evaluation.parallel import evaluate_parallel
+from viola_rl.evaluation.results import (
     ResultsFile,
-    evaluate_parallel,
     method_label,
     model_record,
     restore_results,
@@ -135,7 +136,7 @@ def test_interrupted_evaluation_resumes_without_loss_or_duplicates(tmp_path, mon
     keys = [(r["run"], r["episode"]) for r in rf.episodes]
     assert sorted(keys) == [(0, 0), (0, 1), (1, 0), (1, 1)]  # every episode exactly once
     # the second call played only the two missing episodes: warm-up + horizon steps each (no success)
-    assert summary["timing"]["canonical"]["env_steps"] == 2 * (parallel.WARMUP_STEPS + HORIZON)
+    assert summary["timing"]["canonical"]["env_steps"] == 2 * (WARMUP_STEPS + HORIZON)
     assert all(r["length"] == HORIZON and r["horizon"] == HORIZON for r in rf.episodes)
     assert summary["variants"]["canonical"]["episodes_per_run"] == {"0": 2, "1": 2}
     assert json.loads(path.with_suffix(".summary.json").read_text())["method"] == "VIOLA"
@@ -161,7 +162,7 @@ def test_restored_episodes_of_the_same_model_are_not_replayed_and_other_models_a
     assert ResultsFile(path).header["model_sha256"] == kept[0]["model_sha256"]
     summary = evaluate_parallel(agent, "sorting", ["canonical"], [0], 3, results_path=path, num_workers=1,
                                 horizon=HORIZON, model_path=model)  # fmt: skip
-    assert summary["timing"]["canonical"]["env_steps"] == parallel.WARMUP_STEPS + HORIZON  # scene 2 only
+    assert summary["timing"]["canonical"]["env_steps"] == WARMUP_STEPS + HORIZON  # scene 2 only
     assert sorted(r["episode"] for r in ResultsFile(path).episodes) == [0, 1, 2]
 
     other = make_agent(None, tmp_path / "other", region_position=False)
@@ -198,7 +199,7 @@ def test_sigkill_and_resume_with_two_workers(tmp_path):
     agent = make_agent(None, tmp_path)
     model = agent.save(tmp_path / "model.pt")
     res = tmp_path / "res.jsonl"
-    cmd = [sys.executable, "-m", "viola_rl.evaluation.parallel", str(model), "--task", "sorting", "--runs", "0",
+    cmd = [sys.executable, "-m", "viola_rl", "eval", str(model), "--task", "sorting", "--runs", "0",
            "--episodes", "6", "--workers", "2", "--horizon", "4", "--results", str(res), "--no-progress"]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     proc = subprocess.Popen(
@@ -225,8 +226,10 @@ def test_env_workers_propose_the_boxes_the_agent_would_and_the_policy_process_th
     agent = make_agent(None, tmp_path)
     module, k = parallel.worker_proposals(agent)
     assert module is agent.get_proposal_module() and k == agent.policy_config.num_proposals
-    scenes = parallel._scenes("sorting", "canonical", [0], 1)
-    env = parallel._env_fn("sorting", "canonical", agent.policy_config.image_size, 10, scenes, module, k)()
+    scenes = parallel.stored_scenes("sorting", "canonical", [0], 1)
+    env = parallel.worker_env_fn(
+        "sorting", "canonical", agent.policy_config.image_size, 10, scenes, module, k
+    )()
     try:
         td = env.reset()
         for _ in range(2):  # after the reset and after a step
@@ -248,19 +251,19 @@ def test_env_workers_propose_the_boxes_the_agent_would_and_the_policy_process_th
     assert calls == []
     evaluate_parallel(agent, "sorting", ["canonical"], [0], 1, results_path=tmp_path / "b.jsonl", **kw)
     assert len(calls) == HORIZON  # one batch per policy step, in this process
-    assert parallel.worker_proposals(parallel.RandomPolicy(4)) is None
+    assert parallel.worker_proposals(RandomPolicy(4)) is None
 
 
 def test_blocking_and_spin_waiting_parallel_envs_play_the_same_frames():
     """ParallelEnv with pipes (the default on a machine with no core to spare for TorchRL's busy-polling
     parent) and with shared-memory buffers: the same scenes and actions give the same frames, per worker."""
-    from viola_rl.evaluation.parallel import RandomPolicy, _deal, _env_fn, _scenes, run_episodes
+    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
 
     frames: dict[bool, dict] = {}
     for spin in (False, True):
-        specs = _scenes("sorting", "canonical", [0], 2)
-        queues = _deal(specs, 2)
-        fns = [_env_fn("sorting", "canonical", 32, 4 + parallel.WARMUP_STEPS, q) for q in queues]
+        specs = stored_scenes("sorting", "canonical", [0], 2)
+        queues = deal_scenes(specs, 2)
+        fns = [worker_env_fn("sorting", "canonical", 32, 4 + WARMUP_STEPS, q) for q in queues]
         got: dict = {}
         run_episodes(
             RandomPolicy(4, seed=0), fns, queues, horizon=4, on_episode=lambda s, r: None,

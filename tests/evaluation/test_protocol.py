@@ -8,8 +8,8 @@ import json
 import pytest
 
 from viola_rl.commands.eval import main as eval_main
-from viola_rl.evaluation.parallel import ResultsFile
 from viola_rl.evaluation.protocol import Candidate, TuningGrid, choose, pooled_pairs, seed_cells
+from viola_rl.evaluation.results import ResultsFile
 from viola_rl.evaluation.splits import (
     SplitError,
     require_split,

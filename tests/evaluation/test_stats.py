@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl.evaluation.results import ResultsFile
 from viola_rl.evaluation.stats import (
     mcnemar_exact,
     paired_comparison,

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+import sys
+
 import cv2
 import pytest
 
-from viola_rl.evaluation.parallel import ResultsFile
+from viola_rl import plots
+from viola_rl.evaluation.results import ResultsFile
 from viola_rl.evaluation.splits import SplitError
 from viola_rl.evaluation.tables import bar_chart, collect, markdown_table, tables_main
 
@@ -45,8 +49,9 @@ def test_table_and_chart(tmp_path):
     md, png = tmp_path / "t.md", tmp_path / "t.png"
     assert tables_main([str(tmp_path), "--md", str(md), "--png", str(png)]) == 0
     assert md.read_text() == table
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000
     img = cv2.imread(str(png))
-    assert img is not None and img.shape[0] > 300 and img.shape[2] == 3
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 500 and img.shape[2] == 3
 
 
 def test_folder_scan_skips_a_killed_writers_temporary_file(tmp_path):
@@ -58,18 +63,32 @@ def test_folder_scan_skips_a_killed_writers_temporary_file(tmp_path):
     assert cells[("sorting", "canonical")]["VIOLA"]["runs"] == {"0": 0.5}
 
 
-def test_chart_tells_a_zero_cell_from_a_missing_one(tmp_path):
-    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 0): [1, 0], ("placement", 0): [1, 0]})
-    _write(tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 0): [1, 0], ("placement", 0): [0, 0]})
+def test_chart_tells_a_zero_cell_from_a_missing_one(tmp_path, monkeypatch):
+    """A 0 % cell is a bar of 0 (labelled, see tests/test_plots.py), a cell not evaluated is no bar; std error
+    bars only where a cell has several runs."""
+    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 0], ("canonical", 2): [1, 1],
+                                                          ("placement", 1): [1, 0]})  # fmt: skip
+    _write(tmp_path / "bc.jsonl", "BC", "sorting", {("canonical", 1): [1, 0], ("placement", 1): [0, 0]})
     cells, methods = collect([tmp_path])
-    zero = cv2.imread(str(bar_chart(cells, methods, tmp_path / "zero.png")))
-    del cells[("sorting", "placement")]["BC"]  # the same chart with BC's Placement cell not evaluated
-    missing = cv2.imread(str(bar_chart(cells, methods, tmp_path / "missing.png")))
-    assert zero.shape == missing.shape
-    differ = (zero != missing).any(axis=2)
-    cols = differ.any(axis=0).nonzero()[0]
-    # the charts differ in one bar's width only: the 0 % bar's label, which the missing cell does not have
-    assert cols.size and cols.max() - cols.min() < 18
+    del cells[("sorting", "placement")]["VIOLA"]  # not evaluated
+    drawn = {}
+    monkeypatch.setattr(plots, "bar_chart", lambda groups, series, path, **kw: drawn.update(kw, groups=groups,
+                                                                                          series=series))  # fmt: skip
+    bar_chart(cells, methods, tmp_path / "t.png")
+    assert drawn["groups"] == ["Sorting\nCanonical", "Sorting\nPlacement"]
+    assert drawn["series"] == {"BC": [50.0, 0.0], "VIOLA": [75.0, None]}
+    assert drawn["errors"] == {"BC": [None, None], "VIOLA": [25.0, None]}
+    assert drawn["ylim"] == (0, 100) and "std over runs" in drawn["xlabel"]
+
+
+def test_without_matplotlib_the_table_is_written_and_the_chart_skipped(tmp_path, monkeypatch, caplog):
+    _write(tmp_path / "viola.jsonl", "VIOLA", "sorting", {("canonical", 1): [1, 0]})
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    md, png = tmp_path / "t.md", tmp_path / "t.png"
+    with caplog.at_level(logging.WARNING):
+        assert tables_main([str(tmp_path), "--md", str(md), "--png", str(png)]) == 0
+    assert md.exists() and not png.exists()
+    assert [r.getMessage() for r in caplog.records if 'pip install "viola_rl[plots]"' in r.getMessage()]
 
 
 def test_a_test_table_refuses_val_episodes_and_names_the_fix(tmp_path, capsys):

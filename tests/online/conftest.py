@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from viola_rl.data.hdf5 import write_synthetic
+from viola_rl.data.synthetic import write_synthetic
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,7 @@ def _actions(ft: OnlineFinetuner) -> list[np.ndarray]:
 
 
 def _sha(weights: dict[str, torch.Tensor]) -> str:
-    """The hash :func:`viola_rl.evaluation.parallel.model_record` takes of ``weights()``."""
+    """The hash :func:`viola_rl.evaluation.results.model_record` takes of ``weights()``."""
     h = hashlib.sha256()
     for k, v in sorted(weights.items()):
         h.update(k.encode())

@@ -87,7 +87,8 @@ def test_parallel_evaluator_scores_a_finetuner_and_keys_results_by_its_weights(d
     """examples/online_finetune.py evaluates fine-tuned agents with the resumable evaluator: the results file
     records the online configuration, and a change of the RL actor (the BC weights untouched) is a new model,
     so the results of two fine-tuned models never share a file."""
-    from viola_rl.evaluation.parallel import ResultsFile, evaluate_parallel, model_record
+    from viola_rl.evaluation.parallel import evaluate_parallel
+    from viola_rl.evaluation.results import ResultsFile, model_record
 
     ft = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE)
     path = tmp_path / "after.jsonl"
@@ -200,7 +201,7 @@ def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):
 def test_collector_envs_warm_up_like_the_evaluator():
     """Online episodes start the way evaluation episodes do (5 zero-motion steps, gripper open)."""
     from viola_rl.agents.online import make_collector_env
-    from viola_rl.evaluation.rollout import WARMUP_STEPS
+    from viola_rl.evaluation.engine import WARMUP_STEPS
 
     env = make_collector_env("sorting", "canonical", 32, 10, 0, ("robot0_joint_pos", "robot0_gripper_qpos"))
     try:

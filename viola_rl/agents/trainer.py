@@ -23,130 +23,26 @@ import copy
 import logging
 import math
 import os
-import random
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from viola_rl import hardware
 from viola_rl.agents.presets import TrainConfig
-from viola_rl.atomic import atomic_torch_save as atomic_save  # this module's name for it, kept for importers
+from viola_rl.agents.rng import get_rng_state, seeded, set_rng_state
+from viola_rl.agents.runtime import resolve_device, resolve_precision
+from viola_rl.atomic import atomic_torch_save
 
-__all__ = [
-    "Trainer",
-    "get_rng_state",
-    "set_rng_state",
-    "seeded",
-    "atomic_save",
-    "resolve_device",
-    "resolve_precision",
-    "make_logger",
-]
+__all__ = ["Trainer"]
 
 log = logging.getLogger(__name__)
 
 #: a callback gets the trainer and the step's metrics; returning False stops training.
 Callback = Callable[["Trainer", dict[str, float]], "bool | None"]
-
-
-# ----------------------------------------------------------------------------------------------- helpers
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {device} requested but CUDA is not available; use device='cpu'")
-    return device
-
-
-def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype around a training step for ``precision`` on ``device`` (None = full fp32):
-    :func:`viola_rl.hardware.step_autocast_dtype`, where the hardware decision lives (on a CPU under "auto"
-    none; the CNN trunks pick theirs from the hardware)."""
-    return hardware.step_autocast_dtype(device, precision)
-
-
-def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
-    """Torch, CUDA, numpy, Python and ``generators``' RNG states, all as tensors (weights_only-loadable)."""
-    np_state = np.random.get_state()
-    py_version, py_internal, py_gauss = random.getstate()
-    state: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "numpy_keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
-        "numpy_meta": torch.tensor([np_state[2], np_state[3]], dtype=torch.int64),
-        "numpy_gauss": torch.tensor([np_state[4]], dtype=torch.float64),
-        "python": torch.tensor([py_version, *py_internal], dtype=torch.int64),
-        "python_gauss": torch.tensor([math.nan if py_gauss is None else py_gauss], dtype=torch.float64),
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = list(torch.cuda.get_rng_state_all())
-    state["generators"] = [g.get_state() for g in generators]
-    return state
-
-
-def set_rng_state(state: dict[str, Any], generators: Sequence[torch.Generator] = ()) -> None:
-    """Inverse of :func:`get_rng_state` (``generators`` in the same order)."""
-    torch.set_rng_state(state["torch"])
-    meta = state["numpy_meta"].tolist()
-    np.random.set_state(
-        (
-            "MT19937",
-            state["numpy_keys"].numpy().astype(np.uint32),
-            meta[0],
-            meta[1],
-            float(state["numpy_gauss"]),
-        )
-    )
-    py = state["python"].tolist()
-    gauss = float(state["python_gauss"])
-    random.setstate((py[0], tuple(py[1:]), None if math.isnan(gauss) else gauss))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    saved = state.get("generators", [])
-    if len(saved) != len(generators):
-        raise ValueError(f"checkpoint has {len(saved)} generator states, this run has {len(generators)}")
-    for g, s in zip(generators, saved):
-        g.set_state(s)
-
-
-@contextlib.contextmanager
-def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[None]:
-    """Run a block with every RNG seeded to ``seed``, then put the previous states back."""
-    saved = get_rng_state(generators)
-    try:
-        torch.manual_seed(seed)
-        for g in generators:
-            g.manual_seed(seed)
-        np.random.seed(seed % 2**32)
-        random.seed(seed)
-        yield
-    finally:
-        set_rng_state(saved, generators)
-
-
-def make_logger(kind: str | None, log_dir: str | os.PathLike, exp_name: str, state: dict | None = None):
-    """A ``torchrl.record.loggers`` logger: "csv" (default), "tensorboard", "wandb", or None for none."""
-    from torchrl.record.loggers import get_logger
-
-    if kind in (None, "", "none"):
-        return None
-    if kind == "tensorboard" and importlib_find("tensorboard") is None:
-        raise ImportError("logger='tensorboard' needs TensorBoard: pip install 'viola_rl[tensorboard]'")
-    if kind == "wandb" and importlib_find("wandb") is None:
-        raise ImportError("logger='wandb' needs W&B: pip install 'viola_rl[wandb]'")
-    return get_logger(kind, str(log_dir), exp_name, state_dict=state)
-
-
-def importlib_find(name: str):
-    import importlib.util
-
-    return importlib.util.find_spec(name)
 
 
 def _sum_losses(out: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -346,7 +242,7 @@ class Trainer:
             "loss": heldout,
             "extra": copy.deepcopy(self.extra),
         }
-        atomic_save(payload, self.snapshot_path(self.step))
+        atomic_torch_save(payload, self.snapshot_path(self.step))
 
     def _select(self) -> float:
         loss = self.selection_loss()
@@ -359,7 +255,7 @@ class Trainer:
                 k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()
             }
             if self.checkpoint_dir is not None:
-                atomic_save(self.best_checkpoint(), self.checkpoint_dir / "best.pt")
+                atomic_torch_save(self.best_checkpoint(), self.checkpoint_dir / "best.pt")
         if self.logger is not None:
             self.logger.log_scalar("train/selection_loss", loss, step=self.step)
         log.info(
@@ -401,7 +297,7 @@ class Trainer:
                 if self.step % self.checkpoint_every == 0 or self.step == end:
                     self._select()
                     if self.checkpoint_dir is not None:
-                        atomic_save(self.state_dict(), self.checkpoint_dir / "last.pt")
+                        atomic_torch_save(self.state_dict(), self.checkpoint_dir / "last.pt")
                 if callback is not None and callback(self, metrics) is False:
                     log.info("callback stopped training at step %d", self.step)
                     break
@@ -462,7 +358,7 @@ class Trainer:
             self.curve.setdefault(key, [])
 
     def save(self, path: str | os.PathLike) -> Path:
-        return atomic_save(self.state_dict(), path)
+        return atomic_torch_save(self.state_dict(), path)
 
     def resume(self, path: str | os.PathLike) -> None:
         """Load ``last.pt`` (or any file :meth:`save` wrote) and continue from its step."""

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from viola_rl.commands.eval import load_agent_for_eval
 from viola_rl.evaluation.attention import rollout_attention, write_strip
-from viola_rl.evaluation.rollout import WARMUP_STEPS, write_video
+from viola_rl.evaluation.engine import WARMUP_STEPS
+from viola_rl.evaluation.rollout import write_video
 
 __all__ = ["main"]
 

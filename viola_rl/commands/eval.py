@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from viola_rl.agents.viola import VIOLA
-from viola_rl.evaluation.parallel import evaluate_parallel, summary_line
+from viola_rl.evaluation.parallel import evaluate_parallel
+from viola_rl.evaluation.results import summary_line
 from viola_rl.evaluation.splits import SPLITS, runs_for
 
 __all__ = ["main", "load_agent_for_eval", "parse_ints"]
@@ -70,7 +71,10 @@ def _parser() -> argparse.ArgumentParser:
         "--inference-threads", type=int, default=None,
         help="torch threads for the policy (default: all cores; lower it beside other jobs)",
     )  # fmt: skip
-    p.add_argument("--horizon", type=int, default=None, help="policy steps (default: TASKS.md per variant)")
+    p.add_argument(
+        "--horizon", type=int, default=None,
+        help="policy steps (default: the task's horizon per variant, docs/tasks.md)",
+    )  # fmt: skip
     p.add_argument("--deterministic", action="store_true", help="most probable mode's mean (paper: sampled)")
     p.add_argument("--seed", type=int, default=0, help="seed of the action sampling")
     p.add_argument("--device", default=None)

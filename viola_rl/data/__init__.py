@@ -10,13 +10,13 @@ from typing import Any
 
 _EXPORTS = {
     "DatasetError": "hdf5",
-    "DemoWriter": "hdf5",
-    "info": "hdf5",
-    "info_main": "hdf5",
+    "DemoWriter": "writer",
+    "info": "validation",
+    "info_main": "validation",
     "iter_demos": "hdf5",
     "load_demos": "hdf5",
-    "validate": "hdf5",
-    "write_synthetic": "hdf5",
+    "validate": "validation",
+    "write_synthetic": "synthetic",
     "SequenceDataset": "sampler",
     "EpisodeStartSliceSampler": "sampler",
     "make_augmentation": "augment",

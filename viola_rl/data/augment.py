@@ -290,7 +290,7 @@ class RandomErasing(nn.Module):
 
 
 class BoxNoise(nn.Module):
-    """Noise on proposal boxes (pixels): ``"uniform"`` in ``[-scale, scale]`` (MODEL.md: +-1 px) or
+    """Noise on proposal boxes (pixels): ``"uniform"`` in ``[-scale, scale]`` (docs/model.md: +-1 px) or
     ``"gaussian"`` with std ``scale``; boxes are clamped to ``[0, image_size]``."""
 
     def __init__(

@@ -2,13 +2,14 @@
 
 How: worker processes (spawn) each own one env built WITHOUT cameras; each attempt ``k`` resets with a
 seed derived from ``(seed, k)``, runs ``drop_first`` zero-motion steps with the gripper open (as the
-evaluation does after reset; those steps are not stored: TASKS.md drops the first 5 steps), then the
-expert until success or the horizon, recording states, proprio and actions. Failed attempts are only
-counted. For a success the images are rendered afterwards by restoring each recorded state
-(``render="after"``: no rendering is wasted on failures), or during the episode (``render="online"``).
+evaluation does after reset; those steps are not stored, as the paper dropped the first 5 steps,
+docs/tasks.md), then the expert until success or the horizon, recording states, proprio and actions.
+Failed attempts are only counted. For a success the images are rendered afterwards by restoring each
+recorded state (``render="after"``: no rendering is wasted on failures), or during the episode
+(``render="online"``).
 
 Crash safety and resumption: each kept demo is an atomic shard in ``<path>.parts/`` (see
-:mod:`viola_rl.data.hdf5`), each failure an empty ``.fail`` marker; the demos kept are the first
+:mod:`viola_rl.data.writer`), each failure an empty ``.fail`` marker; the demos kept are the first
 ``n_demos`` successful attempts in attempt order, so the result does not depend on timing or on
 interruptions. Re-running the same command continues where it stopped.
 """
@@ -30,7 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from viola_rl.data.hdf5 import DatasetError, DemoWriter, open_dataset, validate, write_shard
+from viola_rl.data.hdf5 import DatasetError, open_dataset, write_shard
+from viola_rl.data.validation import validate
+from viola_rl.data.writer import DemoWriter
+from viola_rl.processes import require_main_guard
 
 log = logging.getLogger(__name__)
 
@@ -244,6 +248,7 @@ def _run_pool(
 ) -> dict[str, Any] | None:
     from tqdm import tqdm
 
+    require_main_guard(f"collect_demos(workers={workers})")
     parts = Path(cfg["parts_dir"])
     ok, failed = _done_attempts(parts)
     stats.resumed_demos = len(ok)

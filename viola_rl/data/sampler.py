@@ -95,7 +95,7 @@ class SequenceDataset:
         source: HDF5 path, or a TensorDict ``[N]`` with an ``episode`` key (e.g. from ``load_demos``).
         obs_keys: observation keys to load (default: all in the file).
         split: ``"train"``, ``"valid"`` (from ``mask/``), a list of demo names, or None (all).
-        seq_len: window length T (MODEL.md: 10).
+        seq_len: window length T (the paper's: 10, docs/model.md).
         batch_size: number of windows B per batch.
         storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"`` (``LazyMemmapStorage``, files in a
             fresh sub-folder of ``scratch_dir``, removed by :meth:`close`).

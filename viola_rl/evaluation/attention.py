@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from viola_rl.atomic import atomic_write_image
-from viola_rl.evaluation.rollout import WARMUP_STEPS, warmup
+from viola_rl.evaluation.engine import WARMUP_STEPS, warmup
 
 __all__ = ["AttentionRecorder", "draw_regions", "rollout_attention", "TOP_K"]
 

@@ -1,9 +1,11 @@
-"""Closed-loop evaluation with the paper's protocol.
+"""Closed-loop evaluation in this process, with the paper's protocol.
 
 ``evaluate_policy(model, env, n_eval_episodes)`` resets each episode (to the next fixed initial state when
-given), sends 5 zero-motion actions with the gripper open, then lets the policy act until success
-(``terminated``) or the horizon (``truncated``). Several environments (a list) run in lock step and the
-policy is queried once per step for all of them (``model.predict`` is batched over environments).
+given), then plays the episode loop of :mod:`viola_rl.evaluation.engine` (the one :func:`evaluate_parallel
+<viola_rl.evaluation.parallel.evaluate_parallel>` plays in worker processes): 5 zero-motion actions with the
+gripper open, then the policy until success (``terminated``) or the horizon (``truncated``). Several
+environments (a list) run in lock step and the policy is queried once per step for all of them
+(``model.predict`` is batched over environments).
 
 Environments: a :class:`viola_envs.core.TaskEnv` (numpy observations) or a :class:`viola_rl.envs.ViolaEnv`
 (TorchRL); for the latter the wrapped ``task_env`` is driven directly, which skips the tensordict
@@ -23,19 +25,11 @@ import numpy as np
 
 from viola_rl.atomic import atomic_path
 from viola_rl.envs import as_initial_states
+from viola_rl.evaluation.engine import WARMUP_STEPS, play
 
-__all__ = [
-    "EvalResult",
-    "evaluate_policy",
-    "as_initial_states",
-    "write_video",
-    "WARMUP_STEPS",
-]
+__all__ = ["EvalResult", "as_initial_states", "evaluate_policy", "write_video"]
 
 log = logging.getLogger(__name__)
-
-#: zero-motion steps with the gripper open after every reset (paper protocol).
-WARMUP_STEPS = 5
 
 
 class Policy(Protocol):
@@ -91,22 +85,40 @@ def _reset(task: Any, episode: int, fixed: tuple[np.ndarray, np.ndarray | None] 
     return task.reset(initial_state=states[i], **kwargs), i
 
 
-def warmup(task: Any, obs: dict, steps: int) -> tuple[dict, bool]:
-    """Zero motion with the gripper open (-1) for ``steps`` steps; returns the last obs and success."""
-    action = np.zeros(task.action_dim, dtype=np.float64)
-    action[-1] = -1.0
-    for _ in range(steps):
-        obs, _, terminated, _, info = task.step(action)
-        if terminated or info.get("success", False):
-            return obs, True
-    return obs, False
-
-
 def _stack(observations: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     keys = set(observations[0])
     for obs in observations[1:]:
         keys &= set(obs)
     return {k: np.stack([np.asarray(o[k]) for o in observations]) for k in sorted(keys)}
+
+
+class _LocalEnvs:
+    """The :class:`~viola_rl.evaluation.engine.EnvBatch` of task envs in this process: worker ``i`` resets to
+    the episode it is given (its fixed scene ``episode mod N``, or a random one seeded ``seed + episode``)."""
+
+    def __init__(self, envs: list[Any], fixed: tuple[np.ndarray, np.ndarray | None] | None, seed: int | None):
+        self.envs, self.fixed, self.seed = envs, fixed, seed
+        self.action_dim = int(envs[0].action_dim)
+        self.obs: list[dict | None] = [None] * len(envs)
+        self.scene_of: dict[int, int | None] = {}
+
+    def reset(self, episodes: Sequence[int | None]) -> None:
+        for i, ep in enumerate(episodes):
+            if ep is not None:
+                self.obs[i], self.scene_of[ep] = _reset(self.envs[i], ep, self.fixed, self.seed)
+
+    def observation(self) -> dict[str, np.ndarray]:
+        # a worker that never started (fewer episodes than envs) repeats another's observation: same batch size
+        first = next(o for o in self.obs if o is not None)
+        return _stack([first if o is None else o for o in self.obs])
+
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+        out = {}
+        for i in np.flatnonzero(active).tolist():
+            self.obs[i], _, terminated, truncated, info = self.envs[i].step(action[i])
+            success = bool(terminated or info.get("success", False))
+            out[i] = (success, bool(info.get("sim_failure", False)), bool(truncated))
+        return out
 
 
 def evaluate_policy(
@@ -131,13 +143,14 @@ def evaluate_policy(
         model: anything with ``predict(obs, state, episode_start, deterministic) -> (actions, state)``
             batched over environments (:class:`viola_rl.VIOLA`).
         env: one environment or a list of them (run in lock step, one batched ``predict`` per step).
-        n_eval_episodes: episodes in total (spread over the environments).
+        n_eval_episodes: episodes in total (spread over the environments: each takes the next as it is free).
         deterministic: use the most probable mixture component's mean instead of sampling.
         initial_states: fixed scenes (see :func:`as_initial_states`); episode ``i`` uses scene ``i`` (mod N).
         horizon: policy steps before an episode is cut (default: each env's ``horizon``).
         warmup_steps: zero-motion steps after reset (paper: 5).
         seed: seeds random scenes when ``initial_states`` is None.
-        video_path: write the agentview frames of the first ``video_episodes`` episodes (MP4 or GIF).
+        video_path: write the agentview frames of the first ``video_episodes`` episodes (MP4 or GIF), one
+            episode after the other.
         callback: called as ``callback(episode, success, length)`` when an episode ends.
         allow_render_mismatch: act in envs of another render quality than the model's demos (refused
             otherwise, :func:`viola_rl.envs.check_render_quality`).
@@ -151,80 +164,36 @@ def evaluate_policy(
         quality = getattr(e, "render_quality", None)
         if quality is not None:
             check_render_quality(getattr(model, "render_quality", None), quality, allow=allow_render_mismatch)
-    fixed = as_initial_states(initial_states)
-    n = len(envs)
-    limit = [int(horizon if horizon is not None else e.horizon) for e in envs]
+    batch = _LocalEnvs(envs, as_initial_states(initial_states), seed)
     successes: dict[int, bool] = {}
     lengths: dict[int, int] = {}
-    scene_of: dict[int, int | None] = {}
-    frames: list[np.ndarray] = []
-    next_episode = 0
-    slot_episode: list[int | None] = [None] * n
-    slot_obs: list[dict | None] = [None] * n
-    slot_steps = [0] * n
-    starts = np.ones(n, dtype=bool)
+    videos: dict[int, list[np.ndarray]] = {}
     bar = tqdm(total=n_eval_episodes, disable=not progress_bar, desc="eval", unit="ep")
 
-    def finish(slot: int, success: bool) -> None:
-        ep = slot_episode[slot]
-        successes[ep], lengths[ep] = bool(success), slot_steps[slot]
-        bar.update(1)
+    def on_episode(ep: int, record: dict) -> None:
+        successes[ep], lengths[ep] = record["success"], record["length"]
         bar.set_postfix(success=f"{np.mean(list(successes.values())):.2f}")
         if callback is not None:
-            callback(ep, bool(success), slot_steps[slot])
-        slot_episode[slot] = None
+            callback(ep, record["success"], record["length"])
 
-    def start(slot: int) -> None:
-        nonlocal next_episode
-        while next_episode < n_eval_episodes:
-            ep = next_episode
-            next_episode += 1
-            obs, scene_of[ep] = _reset(envs[slot], ep, fixed, seed)
-            obs, done = warmup(envs[slot], obs, warmup_steps)
-            slot_episode[slot], slot_obs[slot], slot_steps[slot] = ep, obs, 0
-            starts[slot] = True
-            if not done:
-                return
-            finish(slot, True)
-
-    state = None
+    shared = list(range(n_eval_episodes))  # one queue for every env: each takes the next episode when free
     try:
-        for slot in range(n):
-            start(slot)
-        while any(e is not None for e in slot_episode):
-            active = [i for i in range(n) if slot_episode[i] is not None]
-            # idle slots repeat an active slot's observation so the batch keeps its size
-            obs_batch = _stack(
-                [slot_obs[i] if slot_episode[i] is not None else slot_obs[active[0]] for i in range(n)]
-            )
-            actions, state = model.predict(
-                obs_batch, state=state, episode_start=starts.copy(), deterministic=deterministic
-            )
-            starts[:] = False
-            for i in active:
-                if (
-                    video_path is not None
-                    and slot_episode[i] < video_episodes
-                    and "agentview_image" in slot_obs[i]
-                ):
-                    frames.append(np.asarray(slot_obs[i]["agentview_image"]))
-                obs, _, terminated, truncated, info = envs[i].step(np.asarray(actions[i], dtype=np.float64))
-                slot_obs[i] = obs
-                slot_steps[i] += 1
-                success = bool(terminated or info.get("success", False))
-                if success or truncated or slot_steps[i] >= limit[i]:
-                    finish(i, success)
-                    start(i)
+        play(
+            model, batch, [shared] * len(envs), horizon=[int(e.horizon if horizon is None else horizon) for e in envs],
+            on_episode=on_episode, deterministic=deterministic, warmup_steps=warmup_steps,
+            video_episodes=(lambda ep: ep < video_episodes) if video_path is not None else None,
+            on_video=videos.__setitem__, progress=bar,
+        )  # fmt: skip
     finally:
         bar.close()
-    if video_path is not None and frames:
-        write_video(frames, video_path)
+    if video_path is not None and videos:
+        write_video([f for ep in sorted(videos) for f in videos[ep]], video_path)
     order = sorted(successes)
     result = EvalResult(
         success_rate=float(np.mean([successes[e] for e in order])) if order else 0.0,
         successes=[successes[e] for e in order],
         episode_lengths=[lengths[e] for e in order],
-        initial_state_indices=[scene_of.get(e) for e in order],
+        initial_state_indices=[batch.scene_of.get(e) for e in order],
     )
     log.info("evaluation: success %.3f over %d episodes", result.success_rate, result.n_episodes)
     return result

@@ -8,8 +8,9 @@ Reads the JSONL files of :mod:`viola_rl.evaluation.parallel` (files or folders o
 the same method and task found in several files (e.g. one file per run), and writes a Markdown table with
 methods as columns and task x variant as rows, each cell ``mean +- std`` success in percent over runs (std over
 runs, ``ddof=0``; a cell of one run shows its mean alone; the number of runs and episodes is given under the
-table). The bar chart is drawn with cv2 (matplotlib is not a dependency): one group per row, one bar per
-method labelled with its mean, with +- std whiskers where a cell has several runs.
+table). The bar chart (:mod:`viola_rl.plots`, which needs the optional matplotlib; without it the chart is
+skipped with a warning and the table still written): one group per row, one bar per method labelled with its
+mean, with +- std error bars where a cell has several runs.
 """
 
 from __future__ import annotations
@@ -21,10 +22,9 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from viola_rl.atomic import atomic_write_image, atomic_write_text
-from viola_rl.evaluation.parallel import ResultsFile, summarize
+from viola_rl import plots
+from viola_rl.atomic import atomic_write_text
+from viola_rl.evaluation.results import ResultsFile, summarize
 from viola_rl.evaluation.splits import SPLITS, require_split
 
 __all__ = ["collect", "markdown_table", "bar_chart", "tables_main", "PAPER_METHOD_ORDER"]
@@ -40,16 +40,6 @@ VARIANT_NAMES = {
     "distractor": "Distractor",
     "camera_jitter": "Camera-Jitter",
 }
-# BGR colours of the bars, one per method (cycled)
-COLOURS = [
-    (180, 119, 31),
-    (14, 127, 255),
-    (44, 160, 44),
-    (40, 39, 214),
-    (189, 103, 148),
-    (75, 86, 140),
-    (194, 119, 227),
-]
 
 Cells = dict[tuple[str, str], dict[str, dict[str, Any]]]
 
@@ -140,53 +130,24 @@ def markdown_table(cells: Cells, methods: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike, *, height: int = 420) -> Path:
-    """Grouped bar chart PNG (cv2): one group per task x variant, one bar per method labelled with its mean
-    (so a 0 % bar is told apart from a cell not evaluated), +- std whiskers where a cell has several runs."""
-    import cv2
-
+def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike) -> Path | None:
+    """Grouped bar chart of the table (:func:`viola_rl.plots.bar_chart`): one group per task x variant, one bar
+    per method labelled with its mean success (%), so a 0 % bar is told apart from a cell not evaluated, and
+    +- std error bars where a cell has several runs. Returns ``path``, or None when matplotlib is not installed
+    (one warning)."""
     rows = _rows(cells)
-    bar_w, gap, left, top, bottom = 18, 24, 60, 30, 110
-    group_w = bar_w * len(methods) + gap
-    width = max(left + group_w * len(rows) + 20, 420)
-    legend_h = 22 * ((len(methods) + 2) // 3)
-    img = np.full((height + legend_h, width, 3), 255, np.uint8)
-    plot_h = height - top - bottom
-    y0 = top + plot_h  # y of 0 %
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for pct in range(0, 101, 20):
-        y = int(y0 - plot_h * pct / 100)
-        cv2.line(img, (left, y), (width - 10, y), (225, 225, 225), 1)
-        cv2.putText(img, f"{pct}", (left - 34, y + 4), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.putText(img, "success %", (4, top - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    for g, (task, variant) in enumerate(rows):
-        x_g = left + gap // 2 + g * group_w
-        for j, m in enumerate(methods):
-            s = cells[(task, variant)].get(m)
-            if s is None:
-                continue
-            colour = COLOURS[j % len(COLOURS)]
-            x = x_g + j * bar_w
-            y = int(y0 - plot_h * s["success_mean"])
-            cv2.rectangle(img, (x, y), (x + bar_w - 3, y0), colour, -1)
-            hi = y
-            if len(s["runs"]) > 1:  # one run has no spread over runs to draw
-                lo = int(y0 - plot_h * max(0.0, s["success_mean"] - s["success_std"]))
-                hi = int(y0 - plot_h * min(1.0, s["success_mean"] + s["success_std"]))
-                xc = x + (bar_w - 3) // 2
-                cv2.line(img, (xc, lo), (xc, hi), (0, 0, 0), 1)
-                cv2.line(img, (xc - 3, hi), (xc + 3, hi), (0, 0, 0), 1)
-            label = f"{100 * s['success_mean']:.0f}"
-            (tw, _), _ = cv2.getTextSize(label, font, 0.3, 1)
-            cv2.putText(img, label, (x + (bar_w - 3 - tw) // 2, hi - 4), font, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
-        for k, text in enumerate((task, VARIANT_NAMES.get(variant, variant))):
-            cv2.putText(img, text, (x_g, y0 + 18 + 16 * k), font, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.line(img, (left, y0), (width - 10, y0), (0, 0, 0), 1)
-    for j, m in enumerate(methods):
-        x, y = 10 + (j % 3) * ((width - 20) // 3), height + 16 + 22 * (j // 3)
-        cv2.rectangle(img, (x, y - 10), (x + 14, y + 2), COLOURS[j % len(COLOURS)], -1)
-        cv2.putText(img, m, (x + 20, y), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    return atomic_write_image(path, img)
+    series: dict[str, list[float | None]] = {m: [] for m in methods}
+    errors: dict[str, list[float | None]] = {m: [] for m in methods}
+    for row in rows:
+        for m in methods:
+            s = cells[row].get(m)
+            series[m].append(None if s is None else 100 * s["success_mean"])
+            # one run has no spread over runs to draw
+            errors[m].append(100 * s["success_std"] if s is not None and len(s["runs"]) > 1 else None)
+    groups = [f"{task.capitalize()}\n{VARIANT_NAMES.get(variant, variant)}" for task, variant in rows]
+    spread = any(e is not None for e in sum(errors.values(), []))
+    return plots.bar_chart(groups, series, path, errors=errors, ylim=(0, 100), ylabel="success (%)",
+                           xlabel="task / variant" + (" (error bars: std over runs)" if spread else ""))  # fmt: skip
 
 
 def tables_main(argv: Sequence[str] | None = None) -> int:
@@ -217,7 +178,7 @@ def tables_main(argv: Sequence[str] | None = None) -> int:
         methods = wanted
     table = markdown_table(cells, methods)
     atomic_write_text(args.md, table)
-    if args.png:
+    if args.png:  # None without matplotlib: bar_chart has logged why, the table is written
         bar_chart(cells, methods, args.png)
     print(table)
     return 0

@@ -50,6 +50,7 @@ from torchrl.envs import CatFrames, Compose, StepCounter, Transform, UnsqueezeTr
 from viola_rl.hardware import saved_policy_config
 from viola_rl.modules.encoder import EMBEDDING_KEY, OBS_KEYS, ObjectCentricEncoder
 from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
+from viola_rl.modules.saved import read_model_file
 
 __all__ = [
     "EncoderEmbedding",
@@ -67,21 +68,9 @@ IMAGE_KEYS = OBS_KEYS[:2]
 VECTOR_KEYS = OBS_KEYS[2:]
 PROPOSALS_KEY = "proposals"
 STEP_COUNT_KEY = "step_count"
-#: format tag of :meth:`viola_rl.VIOLA.save` files (kept equal to ``viola_rl.agents.viola.FORMAT``)
-VIOLA_FORMAT = "viola_rl.VIOLA/1"
 
 
 # ------------------------------------------------------------------------------------------ loading
-def _read_viola_file(path: Path) -> dict:
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(data, dict) or data.get("format") != VIOLA_FORMAT:
-        raise ValueError(
-            f"{path} is not a VIOLA.save() file (format {VIOLA_FORMAT!r}); pass the model file written by "
-            f"`VIOLA.save` / `viola-rl train`, or an OnlineFinetuner.save() directory"
-        )
-    return data
-
-
 def load_encoder(
     checkpoint_path: str | os.PathLike,
     *,
@@ -108,7 +97,7 @@ def load_encoder(
         path = path / "bc.pt"
     elif not path.exists():
         raise FileNotFoundError(f"no VIOLA checkpoint at {path}")
-    data = _read_viola_file(path)
+    data = read_model_file(path)
     kind = data.get("train_config", {}).get("policy", "viola")
     if kind not in ("viola", "patch"):
         raise ValueError(
@@ -142,7 +131,7 @@ def default_proposal_module(
     weights = None
     if checkpoint is not None:
         path = Path(checkpoint)
-        data = _read_viola_file(path / "bc.pt" if path.is_dir() else path)
+        data = read_model_file(path / "bc.pt" if path.is_dir() else path)
         weights = weights_for_source(saved_proposal_source(data))
     return ProposalModule(pretrained_proposals(image_size, num_proposals, weights))
 

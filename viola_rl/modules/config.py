@@ -15,7 +15,7 @@ __all__ = ["PolicyConfig"]
 
 @dataclass
 class PolicyConfig:
-    """Sizes and switches of every policy here; defaults are the paper's (MODEL.md)."""
+    """Sizes and switches of every policy here; defaults are the paper's (docs/model.md)."""
 
     image_size: int = 128
     """Square image size in pixels; the VIOLA feature map is image_size / 8."""
@@ -48,7 +48,7 @@ class PolicyConfig:
     """Precision of the CNN trunks. None (default): decided at run time from the hardware of the device the
     trunks run on (:func:`viola_rl.hardware.autocast_dtype`: bf16 on CPUs with AMX / AVX-512-bf16 and on
     CUDA, fp32 on other CPUs, where bf16 is emulated and slower). True: always bf16 autocast; False: fp32."""
-    # ablation switches (MODEL.md ladder); all True = VIOLA
+    # ablation switches (docs/model.md); all True = VIOLA
     temporal_window: bool = True
     """False: each step attends to its own tokens only (transformer on the current step)."""
     temporal_code: bool = True

@@ -207,7 +207,7 @@ class OnlineFinetuner(abc.ABC):
     def weights(self) -> dict[str, torch.Tensor]:
         """Every weight of the model: the BC policy's (encoder and GMM head) under ``bc.``, and the method's own
         networks (IBRL's actor and critics, current and target, under ``online.``; AWR's value critic and the
-        head under ``awr.``). :func:`viola_rl.evaluation.parallel.model_record` hashes them to tell two
+        head under ``awr.``). :func:`viola_rl.evaluation.results.model_record` hashes them to tell two
         fine-tuned models apart."""
         return {
             **{f"bc.{k}": v for k, v in self.bc.policy.state_dict().items()},

@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from viola_rl.agents.trainer import atomic_save, get_rng_state, set_rng_state
+from viola_rl.agents.rng import get_rng_state, set_rng_state
+from viola_rl.atomic import atomic_torch_save
 
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
@@ -130,7 +131,7 @@ def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = Tr
         if old.exists():
             shutil.rmtree(old)
         os.replace(tmp, old)
-    atomic_save(ft.state_dict(), path / "online.pt")
+    atomic_torch_save(ft.state_dict(), path / "online.pt")
     (path / "config.json").write_text(json.dumps(ft.config.to_dict(), indent=2))
     return path
 

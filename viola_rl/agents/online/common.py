@@ -44,7 +44,7 @@ def make_collector_env(
     from torchrl.envs import InitTracker, TransformedEnv
 
     from viola_rl.envs import make_env
-    from viola_rl.evaluation.rollout import WARMUP_STEPS
+    from viola_rl.evaluation.engine import WARMUP_STEPS
 
     kwargs = {} if horizon is None else {"horizon": horizon}
     env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed,

@@ -20,7 +20,7 @@ METHODS = ("ibrl", "filtered_bc", "awr")
 
 @dataclass
 class OnlineConfig:
-    """Settings of online fine-tuning; the defaults are IBRL's published ones (see /work/shared/ONLINE.md)."""
+    """Settings of online fine-tuning; the defaults are IBRL's published ones."""
 
     method: Literal["ibrl", "filtered_bc", "awr"] = "ibrl"
     """``"ibrl"``: the critic's choice between BC and RL proposals (see ``rl_proposal``, ``il_samples``);

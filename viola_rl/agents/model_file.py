@@ -1,0 +1,107 @@
+"""The model file: what :meth:`viola_rl.VIOLA.save` writes and :meth:`~viola_rl.VIOLA.load` /
+:meth:`~viola_rl.VIOLA.load_weights` read.
+
+One ``torch.save`` dict of plain tensors and containers (``torch.load(weights_only=True)`` reads it), tagged
+``"format": FORMAT``: ``policy`` (the state dict on the CPU), ``policy_config`` and ``train_config`` (as plain
+dicts, enough to rebuild the network), ``task``, ``dataset`` (its path), ``proposal_source`` and
+``render_quality`` (what acting must match), ``cnn_autocast_at_runtime`` (see
+:func:`viola_rl.hardware.saved_policy_config`) and ``best`` (the selected training step and its loss, or None).
+Files written before a key existed still load: the readers here and in :mod:`viola_rl.hardware` /
+:mod:`viola_rl.proposals.rpn` fall back for each missing one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from viola_rl.agents.dataset_info import read_dataset_info
+from viola_rl.agents.presets import TrainConfig
+from viola_rl.atomic import atomic_torch_save
+from viola_rl.modules import PolicyConfig
+from viola_rl.modules.saved import FORMAT, read_model_file
+
+__all__ = [
+    "FORMAT",
+    "policy_config_dict",
+    "read_model_file",
+    "read_policy_weights",
+    "saved_render_quality",
+    "write_model_file",
+]
+
+
+def policy_config_dict(config: PolicyConfig) -> dict[str, Any]:
+    """``config`` as a plain dict (tuples as lists), as model files and trainer checkpoints store it."""
+    d = dataclasses.asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def write_model_file(
+    path: str | os.PathLike,
+    policy: nn.Module,
+    policy_config: PolicyConfig,
+    train_config: TrainConfig,
+    *,
+    task: str | None,
+    dataset: str | os.PathLike | None,
+    proposal_source: str | None,
+    render_quality: str | None,
+    best: Mapping[str, Any] | None,
+) -> Path:
+    """Write a model file to ``path`` atomically; returns the path."""
+    payload = {
+        "format": FORMAT,
+        "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+        "policy_config": policy_config_dict(policy_config),
+        "train_config": train_config.to_dict(),
+        "task": task,
+        "dataset": None if dataset is None else str(dataset),
+        "proposal_source": proposal_source,
+        "render_quality": render_quality,
+        # policy_config's cnn_autocast follows cnn_autocast_for (None = decided from the hardware at run time)
+        "cnn_autocast_at_runtime": True,
+        "best": None if best is None else dict(best),
+    }
+    return atomic_torch_save(payload, path)
+
+
+def saved_render_quality(data: Mapping[str, Any]) -> str | None:
+    """The render quality a model file's policy was trained on; files saved before model files recorded it
+    take their dataset's (``"full"``, the only quality then, when the dataset is gone too)."""
+    quality = data.get("render_quality")
+    if quality is None and "render_quality" not in data:
+        dataset = data.get("dataset")
+        if dataset is not None and Path(dataset).exists():
+            quality = read_dataset_info(dataset).get("render_quality")
+        quality = quality or "full"
+    return quality
+
+
+def read_policy_weights(path: str | os.PathLike, policy_config: PolicyConfig) -> dict[str, Any]:
+    """The contents of a file holding weights for a policy built from ``policy_config``: a model file, or a
+    trainer checkpoint (``best.pt``, ``last.pt``, ``checkpoints/step_<N>.pt``, whose ``extra`` holds the policy
+    config). ``ValueError`` when it holds no weights or records another architecture (``cnn_autocast`` is a
+    runtime choice and may differ)."""
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(data, dict) or not isinstance(data.get("policy"), Mapping):
+        raise ValueError(f"{path} holds no policy weights (expected a VIOLA.save or Trainer checkpoint)")
+    saved = data.get("policy_config") or (data.get("extra") or {}).get("policy_config")
+    if saved is not None:
+        mine = policy_config_dict(policy_config)
+        differ = sorted(
+            k for k in set(saved) | set(mine)
+            if k != "cnn_autocast" and saved.get(k) != mine.get(k)
+        )  # fmt: skip
+        if differ:
+            raise ValueError(
+                f"{path} was trained with another policy config ({', '.join(differ)} differ); "
+                "load it with the model file of its own run"
+            )
+    return data

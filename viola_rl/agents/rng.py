@@ -1,0 +1,77 @@
+"""Random-number-generator state as checkpoint data: capture, restore, and seeded blocks.
+
+Exact resumption (trainer ``last.pt``, online fine-tuning checkpoints) needs every RNG a run draws from put back
+as it was: torch's, CUDA's, numpy's, Python's and any private ``torch.Generator`` of a sampler or augmentation.
+The states are stored as tensors so that ``torch.load(weights_only=True)`` reads the checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["get_rng_state", "seeded", "set_rng_state"]
+
+
+def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
+    """Torch, CUDA, numpy, Python and ``generators``' RNG states, all as tensors (weights_only-loadable)."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+        "numpy_meta": torch.tensor([np_state[2], np_state[3]], dtype=torch.int64),
+        "numpy_gauss": torch.tensor([np_state[4]], dtype=torch.float64),
+        "python": torch.tensor([py_version, *py_internal], dtype=torch.int64),
+        "python_gauss": torch.tensor([math.nan if py_gauss is None else py_gauss], dtype=torch.float64),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = list(torch.cuda.get_rng_state_all())
+    state["generators"] = [g.get_state() for g in generators]
+    return state
+
+
+def set_rng_state(state: dict[str, Any], generators: Sequence[torch.Generator] = ()) -> None:
+    """Inverse of :func:`get_rng_state` (``generators`` in the same order)."""
+    torch.set_rng_state(state["torch"])
+    meta = state["numpy_meta"].tolist()
+    np.random.set_state(
+        (
+            "MT19937",
+            state["numpy_keys"].numpy().astype(np.uint32),
+            meta[0],
+            meta[1],
+            float(state["numpy_gauss"]),
+        )
+    )
+    py = state["python"].tolist()
+    gauss = float(state["python_gauss"])
+    random.setstate((py[0], tuple(py[1:]), None if math.isnan(gauss) else gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    saved = state.get("generators", [])
+    if len(saved) != len(generators):
+        raise ValueError(f"checkpoint has {len(saved)} generator states, this run has {len(generators)}")
+    for g, s in zip(generators, saved):
+        g.set_state(s)
+
+
+@contextlib.contextmanager
+def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[None]:
+    """Run a block with every RNG seeded to ``seed``, then put the previous states back."""
+    saved = get_rng_state(generators)
+    try:
+        torch.manual_seed(seed)
+        for g in generators:
+            g.manual_seed(seed)
+        np.random.seed(seed % 2**32)
+        random.seed(seed)
+        yield
+    finally:
+        set_rng_state(saved, generators)

@@ -1,0 +1,47 @@
+"""What a run's config strings resolve to on this machine: its device, its autocast dtype, its metrics logger.
+
+Configs say ``device="auto"``, ``precision="auto"``, ``logger="csv"`` so that one preset works anywhere; these
+functions turn them into the objects the trainer and the agent use, and fail early, with the fix in the
+message, when the machine lacks what was asked for (CUDA, TensorBoard, W&B).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+import torch
+
+from viola_rl import hardware
+
+__all__ = ["make_logger", "resolve_device", "resolve_precision"]
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``device`` as a ``torch.device``; "auto" is CUDA when it is available, else the CPU."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device} requested but CUDA is not available; use device='cpu'")
+    return device
+
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype around a training step for ``precision`` on ``device`` (None = full fp32):
+    :func:`viola_rl.hardware.step_autocast_dtype`, where the hardware decision lives (on a CPU under "auto"
+    none; the CNN trunks pick theirs from the hardware)."""
+    return hardware.step_autocast_dtype(device, precision)
+
+
+def make_logger(kind: str | None, log_dir: str | os.PathLike, exp_name: str, state: dict | None = None):
+    """A ``torchrl.record.loggers`` logger: "csv" (default), "tensorboard", "wandb", or None for none."""
+    from torchrl.record.loggers import get_logger
+
+    if kind in (None, "", "none"):
+        return None
+    if kind == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ImportError("logger='tensorboard' needs TensorBoard: pip install 'viola_rl[tensorboard]'")
+    if kind == "wandb" and importlib.util.find_spec("wandb") is None:
+        raise ImportError("logger='wandb' needs W&B: pip install 'viola_rl[wandb]'")
+    return get_logger(kind, str(log_dir), exp_name, state_dict=state)

@@ -1,0 +1,84 @@
+"""How :class:`viola_rl.VIOLA`'s keyword arguments become its two configs.
+
+An agent is built from a preset (:class:`~viola_rl.agents.presets.TrainConfig`, the run) and a
+:class:`~viola_rl.modules.PolicyConfig` (the network). :func:`split_hyperparameters` sorts the constructor's
+``**hyperparameters`` into the two; :func:`make_policy_config` fills the network's settings from the preset,
+the demo file (:func:`~viola_rl.agents.dataset_info.read_dataset_info`) and the env, and refuses a dataset the
+network cannot train on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+from viola_rl.agents.presets import TrainConfig
+from viola_rl.hardware import cnn_autocast_for
+from viola_rl.modules import PolicyConfig
+
+__all__ = ["make_policy_config", "split_hyperparameters"]
+
+
+def split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``hp`` as (TrainConfig fields, PolicyConfig fields); a name that is neither raises ``TypeError``."""
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    model_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    train, model = {}, {}
+    for key, value in hp.items():
+        if key in train_fields:
+            train[key] = value
+        elif key in model_fields:
+            model[key] = value
+        else:
+            raise TypeError(
+                f"unknown hyperparameter {key!r}; training settings: {sorted(train_fields)}; "
+                f"model settings: {sorted(model_fields)}"
+            )
+    return train, model
+
+
+def make_policy_config(
+    cfg: TrainConfig,
+    model_hp: Mapping[str, Any],
+    info: Mapping[str, Any],
+    *,
+    env: Any = None,
+    dataset: Any = None,
+) -> PolicyConfig:
+    """The network's config: each setting from ``model_hp``, else the preset's ``model`` dict, else the preset's
+    run settings (image size, K, history, ...); action and proprio sizes from the dataset (``info``, empty
+    without one), else the env's action size, else OSC_POSITION's.
+
+    Raises ``ValueError`` when the dataset (``dataset`` names it in the message) has another image size, or
+    fewer proposals per frame than a VIOLA policy needs."""
+    kwargs: dict[str, Any] = {**cfg.model, **model_hp}
+    kwargs.setdefault("image_size", cfg.image_size)
+    kwargs.setdefault("num_proposals", cfg.num_proposals)
+    kwargs.setdefault("history", cfg.history)
+    # BC-RNN trains on windows as long as the chunks it acts in (robomimic: seq_length = rnn.horizon); one
+    # number, the window length T, unless rnn_horizon is set on purpose
+    kwargs.setdefault("rnn_horizon", cfg.history)
+    # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
+    kwargs.setdefault("random_erasing", cfg.random_erasing and cfg.policy in ("viola", "patch"))
+    kwargs.setdefault("channels_last", cfg.channels_last)
+    kwargs.setdefault("cnn_autocast", cnn_autocast_for(cfg.precision))
+    for key in ("action_dim", "joint_dim", "gripper_dim"):
+        if key in info:
+            kwargs.setdefault(key, info[key])
+    if "action_dim" not in kwargs and env is not None:
+        kwargs["action_dim"] = int(getattr(env, "task_env", env).action_dim)
+    if "action_dim" not in kwargs:
+        kwargs["action_dim"] = 4  # OSC_POSITION, the authors' controller
+    if info and info["image_size"] != kwargs["image_size"]:
+        raise ValueError(
+            f"dataset {dataset} has {info['image_size']} px images but image_size="
+            f"{kwargs['image_size']}; collect at that size or pass image_size={info['image_size']}"
+        )
+    k_data = info.get("num_proposals")
+    if cfg.policy == "viola" and info and (k_data is None or k_data < kwargs["num_proposals"]):
+        raise ValueError(
+            f"dataset {dataset} has {k_data} proposals per frame, the policy needs "
+            f"{kwargs['num_proposals']}; run `viola-rl propose` on it or lower num_proposals"
+        )
+    return PolicyConfig(**kwargs)

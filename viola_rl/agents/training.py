@@ -1,0 +1,102 @@
+"""What :meth:`viola_rl.VIOLA.learn` trains on: windows of the demo file, and the Trainer that fits them.
+
+The training demos are the file's ``mask/train`` demos (all demos when it has no mask), the first ``num_demos``
+of them when that is set; the held-out demos (``mask/valid`` minus the training ones) are measured, never
+trained on. A window is ``seq_len`` consecutive steps of the image and proprio keys, plus ``proposals`` for
+policies that read them, cut to the policy's top K. Proprio normalisation statistics come from the training
+demos and are stored with the weights.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from viola_rl.agents.model_file import policy_config_dict
+from viola_rl.agents.observations import IMAGE_KEYS, PROPRIO_KEYS
+from viola_rl.agents.presets import TrainConfig
+from viola_rl.agents.trainer import Trainer
+from viola_rl.modules import PolicyConfig, ProprioNorm
+
+__all__ = ["demo_windows", "fill_proprio_norms", "make_trainer", "training_names"]
+
+
+def training_names(info: Mapping[str, Any], num_demos: int | None) -> list[str]:
+    """The training demos of a dataset described by ``info`` (:func:`~viola_rl.agents.dataset_info.read_dataset_info`)."""
+    names = info["names"]
+    return names[:num_demos] if num_demos else names
+
+
+def fill_proprio_norms(policy: nn.Module, dataset: str | os.PathLike, names: Sequence[str]) -> None:
+    """Fill every :class:`ProprioNorm` of ``policy`` with the proprio mean / std over the demos ``names``."""
+    from viola_rl.data.hdf5 import obs_stats
+
+    stats = obs_stats(dataset, PROPRIO_KEYS, names)
+    (jm, js), (gm, gs) = (stats[k] for k in PROPRIO_KEYS)
+    values = {"joint_mean": jm, "joint_std": js, "gripper_mean": gm, "gripper_std": gs}
+    for module in policy.modules():
+        if isinstance(module, ProprioNorm):
+            module.set_stats({k: torch.from_numpy(v) for k, v in values.items()})
+
+
+def demo_windows(
+    dataset: str | os.PathLike, names: Sequence[str], *, seq_len: int, batch_size: int, proposals: bool
+):
+    """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked."""
+    from viola_rl.data.sampler import SequenceDataset
+
+    keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
+    # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
+    return SequenceDataset(dataset, keys, split=list(names), seq_len=seq_len, batch_size=batch_size)
+
+
+def make_trainer(
+    policy: nn.Module,
+    policy_config: PolicyConfig,
+    config: TrainConfig,
+    data: Any,
+    heldout: Any = None,
+    *,
+    logger: Any = None,
+    checkpoint_dir: Path | None = None,
+    task: str | None = None,
+) -> Trainer:
+    """The behaviour-cloning :class:`Trainer` of ``policy`` on the windows ``data`` (``heldout`` measured).
+
+    Batches are augmented by the preset's shift (and random erasing where ``policy_config`` records it);
+    checkpoints carry the policy config and task, so a snapshot can be loaded into a matching agent."""
+    from viola_rl.data.augment import make_augmentation
+    from viola_rl.objectives import ViolaBCLoss
+
+    k = policy_config.num_proposals
+
+    def top_k(td: TensorDictBase) -> TensorDictBase:
+        if "proposals" in td.keys():
+            td.set("proposals", td.get("proposals")[..., :k, :].contiguous())  # top-K by score
+        return td
+
+    def sample() -> TensorDictBase:
+        return top_k(data.sample())
+
+    augment = make_augmentation(
+        shift=config.crop_pad, random_erasing=policy_config.random_erasing, image_size=config.image_size
+    )
+    augment.train()
+    return Trainer(
+        policy,
+        ViolaBCLoss(policy),
+        sample,
+        config,
+        steps_per_epoch=max(1, len(data) // config.batch_size),
+        augment=augment,
+        logger=logger,
+        checkpoint_dir=checkpoint_dir,
+        extra={"policy_config": policy_config_dict(policy_config), "task": task},
+        heldout_sample=None if heldout is None else (lambda: top_k(heldout.sample())),
+    )

@@ -1,0 +1,162 @@
+"""Checking a whole robomimic-layout file: :func:`validate`, the :func:`info` summary and its command line.
+
+Reading a file for training (:mod:`viola_rl.data.hdf5`) raises on the first problem it meets; these walk
+every demo and collect all the problems, so one run lists everything wrong with a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import h5py
+import numpy as np
+
+from viola_rl.data.hdf5 import DatasetError, demo_names, open_dataset
+
+__all__ = ["info", "info_main", "validate"]
+
+
+@dataclass
+class _Summary:
+    demos: list[str] = field(default_factory=list)
+    samples: int = 0
+    lengths: list[int] = field(default_factory=list)
+    keys: dict[str, tuple[tuple[int, ...], str]] = field(default_factory=dict)
+    action_min: np.ndarray | None = None
+    action_max: np.ndarray | None = None
+    problems: list[str] = field(default_factory=list)
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+def _check_demo(grp: h5py.Group, name: str, s: _Summary, obs_keys: Sequence[str] | None) -> None:
+    if "actions" not in grp:
+        s.problems.append(f"data/{name}: no 'actions'")
+        return
+    act = grp["actions"][()]
+    t = act.shape[0]
+    s.lengths.append(t)
+    s.samples += t
+    if not np.isfinite(act).all():
+        s.problems.append(f"data/{name}/actions: NaN/inf at step {int(np.argwhere(~np.isfinite(act))[0, 0])}")
+    else:
+        s.action_min = act.min(0) if s.action_min is None else np.minimum(s.action_min, act.min(0))
+        s.action_max = act.max(0) if s.action_max is None else np.maximum(s.action_max, act.max(0))
+    if int(grp.attrs.get("num_samples", -1)) != t:
+        s.problems.append(f"data/{name}: attr num_samples={grp.attrs.get('num_samples')} but actions has {t}")
+    if "model_file" not in grp.attrs:
+        s.problems.append(f"data/{name}: no attr model_file")
+    for key in ("rewards", "dones", "states"):
+        if key not in grp:
+            s.problems.append(f"data/{name}: no '{key}'")
+        elif grp[key].shape[0] != t:
+            s.problems.append(f"data/{name}/{key}: {grp[key].shape[0]} steps, actions has {t}")
+    obs = grp.get("obs")
+    have = set(obs.keys()) if obs is not None else set()
+    for key in obs_keys if obs_keys is not None else []:
+        if key not in have:
+            s.problems.append(f"data/{name}/obs: missing key {key!r}")
+    for key in sorted(have):
+        ds = obs[key]
+        s.keys.setdefault(f"obs/{key}", (ds.shape[1:], str(ds.dtype)))
+        if ds.shape[0] != t:
+            s.problems.append(f"data/{name}/obs/{key}: {ds.shape[0]} steps, actions has {t}")
+    s.keys.setdefault("actions", (act.shape[1:], str(act.dtype)))
+
+
+def _summarise(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> _Summary:
+    s = _Summary()
+    with open_dataset(path) as f:
+        s.demos = demo_names(f)
+        data = f["data"]
+        s.attrs = {k: data.attrs[k] for k in data.attrs}
+        for name in s.demos:
+            try:
+                _check_demo(data[name], name, s, obs_keys)
+            except OSError as e:
+                s.problems.append(f"data/{name}: unreadable ({e}); truncated or corrupt file")
+        if not s.demos:
+            s.problems.append("no demo_<i> groups in data/")
+        if int(s.attrs.get("total", -1)) != s.samples:
+            s.problems.append(
+                f"data attr total={s.attrs.get('total')} but the demos hold {s.samples} samples"
+            )
+        if "env_args" not in s.attrs:
+            s.problems.append("data has no attr env_args")
+        else:
+            try:
+                json.loads(s.attrs["env_args"])
+            except (TypeError, ValueError):
+                s.problems.append("data attr env_args is not valid JSON")
+        if "mask" not in f:
+            s.problems.append("no mask/ group (train/valid splits)")
+        else:
+            for split in f["mask"]:
+                missing = [n.decode() for n in f["mask"][split][()] if n.decode() not in data]
+                if missing:
+                    s.problems.append(f"mask/{split} names demos not in data/: {missing[:5]}")
+    return s
+
+
+def validate(
+    path: str | os.PathLike, obs_keys: Sequence[str] | None = None, *, strict: bool = True
+) -> list[str]:
+    """Check a dataset's layout; return the problems found (raise :class:`DatasetError` if ``strict``)."""
+    problems = _summarise(path, obs_keys).problems
+    if problems and strict:
+        raise DatasetError(f"{path} failed validation:\n  " + "\n  ".join(problems))
+    return problems
+
+
+def info(path: str | os.PathLike) -> str:
+    """A human-readable summary: demos, samples, keys with shapes and dtypes, action range, problems."""
+    s = _summarise(path)
+    lines = [f"dataset: {path}", f"demos: {len(s.demos)}   samples: {s.samples}"]
+    if s.lengths:
+        lens = np.asarray(s.lengths)
+        lines.append(f"demo length: min {lens.min()}  mean {lens.mean():.1f}  max {lens.max()}")
+    env_args = s.attrs.get("env_args")
+    if env_args:
+        try:
+            ea = json.loads(env_args)
+            lines.append(
+                f"env: {ea.get('env_name')}  kwargs: {json.dumps(ea.get('env_kwargs', {}), sort_keys=True)}"
+            )
+        except ValueError:
+            pass
+    with open_dataset(path) as f:
+        if "mask" in f:
+            lines.append("splits: " + ", ".join(f"{k}={len(f['mask'][k])}" for k in f["mask"]))
+    lines.append("keys:")
+    lines += [f"  {k:<36} {str(shape):<16} {dtype}" for k, (shape, dtype) in sorted(s.keys.items())]
+    if s.action_min is not None:
+        lines.append("action min: " + np.array2string(s.action_min, precision=3))
+        lines.append("action max: " + np.array2string(s.action_max, precision=3))
+    lines.append(f"problems: {len(s.problems)}")
+    lines += [f"  - {p}" for p in s.problems]
+    return "\n".join(lines)
+
+
+def info_main(argv: Sequence[str] | None = None) -> int:
+    """``viola-rl dataset info PATH [PATH ...]``: print :func:`info`; exit code 1 if problems were found."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="viola-rl dataset info", description=info_main.__doc__)
+    parser.add_argument("paths", nargs="+", help="robomimic-layout HDF5 files")
+    args = parser.parse_args(argv)
+    status = 0
+    for p in args.paths:
+        try:
+            text = info(p)
+        except DatasetError as e:
+            sys.stdout.write(f"{e}\n")
+            status = 1
+            continue
+        sys.stdout.write(text + "\n")
+        if not text.rstrip().endswith("problems: 0"):
+            status = 1
+    return status

@@ -1,0 +1,190 @@
+"""The episode loop of every closed-loop evaluation, and the paper's warm-up.
+
+Protocol (TASKS.md): after each reset, :data:`WARMUP_STEPS` zero-motion steps with the gripper open; then the
+policy acts (sampled from its GMM unless ``deterministic``) until success, a simulation failure, the env's own
+truncation or ``horizon`` policy steps. An episode's length counts its policy steps only.
+
+:func:`play` steps ``n`` workers in lock step and queries the policy once per step for all of them
+(``predict`` is batched over environments and keeps one history per worker). A worker still warming up, or
+with no episode left, stays in the batch (its action is discarded), so the batch keeps its size and every
+worker keeps its history slot; the first policy step of an episode restarts that worker's history
+(``episode_start``). Each worker plays the episodes of its queue; workers given the same list object share it,
+each taking the next episode as it becomes free.
+
+Where the environments live is the business of an :class:`EnvBatch`: TorchRL worker processes for
+:func:`viola_rl.evaluation.parallel.evaluate_parallel`, environments of this process for
+:func:`viola_rl.evaluation.rollout.evaluate_policy`. The loop, and so the protocol, is the same for both.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+__all__ = ["WARMUP_STEPS", "EnvBatch", "RandomPolicy", "play", "warmup", "warmup_action"]
+
+#: zero-motion steps with the gripper open after every reset (paper protocol).
+WARMUP_STEPS = 5
+
+
+def warmup_action(action_dim: int) -> np.ndarray:
+    """The warm-up action: zero motion, gripper open (-1)."""
+    action = np.zeros(action_dim, dtype=np.float64)
+    action[-1] = -1.0
+    return action
+
+
+def warmup(task: Any, obs: dict, steps: int) -> tuple[dict, bool]:
+    """The warm-up of one env outside :func:`play` (e.g. while recording attention): :func:`warmup_action` for
+    ``steps`` steps; returns the last obs and whether the task succeeded meanwhile."""
+    action = warmup_action(task.action_dim)
+    for _ in range(steps):
+        obs, _, terminated, _, info = task.step(action)
+        if terminated or info.get("success", False):
+            return obs, True
+    return obs, False
+
+
+class EnvBatch(Protocol):
+    """``n`` environments that :func:`play` steps together."""
+
+    action_dim: int
+
+    def reset(self, episodes: Sequence[Any | None]) -> None:
+        """Reset worker ``i`` to start ``episodes[i]`` (an item of its queue) where that is not None."""
+
+    def observation(self) -> Any:
+        """Every worker's current observation, batched as the policy's ``predict`` reads it."""
+
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+        """Step the workers where ``active`` with their rows of ``action`` (n, action_dim); returns
+        ``(success, sim_failure, truncated)`` per stepped worker."""
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]: the env-only reference for throughput (no inference)."""
+
+    def __init__(self, action_dim: int, seed: int = 0) -> None:
+        self.action_dim, self.rng = action_dim, np.random.default_rng(seed)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):  # noqa: ANN001
+        n = observation.batch_size[0] if hasattr(observation, "batch_size") else len(episode_start)
+        return self.rng.uniform(-1, 1, (n, self.action_dim)).astype(np.float32), state
+
+
+@dataclass
+class _Worker:
+    queue: list
+    horizon: int
+    episode: Any = None
+    warm: int = 0
+    steps: int = 0
+    frames: list[np.ndarray] | None = None
+
+
+def play(
+    policy: Any,
+    batch: EnvBatch,
+    queues: Sequence[list],
+    *,
+    horizon: int | Sequence[int],
+    on_episode: Callable[[Any, dict], None],
+    deterministic: bool = False,
+    warmup_steps: int = WARMUP_STEPS,
+    video_episodes: Callable[[Any], bool] | None = None,
+    on_video: Callable[[Any, list[np.ndarray]], None] | None = None,
+    progress: Any = None,
+    started: float | None = None,
+) -> dict[str, float]:
+    """Play every worker's queue of episodes on ``batch`` with ``policy``.
+
+    ``on_episode(episode, record)`` is called as each episode ends, with ``record`` = ``success``, ``length``
+    (policy steps) and ``sim_failure``. ``horizon``: policy steps, one for all workers or one per worker.
+    ``video_episodes(episode)`` says which episodes keep the agentview frames the policy saw; they go to
+    ``on_video(episode, frames)``. ``progress``: anything with ``update(1)`` (a tqdm bar).
+
+    Returns timing: env steps (warm-up included), loop seconds, steps/s, and ``build_s``, the seconds from
+    ``started`` (a ``time.perf_counter()`` taken before the batch was built; default: now) to the end of the
+    first reset, which the loop seconds leave out."""
+    t_build = time.perf_counter() if started is None else started
+    n = len(queues)
+    horizons = [int(horizon)] * n if isinstance(horizon, (int, np.integer)) else [int(h) for h in horizon]
+    own: dict[int, list] = {}  # one copy per distinct queue, so workers given the same list share its copy
+    workers = [_Worker(own.setdefault(id(q), list(q)), h) for q, h in zip(queues, horizons)]
+    zero = np.tile(warmup_action(batch.action_dim), (n, 1))
+    state, total = None, 0
+    batch.reset([_begin(w, video_episodes) for w in workers])
+    build_s = time.perf_counter() - t_build
+    t0 = time.perf_counter()
+    while any(w.episode is not None for w in workers):
+        active = np.array([w.episode is not None for w in workers])
+        action, state = _actions(
+            policy, batch.observation(), workers, state, zero, warmup_steps, deterministic
+        )
+        outcomes = batch.step(action, active)
+        total += int(active.sum())
+        starting: list[Any] = [None] * n
+        for i in np.flatnonzero(active).tolist():
+            w = workers[i]
+            record = _advance(w, *outcomes[i], warmup_steps)
+            if record is None:
+                continue
+            on_episode(w.episode, record)
+            if w.frames and on_video is not None:
+                on_video(w.episode, w.frames)
+            if progress is not None:
+                progress.update(1)
+            w.episode = None
+            starting[i] = _begin(w, video_episodes)
+        if any(e is not None for e in starting):
+            batch.reset(starting)
+    seconds = time.perf_counter() - t0
+    return {
+        "env_steps": total,
+        "seconds": seconds,
+        "steps_per_s": total / max(seconds, 1e-9),
+        "build_s": build_s,
+    }
+
+
+def _actions(policy, obs, workers, state, zero, warmup_steps, deterministic):  # noqa: ANN001, ANN202
+    """One batched policy call for all workers; warm-up workers get the zero-motion, gripper-open action."""
+    acting = np.array([w.episode is not None and w.warm >= warmup_steps for w in workers])
+    action = zero.copy()
+    if acting.any():
+        starts = np.array(
+            [w.episode is not None and w.warm == warmup_steps and w.steps == 0 for w in workers]
+        )
+        act, state = policy.predict(obs, state=state, episode_start=starts, deterministic=deterministic)
+        action[acting] = np.asarray(act, dtype=np.float64)[acting]
+        if any(w.frames is not None for w in workers) and "agentview_image" in obs.keys():
+            images = obs["agentview_image"]
+            for i in np.flatnonzero(acting).tolist():
+                if workers[i].frames is not None:
+                    # copy: a batch overwritten in place every step would leave views of its last frame only
+                    workers[i].frames.append(np.asarray(images[i]).copy())
+    return action, state
+
+
+def _begin(w: _Worker, video_episodes: Callable[[Any], bool] | None) -> Any:
+    """Take the next episode of the worker's queue (None when it is empty)."""
+    if not w.queue:
+        return None
+    w.episode, w.warm, w.steps = w.queue.pop(0), 0, 0
+    w.frames = [] if video_episodes is not None and video_episodes(w.episode) else None
+    return w.episode
+
+
+def _advance(w: _Worker, success: bool, failure: bool, truncated: bool, warmup_steps: int) -> dict | None:
+    """Count the step; the episode's record when it ended, else None."""
+    if w.warm < warmup_steps:
+        w.warm += 1
+    else:
+        w.steps += 1
+    if success or failure or truncated or w.steps >= w.horizon:
+        return {"success": bool(success), "length": w.steps, "sim_failure": bool(failure)}
+    return None
