@@ -1,6 +1,6 @@
 """The main job's results file: what one timed run of ``examples/bc_sorting.py`` did, from its own outputs.
 
-    VIOLA_RL_CACHE=/tmp/empty_cache /usr/bin/time -v python examples/bc_sorting.py --out-dir OUT > OUT.log 2>&1
+    VIOLA_RL_CACHE=/tmp/empty_cache /usr/bin/time -v python examples/bc_sorting.py --out OUT > OUT.log 2>&1
     python benchmarks/bc_sorting_report.py OUT/cpu --log OUT.log --wall-s SECONDS --commit SHA [--note TEXT]
 
 Reads ``OUT/results.json`` (success, stage times) and the per-episode evaluation file it names, takes the
@@ -120,7 +120,7 @@ def markdown(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("out", help="the run's preset folder: <--out-dir>/<preset>")
+    p.add_argument("out", help="the run's preset folder: <--out>/<preset>")
     p.add_argument("--log", default=None, help="the run's log with /usr/bin/time -v output")
     p.add_argument("--wall-s", type=float, default=None, help="end-to-end seconds (default: from --log)")
     p.add_argument("--commit", default=None, help="the commit that ran (a fixed worktree)")

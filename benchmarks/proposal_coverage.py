@@ -51,7 +51,9 @@ def dataset_info(path: str) -> dict:
             raise SystemExit(f"{path}: not a robomimic-layout HDF5 file (no 'data' group)")
         env_args = json.loads(_attr(f, "env_args"))
         if _attr(f, "proposal_source") is None or "proposals" not in f["data/demo_0/obs"]:
-            raise SystemExit(f"{path}: has no stored proposals; run `viola-rl propose {path}` first")
+            raise SystemExit(
+                f"{path}: has no stored proposals; run `viola-rl propose --dataset {path}` first"
+            )
         return {
             "task": env_args["env_kwargs"]["task"],
             "variant": env_args["env_kwargs"].get("variant", "canonical"),

@@ -3,8 +3,8 @@ next to the eye-in-hand view, one row per task, one column per variant.
 
 ::
 
-    python -m viola_envs.contact_sheet                       # -> results/scenes.png
-    python -m viola_envs.contact_sheet --out /tmp/s.png --tasks sorting --image-size 96
+    viola-rl scenes                                          # -> results/scenes.png
+    viola-rl scenes --out /tmp/s.png --tasks sorting --image-size 96
 
 Each scene is episode 0 of run 0 of the fixed evaluation set (the seed of
 :func:`viola_envs.initial_states.episode_seed`), so the sheet shows what evaluation starts from.
@@ -109,12 +109,16 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m viola_envs.contact_sheet", description=__doc__.split("\n")[0]
+        prog="viola-rl scenes",
+        description=__doc__.split("\n\n")[0].replace("\n", " "),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--out", default="results/scenes.png", help="PNG path")
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--out", default="results/scenes.png", help="PNG file to write")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS), metavar="TASK",
+                        help="tasks, one row each")  # fmt: skip
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS),
+                        metavar="VARIANT", help="variants, one column each")  # fmt: skip
+    parser.add_argument("--image-size", type=int, default=128, help="side in pixels of each camera image")
     parser.add_argument("--scale", type=int, default=2, help="integer upscaling of each image")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

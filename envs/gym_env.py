@@ -33,19 +33,13 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from viola_envs.core import TaskEnv, make_task
+from viola_envs.core import IMAGE_KEYS, PROPRIO_KEYS, TaskEnv, make_task
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["ENV_IDS", "ViolaGymEnv", "register_envs"]
 
-IMAGE_KEYS: tuple[str, ...] = ("agentview_image", "robot0_eye_in_hand_image")
-DEFAULT_PROPRIO_KEYS: tuple[str, ...] = (
-    "robot0_joint_pos",
-    "robot0_gripper_qpos",
-    "robot0_eef_pos",
-    "robot0_eef_quat",
-)
+DEFAULT_PROPRIO_KEYS: tuple[str, ...] = PROPRIO_KEYS[:4]
 ENV_IDS: dict[str, str] = {
     "sorting": "viola_envs/Sorting-v0",
     "stacking": "viola_envs/Stacking-v0",

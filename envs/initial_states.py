@@ -14,9 +14,11 @@ Python::
 
 Command line::
 
-    python -m viola_envs.initial_states generate --task sorting --variant all
-    python -m viola_envs.initial_states verify --task sorting --variant canonical --run 0
-    python -m viola_envs.initial_states info
+    viola-rl initial-states generate --task sorting --variant all
+    viola-rl initial-states verify --task sorting --variant canonical --run 0
+    viola-rl initial-states info
+
+(``python -m viola_envs.initial_states ...`` is the same command without viola_rl installed.)
 """
 
 from __future__ import annotations
@@ -285,7 +287,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    manifest = _read_manifest(Path(args.out) if args.out else DATA_DIR)
+    manifest = _read_manifest(Path(args.out))
     sys.stdout.write(json.dumps(manifest, indent=2) + "\n")
     return 0
 
@@ -293,20 +295,30 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """``generate`` / ``verify`` / ``info`` command line (see the module docstring)."""
     parser = argparse.ArgumentParser(
-        prog="python -m viola_envs.initial_states", description=__doc__.split("\n")[0]
+        prog="viola-rl initial-states",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help="what to do")
     for name, helptext in (
-        ("generate", "sample and store the scenes"),
-        ("verify", "regenerate one run and compare"),
+        ("generate", f"sample and store the scenes ({N_RUNS} runs per task and variant)"),
+        ("verify", "regenerate one run and compare it with the stored scenes"),
+        ("info", "print the manifest (state size, library versions, sha256 of each file)"),
     ):
-        p = sub.add_parser(name, help=helptext)
-        p.add_argument("--task", nargs="+", default=["all"], help=f"{', '.join(TASKS)} or all")
-        p.add_argument("--variant", nargs="+", default=["all"], help=f"{', '.join(VARIANTS)} or all")
-        p.add_argument("--out", default=None, help=f"directory (default {DATA_DIR})")
+        p = sub.add_parser(
+            name, help=helptext, description=helptext, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+        )
+        p.add_argument("--out", default=str(DATA_DIR), help="folder of the scene files (the shipped ones)")
+        if name == "info":
+            continue
+        p.add_argument("--task", nargs="+", default=["all"], choices=(*TASKS, "all"), metavar="TASK",
+                       help=f"tasks: {', '.join(TASKS)} or all")  # fmt: skip
+        p.add_argument("--variant", nargs="+", default=["all"], choices=(*VARIANTS, "all"), metavar="VARIANT",
+                       help=f"variants: {', '.join(VARIANTS)} or all")  # fmt: skip
     sub.choices["generate"].add_argument("--episodes", type=int, default=N_EPISODES, help="episodes per run")
-    sub.choices["verify"].add_argument("--run", type=int, default=0, help="run to regenerate")
-    sub.add_parser("info", help="print the manifest").add_argument("--out", default=None)
+    sub.choices["verify"].add_argument(
+        "--run", type=int, default=0, help="run to regenerate (0: val, 1-2: test)"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     return {"generate": _cmd_generate, "verify": _cmd_verify, "info": _cmd_info}[args.command](args)

@@ -1,7 +1,8 @@
 """Silence the notices robosuite logs when it is imported, which say nothing about these tasks.
 
 robosuite 1.5 logs five warnings on import: three about a missing private macro file, one about the optional
-``robosuite_models`` package and one about the optional mink IK (only its GR1 humanoid uses it). They come
+``robosuite_models`` package and one about the optional mink IK (only its GR1 humanoid uses it), and a line
+naming its controller file each time an env is built. They come
 before every command's own output and bury it. :func:`quiet_robosuite_import` adds a filter for exactly those
 messages to robosuite's logger before robosuite is imported; every other robosuite warning still shows.
 ``VIOLA_RL_VERBOSE=1`` (``viola-rl --verbose``) keeps them all. Worker processes inherit the variable and
@@ -24,6 +25,7 @@ IMPORT_NOTICES = (
     "To setup, run: python",
     "Could not import robosuite_models",
     "Could not load the mink-based whole-body IK",
+    "Loading controller configuration from",  # logged (INFO) each time a robot is built, not only on import
 )
 
 

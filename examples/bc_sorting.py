@@ -4,22 +4,20 @@
     python examples/bc_sorting.py --quick    # the whole pipeline in a few minutes (success rate meaningless)
     python examples/bc_sorting.py --help
 
-Everything goes to ``--out-dir``; re-running reuses what exists (demos, proposals, the trained model and
+Everything goes to ``--out``; re-running reuses what exists (demos, proposals, the trained model and
 the evaluation) and redoes only what is missing. Outputs: ``results.json``, ``learning_curve.png``
 (with the ``plots`` extra, matplotlib), ``rollout.mp4``, ``model.pt``, training logs in ``runs/``.
 """
 
 from __future__ import annotations
 
-import ast
-import dataclasses
-import inspect
 import logging
 import shutil
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import h5py
 import torch
@@ -27,6 +25,7 @@ import torch
 from viola_rl import plots
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
+from viola_rl.args import help_field, parse_dataclass
 from viola_rl.atomic import atomic_write_json
 from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import evaluate_parallel
@@ -43,63 +42,48 @@ POLICY_RPN_WEIGHTS = DEFAULT_WEIGHTS.with_name("sim_rpn_v3.pt")
 
 @dataclass
 class Args:
-    out_dir: str = "outputs/bc_sorting"
-    """where demos, model, logs and results go (reused on re-runs)"""
-    quick: bool = False
-    """smoke run: tiny demos/model/steps/episodes; the success rate is NOT meaningful"""
-    preset: str = "cpu"
-    """training preset: cpu | paper | quick (--quick forces quick)"""
-    variant: str = "canonical"
-    """task variant to evaluate on"""
-    demos: int | None = None
-    """demonstrations to collect (default: the preset's num_demos, else 50; the file's split holds out 10 %)"""
-    total_steps: int | None = None
-    """training steps (default: the preset's)"""
-    eval_episodes: int | None = None
-    """evaluation episodes on the fixed initial states (default: the preset's, 50 for cpu)"""
-    eval_horizon: int | None = None
-    """policy steps per evaluation episode (default: the preset's; None in the paper preset = task horizon)"""
-    deterministic: bool = False
-    """act with the most probable mixture mode instead of sampling (the paper sampled)"""
-    expert_noise: float = 0.05
-    """std of Gaussian noise on the scripted expert's dxyz actions (wider state coverage than noise-free demos)"""
-    workers: int = 2
-    """processes collecting demonstrations and running evaluation episodes"""
-    threads: int = 2
-    """torch threads for proposals, training and evaluation"""
-    seed: int = 7
-    """training seed (the paper's)"""
-    rpn_weights: str | None = None
-    """sim-RPN state dict to propose with (default: the shipped v3 weights, see POLICY_RPN_WEIGHTS)"""
+    out: str = help_field(
+        "outputs/bc_sorting", "folder of demos, model, logs and results (reused on re-runs)"
+    )
+    quick: bool = help_field(
+        False, "smoke run: tiny demos/model/steps/episodes; the success rate is NOT meaningful"
+    )
+    preset: Literal["paper", "cpu", "quick"] = help_field("cpu", "training preset (--quick forces quick)")
+    variant: Literal["canonical", "placement", "distractor", "camera_jitter"] = help_field(
+        "canonical", "task variant to evaluate on"
+    )
+    demos: int | None = help_field(
+        None,
+        "demonstrations to collect (default: the preset's num_demos, else 50; the file's split holds out 10 %%)",
+    )
+    total_steps: int | None = help_field(None, "training steps (default: the preset's)")
+    eval_episodes: int | None = help_field(
+        None, "evaluation episodes on the fixed initial states (default: the preset's, 50 for cpu)"
+    )
+    eval_horizon: int | None = help_field(
+        None,
+        "policy steps per evaluation episode (default: the preset's; the paper preset's: the task horizon)",
+    )
+    deterministic: bool = help_field(
+        False, "act with the most probable mixture mode instead of sampling (the paper sampled)"
+    )
+    expert_noise: float = help_field(
+        0.05,
+        "std of Gaussian noise on the scripted expert's dxyz actions, in action units (wider state coverage)",
+    )
+    workers: int = help_field(2, "worker processes collecting demonstrations and running evaluation episodes")
+    threads: int = help_field(2, "torch threads for proposals, training and evaluation")
+    seed: int = help_field(7, "training seed (the paper's 7)")
+    rpn_weights: str | None = help_field(
+        None, "sim-RPN state dict to propose with (default: the shipped v3 weights, see POLICY_RPN_WEIGHTS)"
+    )
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """argparse from the dataclass: field docstrings become --help (CleanRL uses tyro for this)."""
-    import argparse
-
-    source = inspect.getsource(Args)
-    body = ast.parse(source).body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:]):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-        ):
-            docs[node.target.id] = str(nxt.value.value)
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=docs.get(f.name))
-        else:
-            kind = {"str": str, "str | None": str, "int | None": int, "int": int, "float": float}.get(
-                str(f.type), str
-            )
-            doc = docs.get(f.name, "")
-            doc = doc if "default" in doc else f"{doc} (default: {f.default})"
-            parser.add_argument(flag, type=kind, default=f.default, help=doc)
-    return Args(**vars(parser.parse_args(argv)))
+    """The command line of ``Args`` (each field's help is its ``--help`` text)."""
+    return parse_dataclass(
+        Args, argv, description=__doc__.splitlines()[0], example="python examples/bc_sorting.py --quick"
+    )
 
 
 def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title: str) -> Path | None:
@@ -115,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("bc_sorting")
     torch.set_num_threads(args.threads)
-    out = Path(args.out_dir) / ("quick" if args.quick else args.preset)
+    out = Path(args.out) / ("quick" if args.quick else args.preset)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {
         k: v for k, v in {"total_steps": args.total_steps, "eval_horizon": args.eval_horizon}.items() if v

@@ -18,14 +18,11 @@ training loop on top of the encoder. With a frozen encoder (the default) the rep
 
 from __future__ import annotations
 
-import argparse
-import ast
-import dataclasses
-import inspect
 import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
@@ -36,6 +33,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from viola_rl.args import help_field, parse_dataclass
 from viola_rl.envs import make_env
 from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, grid_boxes
 from viola_rl.modules.compose import (
@@ -53,63 +51,42 @@ log = logging.getLogger("compose_encoder")
 
 @dataclass
 class Args:
-    task: str = "sorting"
-    """robosuite task (viola_envs name)."""
-    image_size: int = 64
-    """Camera image size in pixels (divisible by 8)."""
-    horizon: int = 100
-    """Episode length."""
-    encoder_checkpoint: str = ""
-    """A VIOLA.save() file to take the trained encoder from; empty: a freshly initialised small encoder."""
-    history: int = 4
-    """Frames per encoder window (fresh encoder only; a checkpoint brings its own)."""
-    num_proposals: int = 10
-    """Region proposals per frame (fresh encoder only)."""
-    finetune_encoder: bool = False
-    """Train the encoder with the SAC losses (slow on CPU) instead of keeping it frozen."""
-    total_frames: int = 800
-    """Env steps to collect."""
-    frames_per_batch: int = 100
-    """Env steps per collector batch; updates run after each batch."""
-    learning_starts: int = 200
-    """Env steps before the first update."""
-    utd: float = 0.5
-    """Gradient updates per collected env step."""
-    batch_size: int = 128
-    buffer_size: int = 100_000
-    """Replay capacity (transitions)."""
-    hidden: int = 256
-    """Width of the two hidden layers of the actor and of each critic."""
-    lr: float = 3e-4
-    encoder_lr: float = 1e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    seed: int = 0
-    threads: int = 1
-    """torch CPU threads."""
+    task: Literal["sorting", "stacking", "kitchen"] = help_field(
+        "sorting", "robosuite task (viola_envs name)"
+    )
+    image_size: int = help_field(64, "camera image side in pixels (divisible by 8)")
+    horizon: int = help_field(100, "episode length in env steps")
+    encoder_checkpoint: str = help_field(
+        "", "a VIOLA.save() file to take the trained encoder from; empty: a freshly initialised small encoder"
+    )
+    history: int = help_field(
+        4, "frames per encoder window (fresh encoder only; a checkpoint brings its own)"
+    )
+    num_proposals: int = help_field(10, "region proposals per frame (fresh encoder only)")
+    finetune_encoder: bool = help_field(
+        False, "train the encoder with the SAC losses (slow on CPU) instead of keeping it frozen"
+    )
+    total_frames: int = help_field(800, "env steps to collect")
+    frames_per_batch: int = help_field(100, "env steps per collector batch; updates run after each batch")
+    learning_starts: int = help_field(200, "env steps before the first update")
+    utd: float = help_field(0.5, "gradient updates per collected env step")
+    batch_size: int = help_field(128, "transitions per gradient step")
+    buffer_size: int = help_field(100_000, "replay capacity (transitions)")
+    hidden: int = help_field(256, "width of the two hidden layers of the actor and of each critic")
+    lr: float = help_field(3e-4, "Adam learning rate of the actor, the critics and the entropy temperature")
+    encoder_lr: float = help_field(1e-4, "Adam learning rate of the encoder (with --finetune-encoder)")
+    gamma: float = help_field(0.99, "discount per env step")
+    tau: float = help_field(0.005, "Polyak rate of the target critics")
+    seed: int = help_field(0, "seed of the networks, the collector's env and the replay sampling")
+    threads: int = help_field(2, "torch threads of this process")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    """argparse over ``Args``; the field docstrings are the ``--help`` texts."""
-    tree = ast.parse(inspect.getsource(Args))
-    body, docs = tree.body[0].body, {}
-    for node, nxt in zip(body, body[1:]):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-        ):
-            docs[node.target.id] = nxt.value.value
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        flag, help_ = f"--{f.name.replace('_', '-')}", docs.get(f.name, "")
-        if f.type == "bool":
-            p.add_argument(flag, action="store_true", help=help_)
-        else:
-            p.add_argument(
-                flag, type=type(f.default), default=f.default, help=f"{help_} (default: {f.default})"
-            )
-    return Args(**vars(p.parse_args(argv)))
+    """The command line of ``Args`` (each field's help is its ``--help`` text)."""
+    return parse_dataclass(
+        Args, argv, description=__doc__,
+        example="python examples/compose_encoder.py --total-frames 40 --frames-per-batch 20 --horizon 10",
+    )  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ encoder

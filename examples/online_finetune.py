@@ -15,7 +15,6 @@ evaluates on fixed Canonical initial states, fine-tunes, evaluates on the same s
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -25,10 +24,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from viola_rl import plots
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
+from viola_rl.args import help_field, parse_dataclass
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
@@ -37,72 +38,97 @@ from viola_rl.evaluation.stats import wilson_interval
 
 @dataclass
 class Args:
-    bc_results: str = "outputs/bc_sorting/cpu/results.json"
-    """results.json of examples/bc_sorting.py: names the model and the demonstrations (with proposals) it
-    trained on. Missing: a quick BC policy is trained first (examples/bc_sorting.py --quick)."""
-    bc_checkpoint: str = ""
-    """VIOLA.save() file (overrides the one named in --bc-results)."""
-    dataset: str = ""
-    """the demonstrations with obs/proposals (overrides the one named in --bc-results)."""
-    out: str = "outputs/online_finetune"
-    """Output directory (checkpoints, per-episode results, results.json, success_vs_steps.png); a re-run
-    resumes every stage from what is there."""
-    frames: int = 8_000
-    """Env steps of fine-tuning per method. With 50 evaluation episodes the whole run (3 evaluations, 2
-    fine-tunings) is sized for about 90 min on 2 CPU cores: AWR and filtered BC collect and update at about
-    19 frames/s, IBRL at about 8 (results/finetune_throughput.md, results/online_finetune_sorting.md)."""
-    eval_episodes: int = 50
-    """Episodes on fixed Canonical initial states (run 0, scenes 0..N-1), before and after."""
-    horizon: int = 600
-    """Episode length while collecting and evaluating (the cpu-preset BC policy's successes take 260-600)."""
-    workers: int = 2
-    """Environment worker processes, for collection and for evaluation."""
-    methods: str = "awr,filtered_bc"
-    """Comma-separated methods to run from the same BC checkpoint: awr, filtered_bc, ibrl."""
-    actor_pretrain_steps: int = 2000
-    """IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30
-    passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the BC
-    proposal in 83-89 % of the TD-target picks of the first 400 updates; 0 runs IBRL as published."""
-    critic_pretrain_steps: int = 1000
-    """IBRL warm start: critic-only TD steps on demo batches, after the actor's."""
-    actor_bc_alpha: float = 0.0
-    """IBRL: > 0 regularises the RL actor as TD3+BC does (``-alpha * Q / mean|Q|`` + MSE to demo actions;
-    TD3+BC's alpha is 2.5); 0 keeps IBRL's actor loss."""
-    residual_scale: float = 0.0
-    """IBRL: > 0 makes the RL actor a residual correction of the BC proposal, of at most this much per action
-    dimension (zero at the start, so fine-tuning starts from the BC policy itself); 0 keeps IBRL's own actor."""
-    bootstrap: str = "ibrl"
-    """IBRL: how acting and the TD target pick the action: "ibrl" (the critic's choice between the BC and RL
-    proposals), "ibrl_soft", or "td3" (the RL proposal alone; with --residual-scale, residual RL)."""
-    cql_alpha: float = 0.0
-    """IBRL: > 0 adds a conservative (Cal-QL) term of this weight to the critic loss; 0 keeps IBRL's critic."""
-    il_samples: int = 1
-    """IBRL: BC proposals per state that the critic chooses among (IBRL: 1)."""
-    no_rl_proposal: bool = False
-    """IBRL: no RL actor; the critic picks the best of --il-samples BC draws, for acting and in the TD
-    target (EMaQ's operator). The actor warm start is skipped."""
-    awr_beta: float = 1.0
-    """AWR: temperature of the advantage weights, in units of the batch's advantage spread."""
-    self_imitation: bool = False
-    """IBRL: each update also takes filtered BC's step on the BC head (demos + successful episodes)."""
-    seed: int = 0
-    """Seed of fine-tuning (network initialisation, exploration, the collection envs' scenes); the evaluation
-    scenes are the stored ones whatever the seed. Give each seed its own --out."""
-    greedy: bool = False
-    """Evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset
-    Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)."""
-    quick: bool = False
-    """Smoke run: 200 frames, 2 eval episodes, horizon 40."""
+    bc_results: str = help_field(
+        "outputs/bc_sorting/cpu/results.json",
+        "results.json of examples/bc_sorting.py: names the model and the demonstrations (with proposals) it "
+        "trained on. Missing: a quick BC policy is trained first (examples/bc_sorting.py --quick)",
+    )
+    bc_checkpoint: str = help_field("", "VIOLA.save() file (overrides the one named in --bc-results)")
+    dataset: str = help_field(
+        "", "robomimic-layout HDF5 demos with obs/proposals (overrides the one named in --bc-results)"
+    )
+    out: str = help_field(
+        "outputs/online_finetune",
+        "output folder (checkpoints, per-episode results, results.json, success_vs_steps.png); a re-run "
+        "resumes every stage from what is there",
+    )
+    frames: int = help_field(
+        8_000,
+        "env steps of fine-tuning per method. With 50 evaluation episodes the whole run (3 evaluations, 2 "
+        "fine-tunings) is sized for about 90 min on 2 CPU cores: AWR and filtered BC collect and update at "
+        "about 19 frames/s, IBRL at about 8 (results/finetune_throughput.md, results/online_finetune_sorting.md)",
+    )
+    eval_episodes: int = help_field(
+        50, "episodes on fixed Canonical initial states (run 0, scenes 0..N-1), before and after"
+    )
+    horizon: int = help_field(
+        600, "episode length in env steps while collecting and evaluating (the cpu-preset BC policy's "
+        "successes take 260-600)",
+    )  # fmt: skip
+    workers: int = help_field(2, "environment worker processes, for collection and for evaluation")
+    methods: str = help_field(
+        "awr,filtered_bc",
+        "comma-separated methods to run from the same BC checkpoint: awr, filtered_bc, ibrl",
+    )
+    actor_pretrain_steps: int = help_field(
+        2000,
+        "IBRL warm start: MSE steps that fit the RL actor to the demo actions before any env step (about 30 "
+        "passes over the demos). Without it a fresh actor, scored by an untrained critic, was preferred to the "
+        "BC proposal in 83-89 %% of the TD-target picks of the first 400 updates; 0 runs IBRL as published",
+    )
+    critic_pretrain_steps: int = help_field(
+        1000, "IBRL warm start: critic-only TD steps on demo batches, after the actor's"
+    )
+    actor_bc_alpha: float = help_field(
+        0.0,
+        "IBRL: > 0 regularises the RL actor as TD3+BC does (-alpha * Q / mean|Q| + MSE to demo actions; "
+        "TD3+BC's alpha is 2.5); 0 keeps IBRL's actor loss",
+    )
+    residual_scale: float = help_field(
+        0.0,
+        "IBRL: > 0 makes the RL actor a residual correction of the BC proposal, of at most this much per action "
+        "dimension (zero at the start, so fine-tuning starts from the BC policy itself); 0 keeps IBRL's own actor",
+    )
+    bootstrap: Literal["ibrl", "ibrl_soft", "td3"] = help_field(
+        "ibrl",
+        "IBRL: how acting and the TD target pick the action: ibrl (the critic's choice between the BC and RL "
+        "proposals), ibrl_soft, or td3 (the RL proposal alone; with --residual-scale, residual RL)",
+    )
+    cql_alpha: float = help_field(
+        0.0,
+        "IBRL: > 0 adds a conservative (Cal-QL) term of this weight to the critic loss; 0 keeps IBRL's critic",
+    )
+    il_samples: int = help_field(1, "IBRL: BC proposals per state that the critic chooses among (IBRL: 1)")
+    rl_proposal: bool = help_field(
+        True,
+        "IBRL: whether the RL actor proposes; --no-rl-proposal: no RL actor, the critic picks the best of "
+        "--il-samples BC draws, for acting and in the TD target (EMaQ's operator), and the actor warm start "
+        "is skipped",
+    )
+    awr_beta: float = help_field(
+        1.0, "AWR: temperature of the advantage weights, in units of the batch's advantage spread"
+    )
+    self_imitation: bool = help_field(
+        False, "IBRL: each update also takes filtered BC's step on the BC head (demos + successful episodes)"
+    )
+    seed: int = help_field(
+        0,
+        "seed of fine-tuning (network initialisation, exploration, the collection envs' scenes); the evaluation "
+        "scenes are the stored ones whatever the seed. Give each seed its own --out",
+    )
+    greedy: bool = help_field(
+        False,
+        "evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset "
+        "Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)",
+    )
+    quick: bool = help_field(False, "smoke run: 200 frames, 2 eval episodes, horizon 40")
 
 
-def parse_args() -> Args:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        if f.type == "bool":
-            p.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
-        else:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
-    args = Args(**vars(p.parse_args()))
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The command line of ``Args`` (each field's help is its ``--help`` text); ``--quick`` shrinks the budget."""
+    args = parse_dataclass(
+        Args, argv, description=__doc__, example="python examples/online_finetune.py --quick"
+    )
     if args.quick:
         args.frames, args.eval_episodes, args.horizon = 200, 2, 40
     return args
@@ -212,8 +238,8 @@ def reuse_bc_evaluation(args: Args, bc: VIOLA, target: Path) -> None:
         logging.info("reusing %s as the evaluation before fine-tuning", source)
 
 
-def main() -> None:
-    args = parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     logging.basicConfig(level=logging.INFO)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -251,12 +277,12 @@ def main() -> None:
         else:
             agent = OnlineFinetuner(VIOLA.load(args.bc_checkpoint), "sorting", args.dataset, method=method,
                                     horizon=args.horizon, num_workers=args.workers,
-                                    actor_pretrain_steps=0 if args.no_rl_proposal else args.actor_pretrain_steps,
+                                    actor_pretrain_steps=args.actor_pretrain_steps if args.rl_proposal else 0,
                                     critic_pretrain_steps=args.critic_pretrain_steps,
                                     actor_bc_alpha=args.actor_bc_alpha or None,
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
                                     cql_alpha=args.cql_alpha, il_samples=args.il_samples,
-                                    rl_proposal=not args.no_rl_proposal,
+                                    rl_proposal=args.rl_proposal,
                                     self_imitation=args.self_imitation, awr_beta=args.awr_beta,
                                     seed=args.seed)  # fmt: skip
         if not agent.demos_loaded:  # encode the demos into the offline buffer (timed apart from learning)

@@ -10,7 +10,7 @@ import pytest
 @pytest.mark.slow
 def test_bc_sorting_quick(tmp_path, load_script):
     example = load_script("examples/bc_sorting.py")
-    argv = ["--quick", "--out-dir", str(tmp_path), "--workers", "1", "--threads", "1"]
+    argv = ["--quick", "--out", str(tmp_path), "--workers", "1", "--threads", "1"]
     assert example.main(argv) == 0
     out = tmp_path / "quick"
     results = json.loads((out / "results.json").read_text())

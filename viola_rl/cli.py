@@ -18,19 +18,19 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "viola_rl.data.collect",
         "main",
         "collect scripted-expert demonstrations into a robomimic HDF5",
-        "viola-rl collect sorting 50 data/sorting.hdf5 --image-size 64 --noise 0.05",
+        "viola-rl collect --task sorting --demos 50 --dataset data/sorting.hdf5 --image-size 64 --noise 0.05",
     ),
     "dataset info": (
         "viola_rl.data.validation",
         "info_main",
         "summarise and validate a robomimic HDF5 dataset",
-        "viola-rl dataset info data/sorting.hdf5",
+        "viola-rl dataset info --dataset data/sorting.hdf5",
     ),
     "propose": (
         "viola_rl.proposals.dataset",
         "main",
         "add object proposals to every demo of a dataset",
-        "viola-rl propose data/sorting.hdf5 --k 10",
+        "viola-rl propose --dataset data/sorting.hdf5 --k 10",
     ),
     "rpn pretrain": (
         "viola_rl.proposals.pretrain",
@@ -72,7 +72,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "viola_rl.commands.open_loop",
         "main",
         "replay demos through a policy: per-dimension action error, gripper accuracy",
-        "viola-rl open-loop runs/viola.pt data/sorting.hdf5",
+        "viola-rl open-loop runs/viola.pt --dataset data/sorting.hdf5",
     ),
     "tables": (
         "viola_rl.evaluation.tables",

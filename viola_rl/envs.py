@@ -42,7 +42,6 @@ Rendering dominates the step time on CPU: use ``camera_obs=False`` where images 
 
 from __future__ import annotations
 
-import functools
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -52,21 +51,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms import ModuleTransform
 
-from viola_envs.core import TaskEnv, make_task
+from viola_envs.core import IMAGE_KEYS, TaskEnv, make_task
+from viola_envs.core import PROPRIO_KEYS as TASK_PROPRIO_KEYS
+from viola_rl.proposals.transform import ProposalTransform  # noqa: F401  (the env's transform, one home)
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_PROPRIO_KEYS", "IMAGE_KEYS", "ProposalTransform", "ViolaEnv", "make_env"]
 
-IMAGE_KEYS: tuple[str, ...] = ("agentview_image", "robot0_eye_in_hand_image")
-DEFAULT_PROPRIO_KEYS: tuple[str, ...] = (
-    "robot0_joint_pos",
-    "robot0_gripper_qpos",
-    "robot0_eef_pos",
-    "robot0_eef_quat",
-)
+#: the proprioception the TorchRL env delivers unless told otherwise (the policies read the first two)
+DEFAULT_PROPRIO_KEYS: tuple[str, ...] = TASK_PROPRIO_KEYS[:4]
 
 
 def as_initial_states(
@@ -345,52 +340,3 @@ def make_env(
         initial_states=initial_states,
         warmup_steps=warmup_steps,
     )
-
-
-def _add_proposal_specs(spec: Composite, k: int, boxes_key: str, scores_key: str) -> Composite:
-    spec = spec.clone()
-    spec[boxes_key] = Unbounded((k, 4), dtype=torch.float32, device=spec.device)
-    spec[scores_key] = Unbounded((k,), dtype=torch.float32, device=spec.device)
-    return spec
-
-
-class ProposalTransform(ModuleTransform):
-    """Object proposals as an env transform: runs a proposal module (e.g.
-    :class:`viola_rl.proposals.base.ProposalModule`, ``agentview_image`` in, ``proposals`` (K, 4) and
-    ``proposal_scores`` (K,) out) on every observation, the reset's included, and declares both in the
-    observation spec. In a :class:`~torchrl.envs.ParallelEnv` the proposals are then computed inside the env
-    workers, one frame each, alongside the simulator, instead of in the policy's process::
-
-        env = TransformedEnv(make_env("sorting"), ProposalTransform(agent.get_proposal_module(), k=10))
-
-    (TorchRL's ``ModuleTransform`` alone runs on step outputs only.)
-    """
-
-    def __init__(
-        self,
-        proposal_module: torch.nn.Module,
-        k: int,
-        boxes_key: str = "proposals",
-        scores_key: str = "proposal_scores",
-    ) -> None:
-        if int(k) < 1:
-            raise ValueError(f"ProposalTransform needs k >= 1 proposals, got {k!r}")
-        super().__init__(
-            module=proposal_module.eval(),
-            no_grad=True,
-            observation_spec_transform=functools.partial(
-                _add_proposal_specs, k=int(k), boxes_key=boxes_key, scores_key=scores_key
-            ),
-        )
-
-    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims:
-            return super()._call(tensordict)
-        # an unbatched env's frame (3, H, W): the proposal module takes (N, 3, H, W)
-        out = super()._call(tensordict.unsqueeze(0))
-        for key in self.out_keys:
-            tensordict.set(key, out.get(key)[0])
-        return tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)

@@ -133,7 +133,8 @@ def test_example_smoke_run_trains(finetune: bool, load_script) -> None:
     start = time.time()
     log = example.main(
         ["--total-frames", "60", "--frames-per-batch", "20", "--horizon", "10", "--learning-starts", "20",
-         "--batch-size", "16", "--image-size", "32", "--hidden", "64"] + (["--finetune-encoder"] if finetune else [])
+         "--batch-size", "16", "--image-size", "32", "--hidden", "64", "--threads", "1"]
+        + (["--finetune-encoder"] if finetune else [])
     )  # fmt: skip
     assert time.time() - start < 120
     q = log["loss_qvalue"]

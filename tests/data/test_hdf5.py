@@ -131,7 +131,7 @@ def test_truncated_file_error_names_file(dataset: Path, tmp_path: Path) -> None:
     bad.write_bytes(dataset.read_bytes()[: dataset.stat().st_size // 3])
     with pytest.raises(DatasetError, match="truncated.hdf5"):
         load_demos(bad)
-    assert info_main([str(bad)]) == 1
+    assert info_main(["--dataset", str(bad)]) == 1
 
 
 def test_leftover_temp_files_are_cleaned(tmp_path: Path) -> None:
@@ -166,7 +166,7 @@ def test_info_summary(dataset: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert f"demos: {len(LENGTHS)}" in text and f"samples: {sum(LENGTHS)}" in text
     assert "obs/agentview_image" in text and "uint8" in text and "(16, 16, 3)" in text
     assert "action min" in text and text.rstrip().endswith("problems: 0")
-    assert info_main([str(dataset)]) == 0
+    assert info_main(["--dataset", str(dataset)]) == 0
     assert "demos: 11" in capsys.readouterr().out
 
 

@@ -21,12 +21,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from viola_rl.keys import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.modules import PolicyConfig
 
 __all__ = ["IMAGE_KEYS", "PROPRIO_KEYS", "episode_starts", "is_single", "prepare_observation"]
-
-IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
-PROPRIO_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
 
 
 def is_single(observation: Any) -> bool:

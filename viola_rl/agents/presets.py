@@ -3,34 +3,23 @@
 A preset is a :class:`TrainConfig`. ``get_preset(name, task=..., **overrides)`` returns a validated copy;
 unknown override names raise ``TypeError`` listing the valid ones.
 
-Why the ``cpu`` preset is sized the way it is (2-core x86 machine, no GPU). The
-whole of ``examples/bc_sorting.py`` (collect demos + proposals + train + evaluate 50 episodes) must finish in
-60 minutes from an empty cache:
+Why the ``cpu`` preset is sized the way it is: ``examples/bc_sorting.py`` (collect demos, propose, train,
+evaluate) must finish in about an hour on a 2-core x86 machine without a GPU.
 
-* Training step, batch 16, measured with ``torch.set_num_threads(1)`` in the same conditions (a shared
-  machine at load ~10, so absolute times are ~5x the idle ones): 128 px / K 20 / T 10 (paper) 10.7 s;
-  64 px / K 10 / T 5 (this preset) 1.46 s, i.e. 7.3x cheaper. Alone on the machine with 2 threads this
-  preset runs 0.30-0.34 s/step: 4000 steps ~ 21-23 minutes.
-* ``lr=1e-3`` and ``proprio_norm=True`` (both off in the paper). Measured on 27 noise-free demos, 1000 steps
-  each, open loop on the demos (``viola_rl.evaluation.open_loop``): the gripper's sign was right on 65-74 % of the
-  steps with lr 1e-4 (with or without normalisation) and with lr 3e-4 without it, 92 % with lr 3e-4 and
-  normalisation, 93 % with lr 1e-3 and normalisation (94 % is the best any rule on the finger opening
-  reaches: the expert switches before the fingers move). The paper's lr needs the paper's ~50 epochs.
-* Evaluation is bound by the simulator: ~20 env steps/s with 2 workers and batched inference, so 50
-  episodes cost ~20 minutes; hence ``eval_horizon=600`` (the noisy scripted Sorting demos take 300-420
-  steps and the policy's successes took 300-550; the paper's 1000-step horizon would not fit).
-  Collection (50 demos with expert noise 0.05, 2 workers) takes ~5 minutes and proposals ~1.2.
-* ``image_size=64``: the two ResNet-18 trunks dominate a step and scale with pixels; the proposal stage
-  upsamples to the RPN's 128 px (see the example). ``num_proposals=10``: the paper's recall curve is flat
-  after K=10 (69 % vs 77 % at K=40) while attention cost grows with (K + 5) * T tokens. ``history=5``: half
-  the window halves the CNN and attention cost per sample and still spans 0.25 s at 20 Hz.
-* ``num_demos=None`` (every training demo of the dataset): the example collects 50, of which the file's
-  split holds out 5; 45 demos are ~15.6k frames, ~20 passes of batch-16 x 5-step windows in 4000 steps.
-* Precision is not part of the preset: under ``precision="auto"`` the CNN trunks (channels-last) run under
-  bf16 autocast only on CPUs with native bf16 kernels (AMX or AVX-512-bf16), in fp32 on others, where bf16
-  is emulated and slower than fp32 (:func:`viola_rl.hardware.autocast_dtype`, decided when the policy runs,
-  so a checkpoint acts in the precision of the machine that loads it). Do not run 2 torch threads on a
-  loaded machine: with other processes competing, 2 threads were ~80x slower than 1 here (OpenMP spinning).
+* ``image_size=64``, ``num_proposals=10``, ``history=5``: the two ResNet-18 trunks dominate a step and scale
+  with pixels; the paper's proposal recall curve is nearly flat after K = 10 while attention grows with
+  (K + 5) * T tokens; a 5-step window halves the CNN and attention cost per sample and still spans 0.25 s at
+  20 Hz. The proposal stage upsamples frames to the RPN's 128 px.
+* ``lr=1e-3`` and ``proprio_norm=True`` (both off in the paper): with a few thousand steps instead of the
+  paper's ~50 epochs, the paper's lr left the gripper's open/close decision mostly wrong on the demos (open
+  loop, :mod:`viola_rl.evaluation.open_loop`); the higher lr with normalised proprioception learned it.
+* ``eval_horizon`` shorter than the paper's: evaluation is bound by the simulator; the scripted demos take
+  fewer steps than the paper's horizon. Reported tables use the paper's horizons (``docs/evaluation.md``).
+* ``num_demos=None``: every training demo of the dataset (the file's split holds 10 % out).
+* Precision is not part of the preset: under ``precision="auto"`` the CNN trunks run under bf16 autocast only
+  where the hardware has bf16 kernels (:func:`viola_rl.hardware.autocast_dtype`, decided when the policy
+  runs, so a checkpoint acts in the precision of the machine that loads it). On a loaded machine use one torch
+  thread per process: OpenMP threads that spin against other processes slow every one of them down.
 
 The ``paper`` preset keeps every number from the paper and the authors' configuration (128 px, K=20, history
 10, 100 demos, 50 epochs, cosine restarted every epoch, checkpoint every 5 epochs); it is GPU-sized.

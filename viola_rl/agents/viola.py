@@ -243,22 +243,13 @@ class VIOLA:
         ``viola-rl propose`` does for the training demos). Built once, and shared by whoever acts with this
         policy (:class:`viola_rl.OnlineFinetuner` too)."""
         if self.proposal_module is None:
-            from viola_rl.proposals.base import ProposalModule
-            from viola_rl.proposals.rpn import pretrained_proposals
+            from viola_rl.proposals.rpn import proposal_module_for
 
-            weights = self._proposal_weights()
-            rpn = pretrained_proposals(
-                self.policy_config.image_size, self.policy_config.num_proposals, weights
+            cfg = self.policy_config
+            self.proposal_module = proposal_module_for(
+                self.proposal_source, cfg.image_size, cfg.num_proposals, self.device
             )
-            self.proposal_module = ProposalModule(rpn).to(self.device)
         return self.proposal_module
-
-    def _proposal_weights(self) -> Path | None:
-        """The sim-RPN weights the training demos were proposed with (shipped versions are kept for that), else
-        None (the current shipped weights; with a warning when the demos name another source)."""
-        from viola_rl.proposals.rpn import weights_for_source
-
-        return weights_for_source(self.proposal_source)
 
     def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
         module = self.get_proposal_module()

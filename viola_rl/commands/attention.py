@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+from viola_rl.args import add_common, command_parser
 from viola_rl.commands.eval import load_agent_for_eval
 from viola_rl.evaluation.attention import rollout_attention, write_strip
 from viola_rl.evaluation.engine import WARMUP_STEPS
@@ -17,21 +17,28 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``viola-rl attention``: PNG strip + MP4 of the top-3 attended regions over one evaluation episode."""
-    p = argparse.ArgumentParser(
-        prog="viola-rl attention", description="Draw the action token's top-3 regions."
+    p = command_parser(
+        "viola-rl attention", "Draw the top-3 regions the action token attends to in a rollout."
     )
-    p.add_argument("model", help="file written by VIOLA.save / viola-rl train (VIOLA or VIOLA-Patch)")
-    p.add_argument("--task", default=None)
-    p.add_argument("--variant", default="canonical")
-    p.add_argument("--run", type=int, default=0)
-    p.add_argument("--episode", type=int, default=0, help="stored scene id")
+    p.add_argument(
+        "model",
+        metavar="MODEL",
+        help="model file written by VIOLA.save / viola-rl train (VIOLA or VIOLA-Patch)",
+    )
+    add_common(
+        p, "task", "variant",
+        task={"default": None, "help": "task of the episode (default: the one the model records)"},
+        variant={"help": "variant of the stored scene"},
+    )  # fmt: skip
+    p.add_argument("--run", type=int, default=0, help="run of the stored scenes (0: val, 1-2: test)")
+    p.add_argument("--episode", type=int, default=0, help="stored scene id within the run")
     p.add_argument("--steps", type=int, default=None, help="policy steps (default: the task's horizon)")
-    p.add_argument("--deterministic", action="store_true")
-    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the shipped ones)")
-    p.add_argument("--scale", type=int, default=4, help="upscaling of the drawn frames")
-    p.add_argument("--strip-frames", type=int, default=8)
-    p.add_argument("--out", default="results/attention", help="output folder")
-    p.add_argument("--device", default=None)
+    p.add_argument("--deterministic", action="store_true",
+                   help="act with the most probable mode's mean instead of sampling")  # fmt: skip
+    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the ones the model records)")
+    p.add_argument("--scale", type=int, default=4, help="integer upscaling of the drawn frames")
+    p.add_argument("--strip-frames", type=int, default=8, help="frames in the PNG strip (evenly spaced)")
+    add_common(p, "out", "device", out={"default": "results/attention", "help": "folder of the PNG and MP4"})
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     import viola_envs

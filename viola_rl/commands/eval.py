@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from viola_rl.agents.viola import VIOLA
+from viola_rl.args import add_common, command_parser
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import summary_line
 from viola_rl.evaluation.splits import SPLITS, runs_for
@@ -47,13 +48,16 @@ def parse_ints(text: str) -> list[int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="viola-rl eval",
-        description="Evaluate a saved policy on the fixed initial states in parallel workers (resumable).",
+    p = command_parser(
+        "viola-rl eval",
+        "Evaluate a saved policy on the fixed initial states in parallel workers (resumable).",
     )
-    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
-    p.add_argument("--task", default=None, help="default: the task the model records")
-    p.add_argument("--variants", default="canonical", help="comma list, or 'all'")
+    p.add_argument("model", metavar="MODEL", help="model file written by VIOLA.save / viola-rl train")
+    add_common(
+        p, "task", task={"default": None, "help": "task to evaluate on (default: the one the model records)"}
+    )
+    p.add_argument("--variants", nargs="+", default=["canonical"], metavar="VARIANT",
+                   help="variants to evaluate (space or comma separated), or 'all'")  # fmt: skip
     p.add_argument(
         "--split", choices=sorted(SPLITS), default=None,
         help="scenes of a split: val (run 0, for choices) or test (runs 1,2, for reported numbers); "
@@ -66,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--episode-ids", default=None, help="explicit scene ids instead of --episodes, e.g. 0-9,20"
     )
-    p.add_argument("--workers", type=int, default=2, help="environment worker processes")
+    add_common(p, "workers", workers={"help": "environment worker processes"})
     p.add_argument(
         "--inference-threads", type=int, default=None,
         help="torch threads for the policy (default: all cores; lower it beside other jobs)",
@@ -75,32 +79,43 @@ def _parser() -> argparse.ArgumentParser:
         "--horizon", type=int, default=None,
         help="policy steps (default: the task's horizon per variant, docs/tasks.md)",
     )  # fmt: skip
-    p.add_argument("--deterministic", action="store_true", help="most probable mode's mean (paper: sampled)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the action sampling")
-    p.add_argument("--device", default=None)
-    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the shipped ones)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="act with the most probable mode's mean (the paper sampled)")  # fmt: skip
+    add_common(p, "seed", "device", seed={"help": "seed of the action sampling"})
+    p.add_argument("--rpn", default=None, help="proposal RPN weights (default: the ones the model records)")
     p.add_argument("--method", default=None, help="method name in tables (default: from the model)")
     p.add_argument(
         "--results", default=None, help="JSONL results file (default: results/eval/<model>_<task>.jsonl)"
     )
     p.add_argument("--video-dir", default=None, help="write MP4s of --video-episodes here")
-    p.add_argument("--video-episodes", default="0", help="scene ids to film (with --video-dir)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--video-episodes", default="0", help="scene ids to film (with --video-dir), e.g. 0,3-5")
+    add_common(p, "progress")
     return p
+
+
+def _variants(values: Sequence[str]) -> list[str]:
+    """``--variants`` as given (``a b``, ``a,b`` or ``all``) -> variant names."""
+    from viola_envs.core import VARIANTS
+
+    names = [name for value in values for name in value.split(",") if name]
+    if "all" in names:
+        return list(VARIANTS)
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variant(s) {', '.join(unknown)}; valid: {', '.join(VARIANTS)}, all")
+    return names
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``viola-rl eval``: parallel, resumable evaluation; prints the summary table."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from viola_envs.core import VARIANTS
-
     try:  # bad arguments are refused before the model loads
         runs = runs_for(args.split, parse_ints(args.runs) if args.runs else None)
+        variants = _variants(args.variants)
     except ValueError as e:
         raise SystemExit(f"viola-rl eval: {e}") from None
     agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
-    variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
     summary = evaluate_parallel(
         agent, task, variants, runs, parse_ints(args.episode_ids) if args.episode_ids else args.episodes,

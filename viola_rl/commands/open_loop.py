@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Sequence
 from pathlib import Path
 
 from viola_rl.agents.viola import VIOLA
+from viola_rl.args import add_common, command_parser
 from viola_rl.evaluation import open_loop
 from viola_rl.evaluation.open_loop import open_loop_errors
 
@@ -15,19 +15,22 @@ __all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="viola-rl open-loop", description=open_loop.__doc__.splitlines()[0])
-    p.add_argument("model", help="file written by VIOLA.save / viola-rl train")
-    p.add_argument("dataset", help="robomimic HDF5 with obs/proposals")
-    p.add_argument("--split", default="valid", help="mask name (train, valid) or 'all'")
+    p = command_parser("viola-rl open-loop", open_loop.__doc__.splitlines()[0])
+    p.add_argument("model", metavar="MODEL", help="model file written by VIOLA.save / viola-rl train")
+    add_common(
+        p, "dataset", "threads",
+        dataset={"required": True, "help": "robomimic-layout HDF5 file of demonstrations with obs/proposals"},
+    )  # fmt: skip
+    p.add_argument(
+        "--split", default="valid", help="mask name of the demos to replay (train, valid) or 'all'"
+    )
     p.add_argument("--demos", type=int, default=None, help="replay only the first N demos of the split")
     p.add_argument("--sampled", action="store_true", help="sample actions instead of the most probable mode")
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
-    p.add_argument("--json", default=None, help="also write the result here")
+    p.add_argument("--json", default=None, help="also write the result to this JSON file")
     a = p.parse_args(argv)
     import torch
 
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    torch.set_num_threads(a.threads)
     agent = VIOLA.load(a.model)
     res = open_loop_errors(agent, a.dataset, split=None if a.split == "all" else a.split,
                            max_demos=a.demos, deterministic=not a.sampled)  # fmt: skip

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.args import add_common, command_parser
 
 __all__ = ["main"]
 
@@ -22,39 +22,50 @@ def _parse_value(text: str) -> Any:
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="viola-rl train", description="Train a VIOLA (or baseline) policy by BC."
-    )
-    p.add_argument("--dataset", required=True, help="robomimic HDF5 with obs/proposals")
-    p.add_argument("--task", default=None, help="task name (default: from the dataset's env_args)")
-    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "quick"])
-    p.add_argument("--policy", default=None, choices=["viola", "bc", "bc_rnn", "patch"])
-    p.add_argument("--total-steps", type=int, default=None)
-    p.add_argument("--epochs", type=float, default=None)
-    p.add_argument("--device", default=None)
-    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
-    p.add_argument("--log-dir", default="runs")
+    p = command_parser("viola-rl train", "Train a VIOLA (or baseline) policy by behavioural cloning.")
+    add_common(
+        p, "dataset", "task", "preset",
+        dataset={"required": True, "help": "robomimic-layout HDF5 file of demonstrations with obs/proposals"},
+        task={"default": None, "help": "task name (default: the one the dataset's env_args record)"},
+        preset={"help": "training preset: paper (the paper's settings), cpu (a 2-core budget) or quick (smoke)"},
+    )  # fmt: skip
+    p.add_argument("--policy", default=None, choices=["viola", "bc", "bc_rnn", "patch"],
+                   help="policy architecture (default: the preset's, viola)")  # fmt: skip
+    p.add_argument("--total-steps", type=int, default=None, help="gradient steps (default: the preset's)")
+    p.add_argument("--epochs", type=float, default=None,
+                   help="passes over the training windows, instead of --total-steps")  # fmt: skip
+    add_common(p, "device")
+    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
+                   help="where training metrics are logged (under --log-dir)")  # fmt: skip
+    p.add_argument("--log-dir", default="runs", help="folder of the run folders")
     p.add_argument("--exp-name", default=None, help="run folder name (reuse it with --resume)")
     p.add_argument(
         "--resume", action="store_true", help="continue from <log-dir>/<exp-name>/checkpoints/last.pt"
     )
-    p.add_argument("--out", default=None, help="where to save the model (default: <run>/model.pt)")
+    add_common(p, "out", out={"help": "where to save the model (default: <log-dir>/<exp-name>/model.pt)"})
     p.add_argument(
         "--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
         help="any hyperparameter, JSON values (repeatable: --set lr=3e-4 --set snapshot_every=1000)",
     )  # fmt: skip
-    p.add_argument(
-        "--seed", type=int, default=None,
-        help="training seed: initialisation, data order and augmentation (default: the preset's, 7)",
+    add_common(
+        p, "seed",
+        seed={"default": None,
+              "help": "training seed: initialisation, data order and augmentation (default: the preset's, 7)"},
     )  # fmt: skip
     p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
-    p.add_argument("--no-progress", action="store_true")
+    add_common(p, "progress")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``viola-rl train``: train on a dataset, save the model, print where it went."""
     args = _train_parser().parse_args(argv)
+    if not Path(
+        args.dataset
+    ).is_file():  # refused before torch builds anything (one line at the command line)
+        raise FileNotFoundError(f"dataset not found: {args.dataset}")
+    from viola_rl.agents.viola import VIOLA  # torch and the model stack: only once the arguments are good
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     hp: dict[str, Any] = {}
     for item in args.set:

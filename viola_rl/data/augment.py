@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-IMAGE_KEYS: tuple[str, ...] = ("agentview_image", "robot0_eye_in_hand_image")
+from viola_rl.keys import IMAGE_KEYS
 
 __all__ = [
     "IMAGE_KEYS",

@@ -16,7 +16,6 @@ interruptions. Re-running the same command continues where it stopped.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import logging
@@ -31,16 +30,16 @@ from typing import Any
 
 import numpy as np
 
+from viola_rl.args import add_common, command_parser
 from viola_rl.data.hdf5 import DatasetError, open_dataset, write_shard
 from viola_rl.data.validation import validate
 from viola_rl.data.writer import DemoWriter
+from viola_rl.keys import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.processes import require_main_guard
 
 log = logging.getLogger(__name__)
 
 __all__ = ["CollectStats", "attempt_seed", "collect_demos", "main"]
-
-IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
 
 
 @dataclass
@@ -343,38 +342,53 @@ def collect_demos(
     keys = [f"attempt_{k:08d}" for k in sorted(ok)[:n_demos]]
     writer.env_args = env_args
     writer.finalize(keys=keys, color_aug=color_aug, seed=seed)
-    validate(path, ["robot0_joint_pos", "robot0_gripper_qpos", *IMAGE_KEYS])
+    validate(path, [*PROPRIO_KEYS, *IMAGE_KEYS])
     stats.elapsed_s = time.perf_counter() - t0
     log.info("collected %s", stats)
     return stats
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``viola-rl collect TASK N PATH [options]``."""
-    p = argparse.ArgumentParser(prog="viola-rl collect", description=__doc__.split("\n\n")[0])
-    p.add_argument("task", help="sorting, stacking or kitchen")
-    p.add_argument("n_demos", type=int, help="number of successful demonstrations to keep")
-    p.add_argument("path", help="output HDF5 file (robomimic layout)")
-    p.add_argument("--variant", default="canonical")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--controller", default="OSC_POSITION")
-    p.add_argument("--noise", type=float, default=0.0, help="expert action noise")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--drop-first", type=int, default=5, help="zero-motion steps after reset, not stored")
-    p.add_argument("--no-color-aug", action="store_true", help="skip the per-demo colour jitter")
-    p.add_argument("--render", choices=("after", "online"), default="after")
+    """``viola-rl collect --task TASK --demos N --dataset PATH [options]``."""
+    p = command_parser("viola-rl collect", __doc__.split("\n\n")[0])
+    add_common(
+        p, "task", "dataset", "variant", "workers", "seed",
+        task={"required": True, "help": "task whose scripted expert is recorded"},
+        dataset={"required": True, "help": "HDF5 file to write (robomimic layout); re-running resumes it"},
+        variant={"help": "task variant the demonstrations are collected in"},
+        workers={"help": "worker processes, one environment each"},
+        seed={"help": "base seed: attempt k resets with a seed derived from (seed, k)"},
+    )  # fmt: skip
+    p.add_argument("--demos", type=int, default=50, help="successful demonstrations to keep")
+    p.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (square images)")
+    p.add_argument("--controller", default="OSC_POSITION", choices=("OSC_POSITION", "OSC_POSE"),
+                   help="robosuite controller the actions are recorded for")  # fmt: skip
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the expert's actions (action units, in [-1, 1])")  # fmt: skip
+    p.add_argument("--drop-first", type=int, default=5,
+                   help="zero-motion steps after each reset, run but not stored (the paper dropped 5)")  # fmt: skip
+    p.add_argument(
+        "--no-color-aug", action="store_true", help="skip the per-demo colour jitter of the images"
+    )
+    p.add_argument(
+        "--render", choices=("after", "online"), default="after",
+        help="after: render a success's images afterwards from its recorded states (no rendering wasted on "
+        "failures); online: render during the episode",
+    )  # fmt: skip
     p.add_argument(
         "--render-quality", choices=("fast", "full"), default="fast",
-        help="fast: decimated visual meshes (physics unchanged); full: robosuite's meshes (default: fast)",
+        help="fast: decimated visual meshes (physics unchanged); full: robosuite's meshes",
     )  # fmt: skip
-    p.add_argument("--max-attempts", type=int, default=None)
-    p.add_argument("--expert", default=None, help="expert factory as module:function")
-    p.add_argument("--env-factory", default=None, help="env factory as module:function")
+    p.add_argument("--max-attempts", type=int, default=None,
+                   help="bound on the attempts tried in all (default: 3 * demos + 10)")  # fmt: skip
+    p.add_argument("--expert", default=None,
+                   help="expert factory as module:function (default: viola_envs.experts.make_expert)")  # fmt: skip
+    p.add_argument("--env-factory", default=None,
+                   help="environment factory as module:function (default: viola_envs.make_task)")  # fmt: skip
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     stats = collect_demos(
-        a.task, a.n_demos, a.path, variant=a.variant, workers=a.workers, image_size=a.image_size,
+        a.task, a.demos, a.dataset, variant=a.variant, workers=a.workers, image_size=a.image_size,
         controller=a.controller, noise=a.noise, seed=a.seed, drop_first=a.drop_first,
         color_aug=not a.no_color_aug, render=a.render, max_attempts=a.max_attempts,
         expert_factory=a.expert, env_factory=a.env_factory, render_quality=a.render_quality,

@@ -141,15 +141,23 @@ def info(path: str | os.PathLike) -> str:
 
 
 def info_main(argv: Sequence[str] | None = None) -> int:
-    """``viola-rl dataset info PATH [PATH ...]``: print :func:`info`; exit code 1 if problems were found."""
-    import argparse
+    """``viola-rl dataset info --dataset PATH [PATH ...]``: print :func:`info`; exit code 1 if problems were
+    found."""
     import sys
 
-    parser = argparse.ArgumentParser(prog="viola-rl dataset info", description=info_main.__doc__)
-    parser.add_argument("paths", nargs="+", help="robomimic-layout HDF5 files")
+    from viola_rl.args import add_common, command_parser
+
+    parser = command_parser(
+        "viola-rl dataset info",
+        "Summarise and validate robomimic-layout HDF5 datasets (exit code 1 if a problem is found).",
+    )
+    add_common(
+        parser, "dataset",
+        dataset={"required": True, "nargs": "+", "help": "robomimic-layout HDF5 file(s) to summarise"},
+    )  # fmt: skip
     args = parser.parse_args(argv)
     status = 0
-    for p in args.paths:
+    for p in args.dataset:
         try:
             text = info(p)
         except DatasetError as e:

@@ -6,7 +6,7 @@ at every step. Cheap (seconds per demo) and it catches what a loss curve hides: 
 while its most probable mode still picks the wrong gripper command (an un-normalised gripper signal did
 exactly that here, see :class:`viola_rl.modules.ProprioNorm`).
 
-    viola-rl open-loop MODEL DATASET [--split valid] [--demos 5]
+    viola-rl open-loop MODEL --dataset PATH [--split valid] [--demos 5]
 
 Reports per action dimension the mean squared error and, for the last dimension (the binary gripper of
 OSC_POSITION / OSC_POSE), the fraction of steps with the demonstrated sign. As a reference it reports the
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from viola_rl.modules.encoder import OBS_KEYS
+from viola_rl.keys import OBS_KEYS
 
 __all__ = ["open_loop_errors"]
 

@@ -58,6 +58,7 @@ from viola_rl.evaluation.engine import WARMUP_STEPS, play
 from viola_rl.evaluation.results import ResultsFile, results_header, summarize
 from viola_rl.evaluation.rollout import write_video
 from viola_rl.evaluation.splits import split_of
+from viola_rl.keys import OBS_KEYS
 
 __all__ = [
     "EpisodeSpec",
@@ -72,8 +73,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
 
 
 # ---------------------------------------------------------------------------- scenes and their workers

@@ -15,7 +15,6 @@ mean, with +- std error bars where a cell has several runs.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 from collections.abc import Iterable, Sequence
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from viola_rl import plots
+from viola_rl.args import command_parser
 from viola_rl.atomic import atomic_write_text
 from viola_rl.evaluation.results import ResultsFile, summarize
 from viola_rl.evaluation.splits import SPLITS, require_split
@@ -152,17 +152,16 @@ def bar_chart(cells: Cells, methods: Sequence[str], path: str | os.PathLike) -> 
 
 def tables_main(argv: Sequence[str] | None = None) -> int:
     """``viola-rl tables``: Markdown table (Table 1 layout) + bar chart from evaluation results files."""
-    p = argparse.ArgumentParser(
-        prog="viola-rl tables", description="Collect evaluation results into Table 1."
-    )
-    p.add_argument("paths", nargs="+", help="results JSONL files or folders of them")
-    p.add_argument("--md", default="results/table1.md", help="Markdown output")
-    p.add_argument("--png", default="results/table1.png", help="bar chart output ('' for none)")
+    p = command_parser("viola-rl tables", "Collect evaluation results files into a Table-1 style table.")
+    p.add_argument("paths", nargs="+", metavar="RESULTS",
+                   help="results JSONL files of viola-rl eval, or folders of them")  # fmt: skip
+    p.add_argument("--md", default="results/table1.md", help="Markdown table to write")
+    p.add_argument("--png", default="results/table1.png", help="bar chart to write ('' for none)")
     p.add_argument("--methods", default=None, help="comma list: columns and their order (default: all)")
     p.add_argument(
         "--split", choices=sorted(SPLITS), default="test",
-        help="the split every episode must come from (default test: a table reports numbers; val for a "
-        "table that informs a choice)",
+        help="the split every episode must come from (test: a table reports numbers; val for a table that "
+        "informs a choice)",
     )  # fmt: skip
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

@@ -44,17 +44,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import Composite, Unbounded
-from torchrl.envs import CatFrames, Compose, StepCounter, Transform, UnsqueezeTransform
+from torchrl.envs import CatFrames, Compose, InitTracker, StepCounter, UnsqueezeTransform
 
 from viola_rl.hardware import saved_policy_config
-from viola_rl.modules.encoder import EMBEDDING_KEY, OBS_KEYS, ObjectCentricEncoder
+from viola_rl.keys import IMAGE_KEYS, OBS_KEYS, PROPOSALS, PROPRIO_KEYS
+from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
 from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
 from viola_rl.modules.saved import read_model_file
+from viola_rl.proposals.transform import ProposalTransform
 
 __all__ = [
     "EncoderEmbedding",
-    "ProposalTransform",
     "STEP_COUNT_KEY",
     "add_next_embedding",
     "default_proposal_module",
@@ -64,9 +64,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-IMAGE_KEYS = OBS_KEYS[:2]
-VECTOR_KEYS = OBS_KEYS[2:]
-PROPOSALS_KEY = "proposals"
+VECTOR_KEYS = PROPRIO_KEYS
+PROPOSALS_KEY = PROPOSALS
 STEP_COUNT_KEY = "step_count"
 
 
@@ -125,52 +124,16 @@ def default_proposal_module(
     RPN's 128 px are upsampled for it and the boxes scaled back (as :meth:`viola_rl.VIOLA.predict` does).
     Raises ``FileNotFoundError`` when the weights are not installed.
     """
-    from viola_rl.proposals.base import ProposalModule
-    from viola_rl.proposals.rpn import pretrained_proposals, saved_proposal_source, weights_for_source
+    from viola_rl.proposals.rpn import proposal_module_for, saved_proposal_source
 
-    weights = None
+    source = None
     if checkpoint is not None:
         path = Path(checkpoint)
-        data = read_model_file(path / "bc.pt" if path.is_dir() else path)
-        weights = weights_for_source(saved_proposal_source(data))
-    return ProposalModule(pretrained_proposals(image_size, num_proposals, weights))
+        source = saved_proposal_source(read_model_file(path / "bc.pt" if path.is_dir() else path))
+    return proposal_module_for(source, image_size, num_proposals)
 
 
 # ------------------------------------------------------------------------------------------ env side
-class ProposalTransform(Transform):
-    """Env transform: runs a proposal source on each new ``agentview_image`` (3, H, W) and writes
-    ``proposals`` (K, 4) XYXY pixels, at reset and at every step (once per frame, not once per window).
-
-    Own class rather than ``torchrl.envs.transforms.ModuleTransform``: in TorchRL 0.15 that one does not run on
-    reset, so the first observation of an episode would have no proposals.
-    """
-
-    def __init__(
-        self, proposal_module: nn.Module, num_proposals: int, image_key: str = IMAGE_KEYS[0]
-    ) -> None:
-        super().__init__(in_keys=[image_key], out_keys=[PROPOSALS_KEY])
-        self.proposal_module, self.num_proposals = proposal_module, num_proposals
-
-    @torch.no_grad()
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        img = next_tensordict.get(self.in_keys[0])
-        flat = img.reshape(-1, *img.shape[-3:])
-        boxes = self.proposal_module(TensorDict({self.in_keys[0]: flat}, [flat.shape[0]])).get(PROPOSALS_KEY)
-        next_tensordict.set(PROPOSALS_KEY, boxes.reshape(*img.shape[:-3], *boxes.shape[1:]).float())
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec[PROPOSALS_KEY] = Unbounded(
-            shape=(*observation_spec.shape, self.num_proposals, 4),
-            dtype=torch.float32,
-            device=observation_spec.device,
-        )
-        return observation_spec
-
-
 def history_transform(
     history: int,
     *,
@@ -191,7 +154,8 @@ def history_transform(
     """
     if history < 1:
         raise ValueError(f"history must be >= 1, got {history}")
-    parts: list = [StepCounter()]
+    # InitTracker: the collector looks for ``is_init`` before it runs a policy with a per-episode state
+    parts: list = [StepCounter(), InitTracker()]
     if proposal_module is not None:
         if num_proposals is None:
             raise ValueError("history_transform(proposal_module=...) also needs num_proposals (its K)")

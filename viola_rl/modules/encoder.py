@@ -12,6 +12,7 @@ from torch import nn
 
 from viola_rl import hardware
 from viola_rl.fusion import InferenceCopy
+from viola_rl.keys import OBS_KEYS, PROPOSALS
 from viola_rl.modules.temporal import TemporalCode
 from viola_rl.modules.tokens import KeypointToken, RegionTokens
 from viola_rl.modules.transformer import TemporalTransformer
@@ -30,14 +31,7 @@ __all__ = [
     "OBS_KEYS",
 ]
 
-AGENTVIEW, EYE, JOINT, GRIPPER, PROPOSALS = (
-    "agentview_image",
-    "robot0_eye_in_hand_image",
-    "robot0_joint_pos",
-    "robot0_gripper_qpos",
-    "proposals",
-)
-OBS_KEYS = (AGENTVIEW, EYE, JOINT, GRIPPER)
+AGENTVIEW, EYE, JOINT, GRIPPER = OBS_KEYS
 TOKENS_KEY = ("viola", "tokens")
 EMBEDDING_KEY = ("viola", "embedding")
 

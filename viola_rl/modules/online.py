@@ -90,8 +90,8 @@ class ResidualActorNet(nn.Module):
     ``forward(embedding (..., D), base (..., A))`` -> ``clamp(base + scale * tanh(MLP([embedding, base])), -1, 1)``
     with the MLP of :class:`RLActorNet`. The output layer starts at zero, so the actor starts as the BC policy
     itself and the critic only ever ranks small corrections of the BC policy's own (sampled, multi-modal)
-    actions; a deterministic actor fitted to the demos acts like the GMM's mode, which on Sorting solved 7 of
-    30 scenes where sampling solved 22.
+    actions; a deterministic actor fitted to the demos acts like the GMM's mode, which acts much worse than
+    the GMM's samples.
     """
 
     residual = True
@@ -162,8 +162,7 @@ class GMMProposal(nn.Module):
 
     ``sample=True``: a draw from the mixture, the way the BC policy acts (the paper's evaluation protocol);
     ``sample=False``: the most probable component's mean (IBRL's deterministic IL policy). For a GMM policy the
-    two can act very differently: the cpu-preset Sorting policy solved 22 of 30 fixed Canonical scenes sampled
-    and 7 of the same 30 with the mode (see ``OnlineConfig.il_proposal``).
+    two can act very differently, the mode much worse than samples (see ``OnlineConfig.il_proposal``).
     """
 
     def __init__(self, head: GMMHead, sample: bool = False) -> None:

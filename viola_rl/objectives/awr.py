@@ -1,11 +1,9 @@
 """Advantage-weighted regression (AWR; Peng et al. 2019) of the BC policy, with a state-value critic.
 
 Why this loss exists beside :class:`~viola_rl.objectives.ibrl.IBRLLoss`: IBRL and EMaQ act with the critic's
-choice between actions at one state, which needs a Q function that ranks actions there. On Sorting at 8000
-online steps the fine-tuned critics did not: over 16 BC draws at a demo state Q varied by 0.007-0.011 while
-Q(s, a_demo) varied by 0.19-0.28 across states, the demonstrator's action scored above half of the draws (the
-chance rate), and the critic's pick lay farther from it than a random draw (``results/critic_ranking.md``).
-AWR needs only state values, which that critic did tell apart, and it never acts with an action the policy
+choice between actions at one state, which needs a Q function that ranks actions there; critics fitted from a
+few thousand online steps tell states apart far better than actions at one state (``benchmarks/critic_ranking.py``
+measures it). AWR needs only state values, and it never acts with an action the policy
 would not sample: it refits the policy to the replayed actions, each weighted by ``exp(A / beta)``. The
 advantage is AWR's Monte-Carlo one by default, ``A = G - V(s)`` with G the discounted return that followed
 the step (``target="mc"``; V regresses G), or the n-step TD one, ``A = R_n + gamma^k V_target(s') - V(s)``

@@ -1,4 +1,4 @@
-"""Add proposals to every demo of a robomimic HDF5 dataset (``viola-rl propose DATASET``).
+"""Add proposals to every demo of a robomimic HDF5 dataset (``viola-rl propose --dataset PATH``).
 
 Writes ``data/demo_i/obs/proposals`` (T, K, 4) float32 XYXY pixels and ``obs/proposal_scores`` (T, K)
 float32, computed in batches from ``obs/agentview_image`` (T, H, W, 3) uint8. Resumable: a demo whose
@@ -20,12 +20,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from viola_rl.args import add_common, command_parser
+from viola_rl.keys import PROPOSAL_SCORES, PROPOSALS
 from viola_rl.proposals.base import DEFAULT_K, ProposalModel
 
 logger = logging.getLogger(__name__)
 
-BOXES_KEY = "proposals"
-SCORES_KEY = "proposal_scores"
+BOXES_KEY, SCORES_KEY = PROPOSALS, PROPOSAL_SCORES
 
 
 def _demo_names(data: h5py.Group) -> list[str]:
@@ -139,28 +140,34 @@ def model_from_args(args: argparse.Namespace, image_size: int) -> tuple[Proposal
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="viola-rl propose", description=__doc__.splitlines()[0])
-    p.add_argument("dataset", help="robomimic HDF5 file (modified in place)")
-    p.add_argument("--k", type=int, default=DEFAULT_K, help="proposals per frame")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--weights", default=None, help="sim RPN state dict (default: the shipped weights)")
-    p.add_argument("--checkpoint", default=None, help="use a torchvision detection checkpoint instead")
-    p.add_argument("--arch", default="fasterrcnn_resnet50_fpn", help="architecture of --checkpoint")
-    p.add_argument("--image-key", default="agentview_image")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p = command_parser("viola-rl propose", __doc__.splitlines()[0])
+    add_common(
+        p, "dataset", "threads", "progress",
+        dataset={"required": True, "help": "robomimic-layout HDF5 file of demonstrations (modified in place)"},
+    )  # fmt: skip
+    p.add_argument("--k", type=int, default=DEFAULT_K, help="proposals kept per frame")
+    p.add_argument("--batch-size", type=int, default=64, help="frames per forward pass of the proposal model")
+    p.add_argument("--weights", default=None, help="sim-RPN state dict (default: the shipped weights)")
+    p.add_argument(
+        "--checkpoint", default=None, help="propose with a torchvision detection checkpoint instead"
+    )
+    p.add_argument(
+        "--arch", default="fasterrcnn_resnet50_fpn", help="torchvision architecture of --checkpoint"
+    )
+    p.add_argument("--image-key", default="agentview_image", help="obs key of the frames to propose on")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    if not Path(args.dataset).is_file():
+        raise FileNotFoundError(f"dataset not found: {args.dataset}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
-    if not Path(args.dataset).exists():
-        logger.error("dataset not found: %s", args.dataset)
-        return 2
     model, source = model_from_args(args, _image_size(args.dataset, args.image_key))
-    propose_dataset(args.dataset, model, source, args.k, args.batch_size, args.image_key, args.progress)
+    propose_dataset(
+        args.dataset, model, source, args.k, args.batch_size, args.image_key, not args.no_progress
+    )
     return 0
 
 

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from viola_rl.args import add_common, command_parser
 from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.hardware import autocast_dtype
 from viola_rl.proposals.base import NMS_IOU
@@ -269,30 +270,39 @@ def export_checkpoint(ckpt_path: Path, args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="viola-rl rpn pretrain", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="runs/rpn_pretrain", help="work folder (scenes + checkpoint), resumable")
+    p = command_parser("viola-rl rpn pretrain", __doc__.splitlines()[0])
+    add_common(
+        p, "out", "seed", "threads",
+        out={"default": "runs/rpn_pretrain", "help": "work folder (rendered scenes + checkpoint); re-running resumes"},
+        seed={"help": "seed of the rendered scenes, the initialisation and the batches"},
+    )  # fmt: skip
     p.add_argument(
-        "--weights", default=str(DEFAULT_WEIGHTS), help="where the final state dict + JSON card go"
+        "--weights",
+        default=str(DEFAULT_WEIGHTS),
+        help="where the final state dict + its JSON card are written",
     )
-    p.add_argument("--frames", type=int, default=4000)
+    p.add_argument("--frames", type=int, default=4000, help="random-scene frames to render and train on")
     p.add_argument("--small-frames", type=int, default=1000, help="extra frames of mostly small objects")
-    p.add_argument("--small-object-frac", type=float, default=0.6)
-    p.add_argument("--anchor-sizes", type=int, nargs="+", default=list(COARSE_ANCHOR_SIZES))
+    p.add_argument("--small-object-frac", type=float, default=0.6,
+                   help="probability that an object of the extra frames is a small / fixture-like one")  # fmt: skip
+    p.add_argument("--anchor-sizes", type=int, nargs="+", default=list(COARSE_ANCHOR_SIZES),
+                   help="anchor sides in pixels of the stride-8 level")  # fmt: skip
     p.add_argument(
         "--fine-anchor-sizes",
         type=int,
         nargs="*",
         default=list(FINE_ANCHOR_SIZES),
-        help="stride-4 level anchors; give none for the single stride-8 level of the first weights",
+        help="anchor sides in pixels of the stride-4 level; give none for the single stride-8 level of the "
+        "first weights",
     )
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--steps", type=int, default=3000, help="training steps (AdamW, one-cycle schedule)")
+    p.add_argument("--batch", type=int, default=32, help="frames per training step")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
     p.add_argument(
         "--zoom",
         type=float,
         default=0.0,
-        help="zoom-in crop augmentation: crops down to 1 - ZOOM of the frame",
+        help="zoom-in crop augmentation: crops down to 1 - ZOOM of the frame (0: none)",
     )
     p.add_argument(
         "--proposal-nms-iou",
@@ -300,14 +310,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=NMS_IOU,
         help="IoU of the proposal filter's NMS recorded in the weights card (what acting with them uses)",
     )
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--image-size", type=int, default=128, help="side in pixels of the rendered frames")
     p.add_argument("--init", default=None, help="warm start: state dict whose matching tensors are copied")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--ckpt-every", type=int, default=100, help="training steps between checkpoints")
     p.add_argument(
         "--precision", choices=("auto", "bf16", "fp32"), default="auto",
-        help="autocast of the training step; auto: bf16 only on a CPU with bf16 hardware (default: auto)",
+        help="autocast of the training step; auto: bf16 only on a CPU with bf16 hardware",
     )  # fmt: skip
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="same as --precision fp32")
     p.add_argument(

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
+from viola_rl.args import COMMON, add_common, command_parser
 from viola_rl.atomic import atomic_path, atomic_write_image, atomic_write_text
 from viola_rl.proposals.base import MAX_AREA_FRACTION, MIN_AREA
 
@@ -280,22 +281,29 @@ def evaluate(model, args: argparse.Namespace) -> tuple[list[dict], list]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="viola-rl rpn recall", description=__doc__.splitlines()[0])
+    tasks, variants = COMMON["task"][1]["choices"], COMMON["variant"][1]["choices"]
+    p = command_parser("viola-rl rpn recall", __doc__.splitlines()[0])
     p.add_argument("--weights", default=None, help="RPN state dict (default: the shipped weights)")
-    p.add_argument("--checkpoint", default=None, help="use a torchvision detection checkpoint instead")
-    p.add_argument("--arch", default="fasterrcnn_resnet50_fpn", help="architecture of --checkpoint")
-    p.add_argument("--tasks", nargs="+", default=["sorting", "stacking", "kitchen"])
-    p.add_argument("--variants", nargs="+", default=["canonical", "distractor"])
-    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--checkpoint", default=None, help="score a torchvision detection checkpoint instead")
+    p.add_argument(
+        "--arch", default="fasterrcnn_resnet50_fpn", help="torchvision architecture of --checkpoint"
+    )
+    p.add_argument("--tasks", nargs="+", default=list(tasks), choices=tasks, metavar="TASK",
+                   help="tasks to score")  # fmt: skip
+    p.add_argument("--variants", nargs="+", default=["canonical", "distractor"], choices=variants,
+                   metavar="VARIANT", help="variants of each task to score")  # fmt: skip
+    p.add_argument("--episodes", type=int, default=3, help="expert episodes per task and variant")
     p.add_argument("--steps", type=int, default=150, help="expert steps per episode")
     p.add_argument("--every", type=int, default=10, help="keep every n-th frame")
-    p.add_argument("--seed", type=int, default=50_000, help="first reset seed (fresh scenes)")
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--out", default="results")
+    add_common(
+        p, "seed", "out", "threads",
+        seed={"default": 50_000, "help": "first reset seed (fresh scenes, not the stored evaluation ones)"},
+        out={"default": "results", "help": "folder of rpn_recall.{md,json} and rpn_recall_samples.png"},
+    )  # fmt: skip
+    p.add_argument("--image-size", type=int, default=128, help="side in pixels of the frames")
     p.add_argument(
         "--cache", default=None, help="folder to keep/reuse the collected frames (e.g. runs/recall_frames)"
     )
-    p.add_argument("--threads", type=int, default=2)
     return p
 
 

@@ -23,7 +23,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead, concat_box_prediction_layers
 
 from viola_rl.fusion import InferenceCopy
-from viola_rl.proposals.base import NMS_IOU, ProposalModel, ResizedProposals
+from viola_rl.proposals.base import NMS_IOU, ProposalModel, ProposalModule, ResizedProposals
 
 logger = logging.getLogger(__name__)
 
@@ -319,3 +319,16 @@ def pretrained_proposals(
     train_size = int(card.get("image_size", RPN_IMAGE_SIZE))
     model: ProposalModel = ResizedProposals(rpn, train_size) if image_size < train_size else rpn
     return model.configure(k=k, nms_iou=card_nms_iou(card))
+
+
+def proposal_module_for(
+    source: str | None, image_size: int, k: int, device: str | torch.device = "cpu"
+) -> ProposalModule:
+    """The proposal module a policy acts with when its training demos' proposals came from ``source`` (the
+    ``proposal_source`` of its dataset or checkpoint, see :func:`saved_proposal_source`): the shipped weights
+    that made them (:func:`weights_for_source`; the current default when unknown), for ``k`` boxes on
+    ``image_size`` px frames, as a TensorDict module (``agentview_image`` -> ``proposals``, ``proposal_scores``).
+    The one resolver from a saved policy to its proposals: the agent, the encoder's composition and the
+    evaluation all come here."""
+    weights = weights_for_source(source)
+    return ProposalModule(pretrained_proposals(image_size, k, weights)).to(device)

@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.modules import ProbabilisticActor
 
 from viola_rl.agents.online.config import OnlineConfig
+from viola_rl.keys import PROPRIO_KEYS
 from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
 from viola_rl.modules.gmm import GMM, GMMHead
 
@@ -25,7 +26,6 @@ __all__ = ["WINDOW_KEY", "WINDOW_MASK_KEY", "episode_transitions", "make_collect
 
 WINDOW_KEY, WINDOW_MASK_KEY = ("viola", "window"), ("viola", "window_mask")
 #: the proprioception the collector envs give the policy (the BC policies read these two)
-PROPRIO_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
 
 
 def make_collector_env(
@@ -38,8 +38,8 @@ def make_collector_env(
     render_quality: str = "fast",
 ):
     """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history), with the
-    evaluation protocol's warm-up after every reset (5 zero-motion steps, gripper open: without it the cpu
-    Sorting policy solved 0 of 3 scenes that it solved 2 of with it). Module-level so ``functools.partial``
+    evaluation protocol's warm-up after every reset (5 zero-motion steps, gripper open, as the demos and the
+    evaluation start). Module-level so ``functools.partial``
     of it pickles into collector workers."""
     from torchrl.envs import InitTracker, TransformedEnv
 

@@ -26,8 +26,7 @@ class OnlineConfig:
     """``"ibrl"``: the critic's choice between BC and RL proposals (see ``rl_proposal``, ``il_samples``);
     ``"filtered_bc"``: BC on demos + successful episodes; ``"awr"``: advantage-weighted BC of the GMM head on
     demos + every online episode, with a state-value critic (:class:`~viola_rl.objectives.awr.AWRLoss`).
-    The default stays IBRL's; how the three compared on Sorting is in ``docs/architecture.md`` and
-    ``results/online_finetune_sorting.md``."""
+    The default stays IBRL's; how the three compare is indexed in ``results/README.md``."""
     variant: str = "canonical"
     horizon: int | None = None
     """Episode length while collecting (None: the task's evaluation horizon)."""

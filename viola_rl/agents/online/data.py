@@ -17,8 +17,9 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
 
-from viola_rl.agents.online.common import PROPRIO_KEYS, episode_transitions
+from viola_rl.agents.online.common import episode_transitions
 from viola_rl.agents.online.config import OnlineConfig
+from viola_rl.keys import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.online import FRAME_TOKENS_KEY
 
@@ -102,7 +103,7 @@ class OnlineReplay:
             raise RuntimeError(
                 "load_demos() must run before online data is collected (it rebuilds the buffers)"
             )
-        keys = ["agentview_image", "robot0_eye_in_hand_image", *PROPRIO_KEYS]
+        keys = [*IMAGE_KEYS, *PROPRIO_KEYS]
         keys += ["proposals"] if self.encoder.uses_proposals else []
         parts = []
         for i, (_, demo) in enumerate(iter_demos(Path(path), keys)):

@@ -3,8 +3,8 @@
 The same thing has the same flag, kind, default and help everywhere: :data:`COMMON` holds those definitions and
 :func:`add_common` adds them to a parser. :func:`command_parser` makes a parser whose help lists every default,
 and :func:`dataclass_parser` builds one from a dataclass of settings (the examples' ``Args``): each field's
-help comes from ``field(metadata={"help": ...})``, so a script's settings, their defaults and their help live in
-one place without parsing source code.
+help comes from ``field(metadata={"help": ...})`` and a ``Literal[...]`` field's choices from its type, so a
+script's settings, their defaults and their help live in one place without parsing source code.
 """
 
 from __future__ import annotations
@@ -26,7 +26,10 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         help_ = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in help_:
+        # a switch (store_true / store_false) has no default worth showing; a default of 0 or 0.0 has (identity,
+        # not ==, since 0 == False)
+        switch = action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)
+        if switch or action.default is None or action.default is argparse.SUPPRESS or "default" in help_:
             return help_
         return super()._get_help_string(action)
 
@@ -111,7 +114,10 @@ def dataclass_parser(cls: type, description: str | None = None, example: str | N
         kind, _ = _base_type(hints[f.name])
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        if kind is bool:
+        if typing.get_origin(kind) is typing.Literal:  # Literal["a", "b"]: a choice of those values
+            choices = typing.get_args(kind)
+            parser.add_argument(flag, type=type(choices[0]), choices=choices, default=default, help=help_)
+        elif kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif typing.get_origin(kind) in (list, tuple):
             (item,) = set(typing.get_args(kind)) - {Ellipsis}
