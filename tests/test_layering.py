@@ -162,7 +162,6 @@ def test_the_checker_sees_lazy_imports_and_skips_type_checking_blocks():
 def test_the_library_reads_the_observation_keys_the_tasks_write():
     """``viola_rl.keys`` (strings only, no MuJoCo import) names what ``viola_envs`` delivers."""
     from viola_envs.core import IMAGE_KEYS, PROPRIO_KEYS
-
     from viola_rl import keys
 
     assert keys.IMAGE_KEYS == IMAGE_KEYS and set(keys.PROPRIO_KEYS) <= set(PROPRIO_KEYS)
