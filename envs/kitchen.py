@@ -7,16 +7,20 @@ centred at (0.345, -0.15). The stove is on while the button's hinge angle is >= 
 the lever rests against either joint limit (+-0.3 rad) and is reset to -0.4 rad (off; the joint limit
 brings it back to -0.3 within a few steps).
 
-Success is the strict form of the task sentence (docs/tasks.md): a per-step state machine remembers
-``cooked`` = at some step the stove was on while the pot stood on the stove plate with the bread inside it;
-success = cooked and, now, the pot in the serving region with the bread inside it and the stove off.
+Success is the strict form of the task sentence (docs/tasks.md), whose order is bread in the pot, pot on the
+stove while it is on, served, then the stove off. A per-step state machine remembers ``cooked`` = at some step
+the stove was on while the pot stood on the stove plate with the bread inside it, and ``served_hot`` = cooked
+and, at some later step, the pot in the serving region with the bread inside it while the stove was still on;
+success = served_hot and, now, the pot in the serving region with the bread inside it and the stove off. So
+turning the stove off before serving fails (it would have to be switched on again while the pot is served).
 
-The task memory is kept both as Python attributes (``stove_ever_on``, ``cooked``) and in the qpos of the
-button's force-free memory slide joint, as a level: 0 = the stove was never on, 1 = it was on, 2 = cooked
-(which implies 1). So it is part of the flat MuJoCo state: a state restored with ``reset_to`` gives the same
-flags (a stored initial scene, taken right after a reset, has level 0). ``restore_task_state`` reads it (and
-also sets a flag when the restored state itself satisfies it: hinge angle >= 0, or cooking right now).
-States saved before ``cooked`` existed hold only 0 or 1 and load as not cooked.
+The task memory is kept both as Python attributes (``stove_ever_on``, ``cooked``, ``served_hot``) and in the
+qpos of the button's force-free memory slide joint, as a level: 0 = the stove was never on, 1 = it was on,
+2 = cooked (which implies 1), 3 = served hot (which implies 2). So it is part of the flat MuJoCo state: a state
+restored with ``reset_to`` gives the same flags (a stored initial scene, taken right after a reset, has level
+0). ``restore_task_state`` reads it (and also sets a flag when the restored state itself satisfies it: hinge
+angle >= 0, cooking right now, or, if already cooked, served hot right now). States saved before a level
+existed hold only 0 or 1 (or 2) and load as what they are: not cooked (or cooked, not served hot).
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ BREAD_RIM_MARGIN = 0.01
 # "pot on the stove": how far the pot's base centre may be from the plate's top surface (m)
 POT_ON_STOVE_TOL = 0.01
 # memory joint levels
-MEMORY_NEVER_ON, MEMORY_WAS_ON, MEMORY_COOKED = 0.0, 1.0, 2.0
+MEMORY_NEVER_ON, MEMORY_WAS_ON, MEMORY_COOKED, MEMORY_SERVED_HOT = 0.0, 1.0, 2.0, 3.0
 # signs of the pot base's corners along its local x (row 0) and y (row 1)
 _BASE_CORNERS = np.array([[1.0, 1.0, -1.0, -1.0], [1.0, -1.0, 1.0, -1.0]])
 
@@ -61,8 +65,8 @@ class KitchenEnv(ViolaTableEnv):
     """Kitchen task. Objects: ``pot``, ``bread``, ``stove`` (fixed), ``button`` (fixed, hinged lever),
     ``serving_region`` (visual marker) and, in the distractor variant, ``cube0`` .. ``cube3``.
 
-    Extra privileged state (`_extra_object_state`): [hinge angle, stove on, stove was on] (``cooked`` is
-    not in it, so the observation size is unchanged; it is in the MuJoCo state).
+    Extra privileged state (`_extra_object_state`): [hinge angle, stove on, stove was on] (``cooked`` and
+    ``served_hot`` are not in it, so the observation size is unchanged; they are in the MuJoCo state).
     """
 
     TASK_NAME = "kitchen"
@@ -73,6 +77,7 @@ class KitchenEnv(ViolaTableEnv):
         self.stove_on = False
         self.stove_ever_on = False
         self.cooked = False
+        self.served_hot = False
         super().__init__(*args, **kwargs)
 
     # ------------------------------------------------------------------ model
@@ -133,21 +138,37 @@ class KitchenEnv(ViolaTableEnv):
 
     def set_stove_ever_on(self, value: bool) -> None:
         """Set the "stove was on at some point" flag (also written to the MuJoCo state); False also clears
-        ``cooked``, which implies it."""
+        ``cooked`` and ``served_hot``, which imply it."""
         self.stove_ever_on = bool(value)
         if not value:
-            self.cooked = False
+            self.cooked = self.served_hot = False
         self._write_memory()
 
     def set_cooked(self, value: bool) -> None:
-        """Set the ``cooked`` flag (also written to the MuJoCo state); True also sets ``stove_ever_on``."""
+        """Set the ``cooked`` flag (also written to the MuJoCo state); True also sets ``stove_ever_on``, False
+        also clears ``served_hot``."""
         self.cooked = bool(value)
         if value:
             self.stove_ever_on = True
+        else:
+            self.served_hot = False
+        self._write_memory()
+
+    def set_served_hot(self, value: bool) -> None:
+        """Set the ``served_hot`` flag (also written to the MuJoCo state); True also sets ``cooked`` and
+        ``stove_ever_on``."""
+        self.served_hot = bool(value)
+        if value:
+            self.cooked = self.stove_ever_on = True
         self._write_memory()
 
     def _write_memory(self) -> None:
-        level = MEMORY_COOKED if self.cooked else MEMORY_WAS_ON if self.stove_ever_on else MEMORY_NEVER_ON
+        if self.served_hot:
+            level = MEMORY_SERVED_HOT
+        elif self.cooked:
+            level = MEMORY_COOKED
+        else:
+            level = MEMORY_WAS_ON if self.stove_ever_on else MEMORY_NEVER_ON
         self.sim.data.qpos[self._memory_qpos] = level
 
     def _update_stove(self) -> None:
@@ -161,13 +182,28 @@ class KitchenEnv(ViolaTableEnv):
         if not self.cooked and self.stove_on and self.pot_on_stove() and self.bread_in_pot():
             self.set_cooked(True)
 
+    def _update_served_hot(self) -> None:
+        """Remember serving hot: already cooked before this step, and now the stove on, the pot in the serving
+        region, the bread inside the pot."""
+        if (
+            self.cooked
+            and not self.served_hot
+            and self.stove_on
+            and self.pot_in_serving_region()
+            and self.bread_in_pot()
+        ):
+            self.set_served_hot(True)
+
     def _post_step(self) -> None:
         self._update_stove()
+        # served hot first: it needs ``cooked`` from an earlier step
+        self._update_served_hot()
         self._update_cooked()
 
     def _reset_task_state(self) -> None:
         self.stove_ever_on = False
         self.cooked = False
+        self.served_hot = False
         self.sim.data.qpos[self._memory_qpos] = MEMORY_NEVER_ON
         self.sim.data.qvel[self.sim.model.get_joint_qvel_addr(self.button.memory_joint)] = 0.0
         self.set_hinge_angle(BUTTON_RESET_ANGLE)
@@ -177,7 +213,9 @@ class KitchenEnv(ViolaTableEnv):
         level = float(self.sim.data.qpos[self._memory_qpos])
         self.stove_ever_on = level > 0.5
         self.cooked = level > 1.5
+        self.served_hot = level > 2.5
         self._update_stove()
+        self._update_served_hot()
         self._update_cooked()
 
     def _extra_object_state(self) -> np.ndarray:
@@ -244,5 +282,6 @@ class KitchenEnv(ViolaTableEnv):
         )
 
     def _check_success(self) -> bool:
-        """Strict: cooked (see `_update_cooked`), and now the pot served with the bread inside, stove off."""
-        return self.cooked and not self.stove_on and self.pot_in_serving_region() and self.bread_in_pot()
+        """Strict: served hot (see `_update_served_hot`, which needs `_update_cooked` first), and now the pot
+        served with the bread inside and the stove off."""
+        return self.served_hot and not self.stove_on and self.pot_in_serving_region() and self.bread_in_pot()

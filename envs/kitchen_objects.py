@@ -241,8 +241,9 @@ class ButtonObject(MujocoXMLObject):
 
     It also carries a geometry-free body on a horizontal slide joint (``memory_joint``) that feels no force:
     its qpos is a small memory the task writes as a level (0 = the stove was never on, 1 = it was on at some
-    point, 2 = cooked: on while the pot with the bread stood on it), so that memory is part of the flat MuJoCo
-    state and survives ``get_state``/``reset_to``.
+    point, 2 = cooked: on while the pot with the bread stood on it, 3 = served hot: the cooked pot reached the
+    serving region while the stove was still on), so that memory is part of the flat MuJoCo state and survives
+    ``get_state``/``reset_to``.
 
     The MJCF is generated in memory and written to a temporary file only for robosuite's XML parser.
     """

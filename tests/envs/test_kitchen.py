@@ -168,14 +168,38 @@ def test_success_rule_accepts_the_full_sequence(env):
     task.set_hinge_angle(0.1)
     _tick(env)
     assert task.cooked and task.stove_on
-    # served while the stove is still on: not yet a success
+    assert not task.served_hot, "cooking is not serving"
+    # served while the stove is still on: served hot, but not yet a success
     _place(task, _serving_pot_pos(task))
     info = _tick(env)
-    assert task.pot_in_serving_region() and not info["success"] and not task._check_success()
+    assert task.pot_in_serving_region() and task.served_hot
+    assert not info["success"] and not task._check_success()
+    assert task.sim.data.qpos[task._memory_qpos] == 3.0
     # stove off after serving: success at the next step
     task.set_hinge_angle(-0.1)
     info = _tick(env, 1)
     assert info["success"] and task._check_success()
+
+
+def test_success_rule_refuses_stove_off_before_serving(env):
+    """Bread in the pot, pot on the stove while it is on, stove off, THEN served: the order is wrong."""
+    env.reset(seed=3)
+    task = env.env
+    _cook(env)  # ends with the stove switched off, the pot still on it
+    _tick(env)
+    assert task.cooked and not task.stove_on and not task.served_hot
+    _place(task, _serving_pot_pos(task))
+    info = _tick(env)
+    assert task.pot_in_serving_region() and task.bread_in_pot() and not task.stove_on
+    assert task.original_success(), "the original check lets this through"
+    assert not task.served_hot and not info["success"] and not task._check_success()
+    assert task.sim.data.qpos[task._memory_qpos] == 2.0
+    # switching the stove on again while served, then off, completes the order (served hot, then off)
+    task.set_hinge_angle(0.1)
+    _tick(env)
+    assert task.served_hot and not task._check_success()
+    task.set_hinge_angle(-0.1)
+    assert _tick(env, 1)["success"]
 
 
 def test_success_rule_refuses_the_loose_shortcuts(env):
@@ -238,7 +262,33 @@ def test_cooked_memory_resets_and_restores(env):
     old = state.copy()
     old[1 + task._memory_qpos] = 1.0
     env.reset_to(old)
-    assert task.stove_ever_on and not task.cooked
+    assert task.stove_ever_on and not task.cooked and not task.served_hot
+    # a state from before ``served_hot`` existed (level 2): cooked, not served hot
+    env.reset_to(state)
+    assert task.cooked and not task.served_hot
+
+
+def test_served_hot_memory_resets_and_restores(env):
+    env.reset(seed=5)
+    task = env.env
+    _cook(env)  # leaves the stove off
+    task.set_hinge_angle(0.1)
+    _place(task, _serving_pot_pos(task))
+    _tick(env)
+    assert task.served_hot and task.stove_on
+    state = env.get_state()
+    assert state[1 + task._memory_qpos] == 3.0, "served hot is in the flat MuJoCo state"
+    env.reset(seed=6)
+    assert not task.served_hot and not task.cooked and not task.stove_ever_on
+    assert task.sim.data.qpos[task._memory_qpos] == 0.0
+    env.reset_to(state)
+    assert task.served_hot and task.cooked and task.stove_ever_on
+    # restored served hot: turning the stove off now is a success
+    task.set_hinge_angle(-0.1)
+    assert _tick(env, 1)["success"]
+    # the setters keep the implications: clearing cooked clears served hot
+    task.set_cooked(False)
+    assert not task.served_hot and task.sim.data.qpos[task._memory_qpos] == 1.0
 
 
 @pytest.mark.parametrize(
