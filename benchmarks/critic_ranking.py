@@ -29,8 +29,8 @@ from viola_rl.atomic import atomic_write_text
 
 def rank_report(folder: str, states: int, draws: int, seed: int) -> dict:
     from viola_rl.agents.online import OnlineFinetuner
+    from viola_rl.modules.actor_critic import gmm_action, is_residual
     from viola_rl.modules.encoder import EMBEDDING_KEY
-    from viola_rl.modules.online import gmm_action, is_residual
 
     ft = OnlineFinetuner.load(folder)
     if not len(ft.demo_buffer) or EMBEDDING_KEY not in ft.demo_buffer[:1].keys(True):

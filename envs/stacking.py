@@ -11,6 +11,7 @@ PI = np.pi
 TARGET_REGION_CENTER = (0.25, 0.0)  # table frame
 TARGET_REGION_SIZE = (0.20, 0.30)
 STACK_XY_TOL = 0.03
+REST_Z_TOL = 0.01  # |top box's lowest point - base box's highest point| when resting on it
 BASE_DENSITY = 1500.0  # heavier than the top boxes so a placed box does not push its base away
 PAIRS = (("top_cream_cheese", "base_cream_cheese"), ("top_butter", "base_butter"))
 
@@ -52,10 +53,31 @@ class StackingEnv(ViolaTableEnv):
     def _marker_names(self) -> set[str]:
         return {"target_region"}
 
+    def in_target_region(self, name: str) -> bool:
+        """xy of ``name``'s centre inside the 0.20 x 0.30 m target region (table frame)."""
+        xy = self.body_pos(name)[:2] - self.table_to_world(*TARGET_REGION_CENTER)[:2]
+        return bool(np.all(np.abs(xy) <= np.array(TARGET_REGION_SIZE) / 2))
+
+    def _half_height(self, name: str) -> float:
+        """Vertical half extent of box ``name`` at its current orientation."""
+        rot = self.sim.data.body_xmat[self._body_ids[name]].reshape(3, 3)
+        return float(np.abs(rot[2]) @ np.asarray(self.objects[name].size))
+
+    def top_held(self, top: str) -> bool:
+        """robosuite's grasp check: both finger pads touch ``top``."""
+        return bool(self._check_grasp(gripper=self.robots[0].gripper, object_geoms=self.objects[top]))
+
     def pair_stacked(self, top: str, base: str) -> bool:
-        """``top`` within 0.03 m (xy) of ``base`` and in contact with it."""
-        close = np.linalg.norm(self.body_pos(top)[:2] - self.body_pos(base)[:2]) < STACK_XY_TOL
-        return bool(close and self.check_contact(self.objects[top], self.objects[base]))
+        """``top`` rests on ``base`` and has been let go, inside the target region: its centre is within
+        0.03 m (xy) of the base's and inside the region, its lowest point within 0.01 m of the base's
+        highest point, the two boxes touch, and the gripper does not grasp ``top``. Cheap tests first."""
+        top_pos, base_pos = self.body_pos(top), self.body_pos(base)
+        if np.linalg.norm(top_pos[:2] - base_pos[:2]) >= STACK_XY_TOL or not self.in_target_region(top):
+            return False
+        gap = (top_pos[2] - self._half_height(top)) - (base_pos[2] + self._half_height(base))
+        if abs(gap) > REST_Z_TOL:
+            return False
+        return bool(self.check_contact(self.objects[top], self.objects[base]) and not self.top_held(top))
 
     def _check_success(self) -> bool:
         return all(self.pair_stacked(top, base) for top, base in PAIRS)

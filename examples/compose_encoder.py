@@ -36,6 +36,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from viola_rl.args import help_field, parse_dataclass
 from viola_rl.envs import make_env
 from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, grid_boxes
+from viola_rl.modules.actor_critic import QNet
 from viola_rl.modules.compose import (
     EncoderEmbedding,
     add_next_embedding,
@@ -44,7 +45,6 @@ from viola_rl.modules.compose import (
     load_encoder,
 )
 from viola_rl.modules.encoder import EMBEDDING_KEY, OBS_KEYS
-from viola_rl.modules.online import QNet
 
 log = logging.getLogger("compose_encoder")
 

@@ -1,4 +1,4 @@
-"""Sorting and Stacking: placement ranges, variants, success checks."""
+"""Sorting and Stacking: placement ranges, variants, Sorting's success check (Stacking's: test_stacking.py)."""
 
 from __future__ import annotations
 
@@ -108,28 +108,6 @@ def test_stacking_ranges_and_variant(stacking):
         assert in_regions(table_xy(poses["distractor_box"][0]), [(0.0, 0.05, -0.2, 0.2)])
         assert "target_region" not in poses  # visual marker, not an object
     assert stacking.horizon == 1000
-
-
-def test_stacking_success_check(stacking):
-    stacking.reset(seed=0)
-    assert not stacking.is_success()
-    poses = stacking.object_poses()
-    for kind, half in (("cream_cheese", BOX_A_HALF), ("butter", BOX_B_HALF)):
-        base = poses[f"base_{kind}"]
-        teleport(stacking, f"top_{kind}", base[0] + [0.01, 0.0, 2 * half[2] - 0.0005], base[1])
-    assert stacking.is_success()
-    # right place in xy but lifted off (no contact) -> not stacked
-    base = poses["base_butter"]
-    teleport(stacking, "top_butter", base[0] + [0.0, 0.0, 2 * BOX_B_HALF[2] + 0.02], base[1])
-    assert not stacking.is_success()
-    # touching but 4 cm off in xy -> not stacked
-    teleport(stacking, "top_butter", base[0] + [0.04, 0.0, 2 * BOX_B_HALF[2] - 0.0005], base[1])
-    assert not stacking.is_success()
-    # the wrong pairing (top butter on base cream cheese) does not count
-    stacking.reset(seed=0)
-    base = stacking.object_poses()["base_cream_cheese"]
-    teleport(stacking, "top_butter", base[0] + [0.0, 0.0, BOX_A_HALF[2] + BOX_B_HALF[2] - 0.0005], base[1])
-    assert not stacking.env.pair_stacked("top_cream_cheese", "base_cream_cheese")
 
 
 def test_stacking_placement_variant():

@@ -7,9 +7,9 @@ import torch
 from tensordict import TensorDict
 
 from viola_rl.agents.online import _head_actor
+from viola_rl.modules.actor_critic import make_value_net
 from viola_rl.modules.encoder import EMBEDDING_KEY
 from viola_rl.modules.gmm import GMM, GMMHead
-from viola_rl.modules.online import make_value_net
 from viola_rl.objectives.awr import AWRLoss
 
 D, A = 6, 2

@@ -10,8 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from viola_rl.modules.encoder import EMBEDDING_KEY
-from viola_rl.modules.online import (
+from viola_rl.modules.actor_critic import (
     IBRLSelector,
     QNet,
     ResidualActorNet,
@@ -20,6 +19,7 @@ from viola_rl.modules.online import (
     make_critic,
     make_rl_actor,
 )
+from viola_rl.modules.encoder import EMBEDDING_KEY
 from viola_rl.objectives.ibrl import IBRLLoss
 
 D, A, B = 8, 3, 6
@@ -152,8 +152,8 @@ def test_bad_bootstrap_name_is_rejected():
 def test_gmm_proposal_samples_the_mixture_or_takes_its_mode():
     """IBRL's BC proposal: ``sample=True`` draws components with the mixture's weights (the way the BC policy
     acts), ``sample=False`` is always the most probable component's mean."""
+    from viola_rl.modules.actor_critic import GMMProposal
     from viola_rl.modules.gmm import GMM, GMMHead
-    from viola_rl.modules.online import GMMProposal
 
     head = GMMHead(3, 2, num_modes=2, hidden=(), min_std=1e-4)
     with torch.no_grad():  # constant output: modes at -0.5 and +0.5 with weights 0.3 / 0.7, tiny std
@@ -379,8 +379,8 @@ def test_cql_policy_actions_come_from_the_acting_policy():
 def test_policy_without_rl_proposal_acts_with_the_critics_best_bc_draw():
     """IBRLPolicy(rl_proposal=False, il_samples=N): the action is one of the BC GMM's N draws, the one the
     selector scores highest; the RL actor is never consulted."""
+    from viola_rl.modules.actor_critic import IBRLPolicy
     from viola_rl.modules.gmm import GMMHead
-    from viola_rl.modules.online import IBRLPolicy
 
     torch.manual_seed(0)
     head = GMMHead(D, A, num_modes=2, hidden=(), min_std=1e-4)

@@ -59,6 +59,7 @@ from viola_rl.evaluation.results import ResultsFile, results_header, summarize
 from viola_rl.evaluation.rollout import write_video
 from viola_rl.evaluation.splits import split_of
 from viola_rl.keys import OBS_KEYS
+from viola_rl.processes import require_main_guard
 
 __all__ = [
     "EpisodeSpec",
@@ -256,6 +257,7 @@ def run_episodes(
     magnitude or more. ``spin_wait``: see :func:`spin_wait_default`."""
     t_build = time.perf_counter()
     threads = torch.get_num_threads() if inference_threads is None else int(inference_threads)
+    require_main_guard(f"evaluation with {len(env_fns)} env worker process(es)")
     env = _make_batched_env(env_fns, threads, spin_wait)
     torch.set_num_threads(threads)
     try:

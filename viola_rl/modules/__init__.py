@@ -2,15 +2,7 @@
 
 from __future__ import annotations
 
-from viola_rl.modules.encoder import (
-    ImageProprioNet,
-    ObjectCentricEncoder,
-    ProprioNorm,
-    ViolaEncoderNet,
-    grid_boxes,
-)
-from viola_rl.modules.gmm import GMM, GMMHead
-from viola_rl.modules.online import (
+from viola_rl.modules.actor_critic import (
     IBRLPolicy,
     IBRLSelector,
     QNet,
@@ -19,6 +11,14 @@ from viola_rl.modules.online import (
     make_critic,
     make_rl_actor,
 )
+from viola_rl.modules.encoder import (
+    ImageProprioNet,
+    ObjectCentricEncoder,
+    ProprioNorm,
+    ViolaEncoderNet,
+    grid_boxes,
+)
+from viola_rl.modules.gmm import GMM, GMMHead
 from viola_rl.modules.policies import (
     BCRNNNet,
     BCRNNStepper,

@@ -47,8 +47,8 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import TD3Loss
 from torchrl.objectives.utils import distance_loss
 
+from viola_rl.modules.actor_critic import ibrl_select
 from viola_rl.modules.encoder import EMBEDDING_KEY
-from viola_rl.modules.online import ibrl_select
 
 __all__ = ["IBRLLoss"]
 
@@ -65,11 +65,11 @@ class IBRLLoss(TD3Loss):
 
     Args:
         actor_network: the RL actor (``("viola", "embedding")`` -> ``action``), e.g.
-            :func:`viola_rl.modules.online.make_rl_actor`.
+            :func:`viola_rl.modules.actor_critic.make_rl_actor`.
         qvalue_network: one critic head (``(embedding, action)`` -> ``state_action_value``); it is duplicated
             into ``num_qvalue_nets`` independently initialised heads.
         bc_proposal: the frozen IL policy's proposal (``("viola", "embedding")`` -> ``bc_action``), e.g.
-            :func:`viola_rl.modules.online.make_bc_proposal`. Run without gradient. Not needed for
+            :func:`viola_rl.modules.actor_critic.make_bc_proposal`. Run without gradient. Not needed for
             ``bootstrap="td3"``.
 
     Keyword Args:

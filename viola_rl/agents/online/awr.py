@@ -14,7 +14,7 @@ from torchrl.objectives import SoftUpdate
 
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.common import _head_actor
-from viola_rl.modules.online import make_value_net
+from viola_rl.modules.actor_critic import make_value_net
 from viola_rl.objectives.awr import AWRLoss
 
 __all__ = ["AWRFinetuner"]

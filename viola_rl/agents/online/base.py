@@ -32,9 +32,9 @@ from viola_rl.agents.online import checkpoint
 from viola_rl.agents.online.common import _WindowEmbedding, make_collector
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.agents.online.data import OnlineReplay
+from viola_rl.modules.actor_critic import IBRLPolicy
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.gmm import GMMHead
-from viola_rl.modules.online import IBRLPolicy
 
 __all__ = ["OnlineFinetuner"]
 

@@ -21,6 +21,7 @@ from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.keys import PROPRIO_KEYS
 from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
 from viola_rl.modules.gmm import GMM, GMMHead
+from viola_rl.processes import require_main_guard
 
 __all__ = ["WINDOW_KEY", "WINDOW_MASK_KEY", "episode_transitions", "make_collector", "make_collector_env"]
 
@@ -75,6 +76,8 @@ def make_collector(
     if cfg.num_workers == 1:
         return Collector(fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames)
     from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    require_main_guard(f"an online collector with num_workers={cfg.num_workers}")
 
     # atomic: each worker acts with a private copy of the weights that changes only when learn() calls
     # update_policy_weights_() after its updates; the default (non-atomic, torchrl 0.15) lets workers read

@@ -73,7 +73,7 @@ class OnlineConfig:
     residual_scale: float | None = None
     """None: the RL actor proposes an action of its own (IBRL). A number in (0, 2]: the RL actor is a residual
     correction of the BC proposal, ``a_IL + residual_scale * tanh(MLP([s, a_IL]))``, zero at the start (see
-    :class:`~viola_rl.modules.online.ResidualActorNet`); it keeps the BC policy's sampling, which a
+    :class:`~viola_rl.modules.actor_critic.ResidualActorNet`); it keeps the BC policy's sampling, which a
     deterministic actor loses."""
     il_proposal: Literal["sample", "mode"] = "sample"
     """IBRL's BC proposal, for acting and in the TD target: a draw from the BC policy's GMM (the way the BC

@@ -20,8 +20,8 @@ from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayB
 from viola_rl.agents.online.common import episode_transitions
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.keys import IMAGE_KEYS, PROPRIO_KEYS
+from viola_rl.modules.actor_critic import FRAME_TOKENS_KEY
 from viola_rl.modules.encoder import ObjectCentricEncoder
-from viola_rl.modules.online import FRAME_TOKENS_KEY
 
 __all__ = ["OnlineReplay"]
 

@@ -21,8 +21,14 @@ from torchrl.objectives import SoftUpdate
 
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.common import _head_actor
+from viola_rl.modules.actor_critic import (
+    IBRLPolicy,
+    IBRLSelector,
+    make_bc_proposal,
+    make_critic,
+    make_rl_actor,
+)
 from viola_rl.modules.encoder import EMBEDDING_KEY
-from viola_rl.modules.online import IBRLPolicy, IBRLSelector, make_bc_proposal, make_critic, make_rl_actor
 from viola_rl.objectives.bc import ViolaBCLoss
 from viola_rl.objectives.ibrl import IBRLLoss
 
