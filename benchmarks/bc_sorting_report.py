@@ -102,9 +102,11 @@ def markdown(r: dict[str, Any]) -> str:
             f"{lengths['max']} steps (horizon {r['eval_horizon']}) |"
         )
     c = r["train_config"]
+    # the network's sizes: the preset's model dict (a config written before they moved there: top level)
+    net = {**c, **c.get("model", {})}
     lines += [
-        f"| training | {c['total_steps']} steps, batch {c['batch_size']}, T {c['history']}, K {c['num_proposals']}, "
-        f"{c['image_size']} px, lr {c['lr']:g} {c['lr_schedule']}, seed {c['seed']}; best selection loss "
+        f"| training | {c['total_steps']} steps, batch {c['batch_size']}, T {net['history']}, "
+        f"K {net['num_proposals']}, {net['image_size']} px, lr {c['lr']:g} {c['lr_schedule']}, seed {c['seed']}; best selection loss "
         f"{r['best_selection_loss']:.3f} at step {r['best_step']} |",
         "| stage times | " + ", ".join(f"{k} {v:.1f} min" for k, v in t.items()) + " |",
         f"| end to end (`/usr/bin/time`) | {wall}{met} |",

@@ -67,9 +67,10 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
     cfg = get_preset(preset, device="cpu")
     torch.manual_seed(0)
     agent = VIOLA("sorting", None, cfg, logger=None, action_dim=4)
-    agent.proposal_module, source = proposal_module(cfg.num_proposals, cfg.image_size)
-    frames = sim_frames(cfg.image_size, min(steps + warmup, 60))
-    t = cfg.history
+    net = agent.policy_config
+    agent.proposal_module, source = proposal_module(net.num_proposals, net.image_size)
+    frames = sim_frames(net.image_size, min(steps + warmup, 60))
+    t = net.history
     cached, full, prep = [], [], []
     window: list[TensorDict] = []
     with torch.no_grad():
@@ -102,9 +103,9 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
         }
     return {
         "preset": preset,
-        "image_size": cfg.image_size,
-        "num_proposals": cfg.num_proposals,
-        "history": cfg.history,
+        "image_size": net.image_size,
+        "num_proposals": net.num_proposals,
+        "history": net.history,
         "steps": steps,
         "proposals": source,
         **stats,

@@ -22,6 +22,11 @@ from pathlib import Path
 from viola_rl.atomic import atomic_write_text
 
 
+def _deterministic(args: dict) -> bool:
+    """Whether a run evaluated with the mixture mode (its args say ``deterministic``; older runs ``greedy``)."""
+    return bool(args.get("deterministic", args.get("greedy")))
+
+
 def _label(method: str, args: dict) -> str:
     """``method`` plus its non-default IBRL settings (``args``: the example's arguments or an OnlineConfig)."""
     if method == "awr":
@@ -75,7 +80,8 @@ def _command(folder: str, run: dict) -> str:
         opts["awr_beta"] = a["awr_beta"]
     if a.get("il_samples", 1) > 1:
         opts["il_samples"] = a["il_samples"]
-    flags = [f for f in ("no_rl_proposal", "self_imitation", "greedy") if a.get(f)]
+    flags = [f for f in ("no_rl_proposal", "self_imitation") if a.get(f)]
+    flags += ["deterministic"] if _deterministic(a) else []
     if a.get("rl_proposal") is False:  # rebuilt from an OnlineConfig
         flags = ["no_rl_proposal", *flags]
     if a.get("bootstrap", "ibrl") != "ibrl":
@@ -164,7 +170,7 @@ def main() -> None:
         "",
         f"From the cpu-preset VIOLA checkpoint `{a['bc_checkpoint']}` (demos `{a['dataset']}`); "
         f"{a['eval_episodes']} fixed Canonical scenes (run 0) before and after, horizon {a['horizon']}, "
-        f"{'greedy' if a.get('greedy') else 'sampled'} actions, {a['workers']} env workers; "
+        f"{'greedy' if _deterministic(a) else 'sampled'} actions, {a['workers']} env workers; "
         f"{a['frames']} env steps of fine-tuning per method.",
         "",
         f"Before: **{100 * b['success_rate']:.0f} %** ({b['n_episodes']} episodes).",

@@ -23,6 +23,7 @@ from robosuite.utils.errors import robosuiteError  # noqa: E402
 
 from .base import ViolaTableEnv  # noqa: E402
 from .fast_osc import enable_fast_osc  # noqa: E402
+from .gl_order import load_triton_before_gl  # noqa: E402
 from .meshes import validate_render_quality  # noqa: E402
 
 robosuite.macros.IMAGE_CONVENTION = "opencv"
@@ -111,6 +112,7 @@ class TaskEnv:
         self.gt_boxes = bool(gt_boxes)
         self.control_freq = control_freq
         cls = _task_class(task)
+        load_triton_before_gl()  # before robosuite makes its GL context (see envs/gl_order.py)
         self.env: ViolaTableEnv = cls(
             variant=variant,
             controller_configs=controller_config(controller),

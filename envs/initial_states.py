@@ -14,8 +14,8 @@ Python::
 
 Command line::
 
-    viola-rl initial-states generate --task sorting --variant all
-    viola-rl initial-states verify --task sorting --variant canonical --run 0
+    viola-rl initial-states generate --tasks sorting --variants all
+    viola-rl initial-states verify --tasks sorting --variants canonical --run 0
     viola-rl initial-states info
 
 (``python -m viola_envs.initial_states ...`` is the same command without viola_rl installed.)
@@ -59,7 +59,7 @@ N_EPISODES = 100
 DATA_DIR = Path(__file__).resolve().parent / "initial_states"
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
-_REGENERATE = "python -m viola_envs.initial_states generate --task {task} --variant {variant}"
+_REGENERATE = "viola-rl initial-states generate --tasks {task} --variants {variant}"
 _state_dims: dict[tuple[str, str], int] = {}
 
 
@@ -311,9 +311,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--out", default=str(DATA_DIR), help="folder of the scene files (the shipped ones)")
         if name == "info":
             continue
-        p.add_argument("--task", nargs="+", default=["all"], choices=(*TASKS, "all"), metavar="TASK",
+        p.add_argument("--tasks", dest="task", nargs="+", default=["all"], choices=(*TASKS, "all"), metavar="TASK",
                        help=f"tasks: {', '.join(TASKS)} or all")  # fmt: skip
-        p.add_argument("--variant", nargs="+", default=["all"], choices=(*VARIANTS, "all"), metavar="VARIANT",
+        p.add_argument("--variants", dest="variant", nargs="+", default=["all"], choices=(*VARIANTS, "all"),
+                       metavar="VARIANT",
                        help=f"variants: {', '.join(VARIANTS)} or all")  # fmt: skip
     sub.choices["generate"].add_argument("--episodes", type=int, default=N_EPISODES, help="episodes per run")
     sub.choices["verify"].add_argument(

@@ -111,8 +111,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 1. demonstrations (scripted expert; resumable)
     t0 = time.perf_counter()
-    data = out / f"sorting_{cfg.image_size}px_{n_demos}demos_noise{args.expert_noise:g}.hdf5"
-    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=cfg.image_size,
+    size = cfg.policy_setting("image_size")
+    data = out / f"sorting_{size}px_{n_demos}demos_noise{args.expert_noise:g}.hdf5"
+    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=size,
                   noise=args.expert_noise, seed=0)  # fmt: skip
     times["collect_s"] = time.perf_counter() - t0
 
@@ -125,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     earlier = earlier.decode() if isinstance(earlier, bytes) else earlier
     earlier_weights = find_sim_rpn_weights(str(earlier)) if earlier is not None else None
     weights = Path(args.rpn_weights) if args.rpn_weights else (earlier_weights or POLICY_RPN_WEIGHTS)
-    k = cfg.num_proposals
-    proposer = pretrained_proposals(cfg.image_size, k, path=weights)  # upsamples frames below 128 px
+    k = cfg.policy_setting("num_proposals")
+    proposer = pretrained_proposals(size, k, path=weights)  # upsamples frames below 128 px
     propose_dataset(data, proposer, source=sim_rpn_source(weights), k=k, progress=True)
     times["propose_s"] = time.perf_counter() - t0
 

@@ -155,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, list[float]]:
                  horizon=args.horizon),
         history_transform(cfg.history, proposal_module=proposals, num_proposals=cfg.num_proposals),
     )  # fmt: skip
-    embed = EncoderEmbedding(encoder, proposal_module=proposals, frozen=not args.finetune_encoder)
+    embed = EncoderEmbedding(encoder, frozen=not args.finetune_encoder)  # reads the env's `proposals`
     actor, critic = make_sac(args, embed.embed_dim, env.action_spec)
     policy = TensorDictSequential(embed, actor)  # the composed actor: observation windows -> action
 

@@ -116,10 +116,9 @@ class Args:
         "seed of fine-tuning (network initialisation, exploration, the collection envs' scenes); the evaluation "
         "scenes are the stored ones whatever the seed. Give each seed its own --out",
     )
-    greedy: bool = help_field(
+    deterministic: bool = help_field(
         False,
-        "evaluate with the most probable mixture mode instead of sampling (the paper sampled; the cpu-preset "
-        "Sorting policy solved 22 of 30 scenes sampled and 7 of the same 30 greedy)",
+        "act with the most probable mixture mode instead of sampling, in every evaluation (the paper sampled)",
     )
     quick: bool = help_field(False, "smoke run: 200 frames, 2 eval episodes, horizon 40")
 
@@ -168,7 +167,7 @@ def markdown(results: dict) -> str:
         f"# Online fine-tuning on Sorting Canonical ({a['eval_episodes']} fixed scenes, horizon {a['horizon']})",
         "",
         f"From `{a['bc_checkpoint']}`; {a['frames']} env steps of fine-tuning per method, {a['workers']} workers;"
-        f" {'greedy' if a['greedy'] else 'sampled'} actions in every evaluation (IBRL: sampled BC proposal vs RL actor"
+        f" {'greedy' if a['deterministic'] else 'sampled'} actions in every evaluation (IBRL: sampled BC proposal vs RL actor"
         " mean, no exploration noise).",
         "",
         "| method | env steps | online episodes (successes) | success before | success after | gain (points) "
@@ -210,10 +209,10 @@ def evaluate(agent, args: Args, results: Path, model_path: str | None = None) ->
 
     The same action mode on both sides of the comparison: sampled by default (the paper's protocol), the BC
     policy before, and after fine-tuning IBRL's pick between a sampled BC proposal and the RL actor's mean
-    (no exploration noise) and filtered BC's samples; ``--greedy`` takes the mixture mode everywhere."""
+    (no exploration noise) and filtered BC's samples; ``--deterministic`` takes the mixture mode everywhere."""
     summary = evaluate_parallel(
         agent, "sorting", ["canonical"], runs=[0], episodes=args.eval_episodes, results_path=results,
-        num_workers=args.workers, horizon=args.horizon, deterministic=args.greedy, model_path=model_path,
+        num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic, model_path=model_path,
         progress_bar=True,
     )  # fmt: skip
     s = summary["variants"]["canonical"]
@@ -230,7 +229,7 @@ def reuse_bc_evaluation(args: Args, bc: VIOLA, target: Path) -> None:
     """Start from examples/bc_sorting.py's own evaluation of the same checkpoint when it used this protocol
     (same scenes from 0, sampled, same horizon, same evaluator and seed): it is the 'before' column."""
     source = Path(args.bc_results).with_name(f"eval_canonical_h{args.horizon}_sampled.jsonl")
-    if target.exists() or args.greedy or not source.exists():
+    if target.exists() or args.deterministic or not source.exists():
         return
     head = ResultsFile(source).header or {}
     if head.get("model_sha256") == model_record(bc, args.bc_checkpoint)["model_sha256"]:
@@ -244,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     args.bc_checkpoint, args.dataset = bc_starting_point(args)
-    tag = f"{'greedy' if args.greedy else 'sampled'}_h{args.horizon}"
+    tag = f"{'greedy' if args.deterministic else 'sampled'}_h{args.horizon}"
     # stage times add up over re-runs (a resumed stage costs only what is left); speeds of earlier calls are kept
     previous = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
     # (kept in stage_times.json as each stage ends, so a killed call's finished stages keep their times)

@@ -95,10 +95,8 @@ def test_trainer_schedule_and_clip():
         x = torch.randn(4, 3)
         return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [4])
 
-    cfg = TrainConfig(
-        total_steps=10, lr=1e-2, lr_min=1e-4, grad_clip=0.5, checkpoint_every=5, channels_last=False
-    )
-    trainer = Trainer(net, Loss(), sample, cfg, steps_per_epoch=5)
+    cfg = TrainConfig(total_steps=10, lr=1e-2, lr_min=1e-4, grad_clip=0.5, checkpoint_every=5)
+    trainer = Trainer(net, Loss(), sample, cfg, steps_per_epoch=5, channels_last=False)
     lrs = []
     trainer.fit(progress_bar=False, callback=lambda t, m: lrs.append(m["train/lr"]) or None)
     assert lrs[0] == pytest.approx(1e-2) and lrs[-1] < lrs[0] and min(lrs) >= 1e-4
@@ -112,7 +110,8 @@ def test_trainer_schedule_and_clip():
 def test_presets():
     assert set(PRESETS) == {"paper", "cpu", "quick"}
     paper = get_preset("paper")
-    assert (paper.image_size, paper.num_proposals, paper.history, paper.batch_size) == (128, 20, 10, 16)
+    network = [paper.policy_setting(k) for k in ("image_size", "num_proposals", "history")]
+    assert (*network, paper.batch_size) == (128, 20, 10, 16)
     assert (paper.lr, paper.weight_decay, paper.grad_clip, paper.seed) == (1e-4, 1e-4, 10.0, 7)
     assert get_preset("paper", task="kitchen").grad_clip == 0.1
     assert get_preset("paper", task="kitchen", grad_clip=1.0).grad_clip == 1.0

@@ -110,6 +110,22 @@ def test_load_encoder_gives_the_viola_policys_embedding(tmp_path: Path) -> None:
         load_encoder(tmp_path / "x.pt")
 
 
+def test_embedding_without_proposals_names_the_env_transform(tmp_path: Path) -> None:
+    """Proposals come from the env (``history_transform(..., proposal_module=...)``): the embedding never
+    proposes boxes itself, a VIOLA encoder's window without them is a KeyError, and neither
+    ``EncoderEmbedding`` nor ``load_encoder`` takes a proposal module."""
+    embed = EncoderEmbedding(ObjectCentricEncoder(PolicyConfig(**TINY, cnn_autocast=False)))
+    seq = frames(4)
+    assert embed(window(seq, 0, 2))[EMBEDDING_KEY].shape == (D,)
+    bare = window(seq, 0, 2).exclude("proposals")
+    with pytest.raises(KeyError, match="ProposalTransform"):
+        embed(bare)
+    with pytest.raises(TypeError):
+        EncoderEmbedding(embed.encoder, proposal_module=nn.Identity())
+    with pytest.raises(TypeError):
+        load_encoder(tmp_path / "m.pt", proposal_module=nn.Identity())
+
+
 def test_add_next_embedding_matches_recomputing() -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)

@@ -65,16 +65,14 @@ def test_restore_is_bit_identical_with_rendering(variant):
 
 
 def test_missing_and_mismatching_files_raise(tmp_path):
-    with pytest.raises(
-        FileNotFoundError, match="python -m viola_envs.initial_states generate --task sorting"
-    ):
+    with pytest.raises(FileNotFoundError, match="viola-rl initial-states generate --tasks sorting"):
         ist.load("sorting", "canonical", directory=tmp_path)
     real = ist.load("sorting", "canonical", check_model=False)
     wrong = ist.InitialStates("sorting", "canonical", real.states[..., :-2], real.episode_index, real.seeds)
     ist.save(wrong, tmp_path)
     n = real.state_dim
     with pytest.raises(
-        ValueError, match=rf"state size {n - 2} .* has {n}.*generate --task sorting --variant canonical"
+        ValueError, match=rf"state size {n - 2} .* has {n}.*generate --tasks sorting --variants canonical"
     ):
         ist.load("sorting", "canonical", directory=tmp_path)
     (tmp_path / "sorting_canonical.npz").write_bytes(b"corrupt")
@@ -85,7 +83,7 @@ def test_missing_and_mismatching_files_raise(tmp_path):
 
 
 def test_cli_generate_verify_info(tmp_path, capsys):
-    assert ist.main(["generate", "--task", "stacking", "--variant", "distractor", "--episodes", "3",
+    assert ist.main(["generate", "--tasks", "stacking", "--variants", "distractor", "--episodes", "3",
                      "--out", str(tmp_path)]) == 0  # fmt: skip
     scenes = ist.load("stacking", "distractor", directory=tmp_path, check_model=False)
     assert scenes.states.shape[:2] == (3, 3)
@@ -97,7 +95,7 @@ def test_cli_generate_verify_info(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_verify_shipped_run():
-    assert ist.main(["verify", "--task", "all", "--variant", "all", "--run", "1"]) == 0
+    assert ist.main(["verify", "--tasks", "all", "--variants", "all", "--run", "1"]) == 0
 
 
 @pytest.mark.skipif(

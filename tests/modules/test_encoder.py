@@ -139,17 +139,21 @@ def test_temporal_switches() -> None:
     assert enc.net.temporal is not None
 
 
-def test_proposal_module_is_run_when_proposals_missing() -> None:
-    def fixed(img: torch.Tensor) -> torch.Tensor:
-        return torch.tensor([0.0, 0.0, 16.0, 16.0]).expand(img.shape[0], K, 4).clone()
-
-    prop = TensorDictModule(fixed, in_keys=["agentview_image"], out_keys=["proposals"])
-    enc = ObjectCentricEncoder(tiny(), proposal_module=prop).eval()
+def test_missing_proposals_raise_a_key_error_naming_the_env_transform() -> None:
+    """The encoder never proposes boxes itself (the env's ProposalTransform does): without ``proposals`` a VIOLA
+    encoder says so, and it takes no proposal module any more."""
+    enc = ObjectCentricEncoder(tiny()).eval()
+    assert not hasattr(enc, "proposal_module")
     td = batch()
-    td["proposals"] = fixed(td["agentview_image"].flatten(0, 1)).reshape(B, T, K, 4)
-    ref = emb(enc, td)
+    emb(enc, td)  # with proposals it runs
     del td["proposals"]
-    torch.testing.assert_close(emb(enc, td), ref)
+    with pytest.raises(KeyError, match="ProposalTransform"):
+        emb(enc, td)
+    fixed = TensorDictModule(lambda img: img, in_keys=["agentview_image"], out_keys=["proposals"])
+    with pytest.raises(TypeError):
+        ObjectCentricEncoder(tiny(), proposal_module=fixed)
+    with pytest.raises(TypeError):  # nor positionally (that would have been read as fixed boxes)
+        ObjectCentricEncoder(tiny(), fixed)
 
 
 def test_proprio_norm_is_identity_until_set_and_checks_shapes():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tests.online.tiny import ONLINE, tiny_bc
+from tests.online.tiny import ONLINE, tiny_bc, tiny_viola_bc
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.viola import VIOLA
 from viola_rl.modules.encoder import ObjectCentricEncoder
@@ -176,6 +176,71 @@ def test_finetuner_proposes_boxes_the_way_the_bc_agent_does():
     want, _ = pretrained_proposals(64, 6)(frames)
     torch.testing.assert_close(got, want)
     assert got.shape == (3, 6, 4)
+
+
+def test_viola_finetuner_collects_with_proposals_from_the_env(viola_demos):
+    """The acting policy never proposes boxes: the collector's env carries a ProposalTransform with the BC
+    agent's own proposal module, so every collected TensorDict (reset and next included) holds ``proposals``
+    (the boxes the BC agent would propose itself), the policy acts on them and the episodes reach the replay."""
+    from tensordict import TensorDict
+
+    from viola_rl.envs import ProposalTransform
+
+    bc = tiny_viola_bc()
+    ft = OnlineFinetuner(bc, dataset=viola_demos, **ONLINE)
+    assert bc.uses_proposals and ft.proposal_module is bc.get_proposal_module()
+    policy = ft.make_policy(explore=True)
+    assert not hasattr(policy, "proposal_module")
+    collector = ft._make_collector(policy, 16)
+    try:
+        (transform,) = [t for t in collector.env.transform if isinstance(t, ProposalTransform)]
+        assert transform.proposal_module.module is bc.get_proposal_module() and transform.k == 4
+        batch = next(iter(collector)).reshape(-1)
+    finally:
+        collector.shutdown()
+    assert batch["proposals"].shape == (8, 4, 4) and batch["next", "proposals"].shape == (8, 4, 4)
+    assert batch["action"].shape == (8, 4) and batch["action"].abs().max() <= 1
+    with torch.no_grad():
+        want = bc.get_proposal_module()(TensorDict({"agentview_image": batch["agentview_image"]}, [8]))
+    torch.testing.assert_close(batch["proposals"], want["proposals"])
+    obs = batch[:2].select(*ft.encoder.in_keys, "is_init").exclude("proposals")
+    with pytest.raises(KeyError, match="ProposalTransform"):
+        policy(obs)
+    ft.learn(16, progress_bar=False)  # horizon 10: one whole episode, the last frame's proposals from "next"
+    assert ft.episodes >= 1 and len(ft.replay.online_buffer) >= 10 and ft.updates == 8
+
+
+def test_collector_env_with_proposals_pickles_into_workers():
+    """``num_workers > 1`` spawns the envs: the ``functools.partial`` of ``make_collector_env`` carries the
+    proposal module (as the evaluation's worker envs do) and rebuilds the transformed env after pickling."""
+    import functools
+    import pickle
+
+    from viola_rl.agents.online import make_collector_env
+    from viola_rl.envs import ProposalTransform
+
+    bc = tiny_viola_bc()
+    keys = ("robot0_joint_pos", "robot0_gripper_qpos")
+    fn = functools.partial(make_collector_env, "sorting", "canonical", 32, 10, 0, keys, "fast",
+                           bc.get_proposal_module(), 4)  # fmt: skip
+    env = pickle.loads(pickle.dumps(fn))()
+    try:
+        assert any(isinstance(t, ProposalTransform) for t in env.transform)
+        td = env.reset()
+        assert td["proposals"].shape == (4, 4) and td["proposal_scores"].shape == (4,) and td["is_init"].all()
+        assert env.rand_step(td)["next", "proposals"].shape == (4, 4)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="num_proposals"):
+        make_collector_env("sorting", "canonical", 32, 10, 0, keys, "fast", bc.get_proposal_module())
+
+
+@pytest.mark.slow  # ~30 s: two env worker processes
+def test_two_worker_collector_proposes_in_the_workers(viola_demos):
+    """The MultiSyncCollector path with a VIOLA policy: the spawned workers' envs propose the boxes."""
+    ft = OnlineFinetuner(tiny_viola_bc(), dataset=viola_demos, **{**ONLINE, "num_workers": 2})
+    ft.learn(24, progress_bar=False)
+    assert ft.frames == 24 and ft.episodes >= 1
 
 
 def test_td3_bc_actor_loss_keeps_the_actor_on_the_demo_actions(demos):

@@ -15,3 +15,16 @@ def tiny_bc() -> VIOLA:
     """A fresh untrained Patch agent at 32 px (seeded, so two calls give the same weights)."""
     torch.manual_seed(0)
     return VIOLA("sorting", None, preset="quick", logger=None, **TINY)
+
+
+def tiny_viola_bc(k: int = 4) -> VIOLA:
+    """A fresh untrained VIOLA (region tokens, reads ``proposals``) agent at 32 px, proposing with an untrained
+    tiny sim RPN (its own proposal module: what the collector envs propose with)."""
+    from viola_rl.proposals.base import ProposalModule
+    from viola_rl.proposals.rpn import SimRPN
+
+    torch.manual_seed(0)
+    cfg = {**TINY, "policy": "viola", "num_proposals": k}
+    cfg.pop("patch_grid")
+    rpn = ProposalModule(SimRPN(width=8, channels=16).configure(k=k))
+    return VIOLA("sorting", None, preset="quick", logger=None, proposal_module=rpn, **cfg)

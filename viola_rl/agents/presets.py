@@ -3,11 +3,25 @@
 A preset is a :class:`TrainConfig`. ``get_preset(name, task=..., **overrides)`` returns a validated copy;
 unknown override names raise ``TypeError`` listing the valid ones.
 
+One home per setting. The network's sizes and switches (``image_size``, ``num_proposals``, ``history``,
+``channels_last``, ``random_erasing``, ...) are :class:`viola_rl.modules.PolicyConfig` fields and nothing else:
+they fix the weights' shapes or are recorded with the weights, so the model file's ``policy_config`` is their
+record, and every reader after the build (sampler window, acting history, augmentation, proposal module)
+reads ``agent.policy_config``. ``random_erasing`` is a training augmentation, but the ablation it names is a
+property of the trained policy (results tables read it from the model), so it lives with the network too,
+as what the trainer applies: on for VIOLA and VIOLA-Patch unless switched off, never for BC / BC-RNN
+(:func:`~viola_rl.agents.settings.make_policy_config`). A preset sets them in its ``model`` dict (``get_preset("cpu").model["image_size"]
+== 64``); :meth:`TrainConfig.policy_setting` reads one with PolicyConfig's default. ``TrainConfig`` keeps what
+only a training run has (optimiser, length, checkpoints, crop shift, precision, device, evaluation budget).
+A PolicyConfig name given to :meth:`TrainConfig.replace` / :func:`get_preset` goes into ``model``;
+:meth:`TrainConfig.from_dict` moves the five keys that configs written before this layout held at the top level
+(:data:`MOVED_TO_MODEL`) into ``model``, so old model files and trainer checkpoints load unchanged.
+
 Why the ``cpu`` preset is sized the way it is: ``examples/bc_sorting.py`` (collect demos, propose, train,
 evaluate) must finish in about an hour on a 2-core x86 machine without a GPU.
 
-* ``image_size=64``, ``num_proposals=10``, ``history=5``: the two ResNet-18 trunks dominate a step and scale
-  with pixels; the paper's proposal recall curve is nearly flat after K = 10 while attention grows with
+* ``model``: ``image_size=64``, ``num_proposals=10``, ``history=5``: the two ResNet-18 trunks dominate a step
+  and scale with pixels; the paper's proposal recall curve is nearly flat after K = 10 while attention grows with
   (K + 5) * T tokens; a 5-step window halves the CNN and attention cost per sample and still spans 0.25 s at
   20 Hz. The proposal stage upsamples frames to the RPN's 128 px.
 * ``lr=1e-3`` and ``proprio_norm=True`` (both off in the paper): with a few thousand steps instead of the
@@ -31,13 +45,20 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-__all__ = ["TrainConfig", "PRESETS", "get_preset", "LONG_HORIZON_TASKS"]
+from viola_rl.modules.config import PolicyConfig
+
+__all__ = ["TrainConfig", "PRESETS", "get_preset", "LONG_HORIZON_TASKS", "MOVED_TO_MODEL"]
 
 #: tasks trained with the small gradient-norm clip (0.1) in the paper's configuration.
 LONG_HORIZON_TASKS = ("kitchen",)
 
 Schedule = Literal["cosine", "cosine_restarts", "constant"]
 Precision = Literal["auto", "bf16", "fp16", "fp32"]
+
+#: network settings that were TrainConfig fields too before they had one home (PolicyConfig); a config dict
+#: written then holds them at the top level, and :meth:`TrainConfig.from_dict` moves them into ``model``.
+MOVED_TO_MODEL = ("image_size", "num_proposals", "history", "random_erasing", "channels_last")
+_MODEL_FIELDS = frozenset(f.name for f in dataclasses.fields(PolicyConfig))
 
 
 @dataclass
@@ -46,12 +67,6 @@ class TrainConfig:
 
     policy: Literal["viola", "bc", "bc_rnn", "patch"] = "viola"
     """Which actor to build (`viola_rl.modules` builders)."""
-    image_size: int = 128
-    """Side of the square camera images (both cameras)."""
-    num_proposals: int = 20
-    """K, region proposals per frame."""
-    history: int = 10
-    """Window length T (H + 1 steps) seen by the transformer."""
     num_demos: int | None = None
     """Use the first N training demos of the dataset (None: all)."""
     batch_size: int = 16
@@ -79,32 +94,29 @@ class TrainConfig:
     """Steps between logged scalars."""
     crop_pad: int = 4
     """Replicate-pad then random-crop back (pixels); 0 disables."""
-    random_erasing: bool = True
-    """Random erasing on both images (VIOLA and its variants; off for BC / BC-RNN)."""
     seed: int = 7
     precision: Precision = "auto"
     """"auto": chosen from the hardware (:mod:`viola_rl.hardware`): on CUDA bf16 autocast (fp16 + grad scaler
     where bf16 is unsupported); on CPU no outer autocast, and the CNN trunks run bf16 only where the CPU has
     bf16 kernels (AMX / AVX-512-bf16), else fp32 (``PolicyConfig.cnn_autocast=None``, decided at run time).
     "bf16"/"fp16"/"fp32" force it (the trunks: bf16 / under the step's fp16 autocast / fp32)."""
-    channels_last: bool = True
-    """Store conv weights and images channels-last (the fast convolution layout on CPU, fp32 or bf16)."""
     compile: bool = False
     """Wrap the loss module in torch.compile."""
     device: str = "auto"
     """"auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:1", ..."""
     model: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments for `viola_rl.modules.PolicyConfig` (token size, layers, ...)."""
+    """Keyword arguments for `viola_rl.modules.PolicyConfig`: the network's settings (image size, K, history,
+    token size, layers, random erasing, ...); PolicyConfig's defaults for the rest."""
     eval_horizon: int | None = None
     """Horizon used by the example's evaluation (None: the task's evaluation horizon)."""
     eval_episodes: int = 50
     """Episodes the example evaluates."""
 
     def __post_init__(self) -> None:
+        unknown = sorted(set(self.model) - _MODEL_FIELDS)
+        if unknown:
+            raise TypeError(f"TrainConfig.model has unknown PolicyConfig setting(s) {unknown}")
         checks = {
-            "image_size": self.image_size >= 16,
-            "num_proposals": self.num_proposals >= 1,
-            "history": self.history >= 1,
             "batch_size": self.batch_size >= 1,
             "lr": self.lr > 0,
             "weight_decay": self.weight_decay >= 0,
@@ -144,33 +156,50 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The config ``to_dict`` wrote, or one written when :data:`MOVED_TO_MODEL` were top-level fields too:
+        those go into ``model``, whose own entry wins (as it did when the network was built then)."""
+        data = dict(data)
+        moved = {k: data.pop(k) for k in MOVED_TO_MODEL if k in data}
+        if moved:
+            data["model"] = {**moved, **(data.get("model") or {})}
         return cls(**data)
 
     def replace(self, **overrides: Any) -> TrainConfig:
+        """A copy with ``overrides``; a :class:`~viola_rl.modules.PolicyConfig` name goes into ``model``."""
         valid = {f.name for f in dataclasses.fields(self)}
+        network = {k: overrides.pop(k) for k in list(overrides) if k not in valid and k in _MODEL_FIELDS}
         unknown = sorted(set(overrides) - valid)
         if unknown:
-            raise TypeError(f"unknown training setting(s) {unknown}; valid: {sorted(valid)}")
+            raise TypeError(
+                f"unknown training setting(s) {unknown}; valid: {sorted(valid)} and the PolicyConfig fields"
+            )
+        if network:
+            overrides["model"] = {**overrides.get("model", self.model), **network}
         return dataclasses.replace(self, **overrides)
+
+    def policy_setting(self, name: str) -> Any:
+        """The network setting ``name`` this config builds (its ``model`` entry, else PolicyConfig's default),
+        e.g. the image size to collect demos at. An agent's settings are ``agent.policy_config``, which also
+        holds what the agent was given beside the preset and what the dataset decides."""
+        if name not in _MODEL_FIELDS:
+            raise AttributeError(f"PolicyConfig has no setting {name!r}")
+        if name in self.model:
+            return self.model[name]
+        return next(f.default for f in dataclasses.fields(PolicyConfig) if f.name == name)
 
 
 PRESETS: dict[str, TrainConfig] = {
     # every number from the paper / the authors' configuration (GPU-sized)
     "paper": TrainConfig(
-        image_size=128,
-        num_proposals=20,
-        history=10,
         num_demos=100,
         epochs=50,
         lr_schedule="cosine_restarts",
         checkpoint_every=None,  # every 5 epochs
         eval_episodes=100,
+        model={"image_size": 128, "num_proposals": 20, "history": 10},
     ),
     # sized for a 2-core CPU so examples/bc_sorting.py finishes in 60 minutes (see the module docstring)
     "cpu": TrainConfig(
-        image_size=64,
-        num_proposals=10,
-        history=5,
         num_demos=None,
         lr=1e-3,
         total_steps=4000,
@@ -179,13 +208,10 @@ PRESETS: dict[str, TrainConfig] = {
         lr_schedule="cosine",
         eval_horizon=600,
         eval_episodes=50,
-        model={"proprio_norm": True},
+        model={"image_size": 64, "num_proposals": 10, "history": 5, "proprio_norm": True},
     ),
     # smoke test: the whole pipeline in a few minutes; the success rate means nothing
     "quick": TrainConfig(
-        image_size=32,
-        num_proposals=4,
-        history=3,
         num_demos=2,
         total_steps=6,
         checkpoint_every=3,
@@ -194,7 +220,15 @@ PRESETS: dict[str, TrainConfig] = {
         log_every=1,
         eval_horizon=20,
         eval_episodes=2,
-        model={"num_layers": 1, "mlp_dims": [64, 64], "rnn_hidden": 32, "rnn_layers": 1},
+        model={
+            "image_size": 32,
+            "num_proposals": 4,
+            "history": 3,
+            "num_layers": 1,
+            "mlp_dims": [64, 64],
+            "rnn_hidden": 32,
+            "rnn_layers": 1,
+        },
     ),
 }
 

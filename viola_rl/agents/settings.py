@@ -2,9 +2,11 @@
 
 An agent is built from a preset (:class:`~viola_rl.agents.presets.TrainConfig`, the run) and a
 :class:`~viola_rl.modules.PolicyConfig` (the network). :func:`split_hyperparameters` sorts the constructor's
-``**hyperparameters`` into the two; :func:`make_policy_config` fills the network's settings from the preset,
-the demo file (:func:`~viola_rl.agents.dataset_info.read_dataset_info`) and the env, and refuses a dataset the
-network cannot train on.
+``**hyperparameters`` into the two (each name has one home: a network setting such as ``image_size`` or
+``history`` is a PolicyConfig field, which a preset sets in its ``model`` dict); :func:`make_policy_config`
+fills the network's settings from the preset's ``model`` dict, the demo file
+(:func:`~viola_rl.agents.dataset_info.read_dataset_info`) and the env, and refuses a dataset the network cannot
+train on.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from viola_rl.hardware import cnn_autocast_for
 from viola_rl.modules import PolicyConfig
 
 __all__ = ["make_policy_config", "split_hyperparameters"]
+
+_DEFAULTS = PolicyConfig()
 
 
 def split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -46,22 +50,20 @@ def make_policy_config(
     env: Any = None,
     dataset: Any = None,
 ) -> PolicyConfig:
-    """The network's config: each setting from ``model_hp``, else the preset's ``model`` dict, else the preset's
-    run settings (image size, K, history, ...); action and proprio sizes from the dataset (``info``, empty
-    without one), else the env's action size, else OSC_POSITION's.
+    """The network's config: each setting from ``model_hp``, else the preset's ``model`` dict (image size, K,
+    history, ...), else PolicyConfig's default; action and proprio sizes from the dataset (``info``, empty
+    without one), else the env's action size, else OSC_POSITION's. ``random_erasing`` records what the
+    trainer applies: the setting (default on) for VIOLA and VIOLA-Patch, off for BC / BC-RNN.
 
     Raises ``ValueError`` when the dataset (``dataset`` names it in the message) has another image size, or
     fewer proposals per frame than a VIOLA policy needs."""
     kwargs: dict[str, Any] = {**cfg.model, **model_hp}
-    kwargs.setdefault("image_size", cfg.image_size)
-    kwargs.setdefault("num_proposals", cfg.num_proposals)
-    kwargs.setdefault("history", cfg.history)
     # BC-RNN trains on windows as long as the chunks it acts in (robomimic: seq_length = rnn.horizon); one
     # number, the window length T, unless rnn_horizon is set on purpose
-    kwargs.setdefault("rnn_horizon", cfg.history)
+    kwargs.setdefault("rnn_horizon", kwargs.get("history", _DEFAULTS.history))
     # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
-    kwargs.setdefault("random_erasing", cfg.random_erasing and cfg.policy in ("viola", "patch"))
-    kwargs.setdefault("channels_last", cfg.channels_last)
+    erasing = bool(kwargs.get("random_erasing", _DEFAULTS.random_erasing))
+    kwargs["random_erasing"] = erasing and cfg.policy in ("viola", "patch")
     kwargs.setdefault("cnn_autocast", cnn_autocast_for(cfg.precision))
     for key in ("action_dim", "joint_dim", "gripper_dim"):
         if key in info:
@@ -70,15 +72,17 @@ def make_policy_config(
         kwargs["action_dim"] = int(getattr(env, "task_env", env).action_dim)
     if "action_dim" not in kwargs:
         kwargs["action_dim"] = 4  # OSC_POSITION, the authors' controller
-    if info and info["image_size"] != kwargs["image_size"]:
+    size = kwargs.setdefault("image_size", _DEFAULTS.image_size)
+    k = kwargs.setdefault("num_proposals", _DEFAULTS.num_proposals)
+    if info and info["image_size"] != size:
         raise ValueError(
             f"dataset {dataset} has {info['image_size']} px images but image_size="
-            f"{kwargs['image_size']}; collect at that size or pass image_size={info['image_size']}"
+            f"{size}; collect at that size or pass image_size={info['image_size']}"
         )
     k_data = info.get("num_proposals")
-    if cfg.policy == "viola" and info and (k_data is None or k_data < kwargs["num_proposals"]):
+    if cfg.policy == "viola" and info and (k_data is None or k_data < k):
         raise ValueError(
             f"dataset {dataset} has {k_data} proposals per frame, the policy needs "
-            f"{kwargs['num_proposals']}; run `viola-rl propose` on it or lower num_proposals"
+            f"{k}; run `viola-rl propose` on it or lower num_proposals"
         )
     return PolicyConfig(**kwargs)

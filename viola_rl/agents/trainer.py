@@ -66,6 +66,8 @@ class Trainer:
         config: the run's settings.
         steps_per_epoch: optimiser steps that make one pass over the dataset's windows.
         augment: applied to each training batch on the device (not to the checkpoint-selection batches).
+        channels_last: store the loss module's conv weights channels-last (the fast convolution layout on CPU;
+            :func:`~viola_rl.agents.training.make_trainer` passes the policy config's ``channels_last``).
         logger: a ``torchrl.record.loggers`` logger, or None.
         checkpoint_dir: where ``last.pt`` / ``best.pt`` go; None keeps everything in memory.
         extra: plain data stored in every checkpoint (e.g. the model config for rebuilding).
@@ -86,6 +88,7 @@ class Trainer:
         *,
         steps_per_epoch: int,
         augment: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        channels_last: bool = True,
         logger: Any = None,
         checkpoint_dir: str | os.PathLike | None = None,
         extra: dict[str, Any] | None = None,
@@ -98,7 +101,7 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.policy = policy
         self.loss_module = loss_module.to(self.device)
-        if config.channels_last:
+        if channels_last:
             self.loss_module.to(memory_format=torch.channels_last)
         self.sample = sample
         self.augment = augment

@@ -69,7 +69,8 @@ def make_trainer(
 ) -> Trainer:
     """The behaviour-cloning :class:`Trainer` of ``policy`` on the windows ``data`` (``heldout`` measured).
 
-    Batches are augmented by the preset's shift (and random erasing where ``policy_config`` records it);
+    Batches are augmented by the preset's shift (and random erasing where ``policy_config`` records it); the
+    loss module is stored channels-last where ``policy_config`` says so;
     checkpoints carry the policy config and task, so a snapshot can be loaded into a matching agent."""
     from viola_rl.data.augment import make_augmentation
     from viola_rl.objectives import ViolaBCLoss
@@ -85,7 +86,9 @@ def make_trainer(
         return top_k(data.sample())
 
     augment = make_augmentation(
-        shift=config.crop_pad, random_erasing=policy_config.random_erasing, image_size=config.image_size
+        shift=config.crop_pad,
+        random_erasing=policy_config.random_erasing,
+        image_size=policy_config.image_size,
     )
     augment.train()
     return Trainer(
@@ -95,6 +98,7 @@ def make_trainer(
         config,
         steps_per_epoch=max(1, len(data) // config.batch_size),
         augment=augment,
+        channels_last=policy_config.channels_last,
         logger=logger,
         checkpoint_dir=checkpoint_dir,
         extra={"policy_config": policy_config_dict(policy_config), "task": task},

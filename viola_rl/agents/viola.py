@@ -81,8 +81,8 @@ class VIOLA:
             them; default: the shipped sim-pretrained RPN weights the training demos were proposed with (the
             dataset's ``proposal_source``, kept in the checkpoint), loaded on first need.
         logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or None; logs go to ``log_dir/exp_name``.
-        **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``image_size``, ...) or
-            :class:`viola_rl.modules.PolicyConfig` field (``num_layers``, ``embed_dim``, ...).
+        **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``batch_size``, ...) or
+            :class:`viola_rl.modules.PolicyConfig` field (``image_size``, ``history``, ``num_layers``, ...).
     """
 
     def __init__(
@@ -152,7 +152,7 @@ class VIOLA:
         """Steps per training window: T (``history``), or the BC-RNN's ``rnn_horizon`` (its acting chunks)."""
         if self.config.policy == "bc_rnn":
             return int(self.policy_config.rnn_horizon)
-        return int(self.config.history)
+        return int(self.policy_config.history)
 
     def _sequence_data(self, names: Sequence[str]):
         return demo_windows(
@@ -293,7 +293,7 @@ class VIOLA:
         if self.rnn is not None:
             emb, st = step_rnn(self.rnn, self.policy_config.rnn_horizon, td, st, starts)
         elif self.encoder is not None:
-            emb, st = step_window(self.encoder, self.config.history, td, st, starts)
+            emb, st = step_window(self.encoder, self.policy_config.history, td, st, starts)
         else:  # BC: the current frame only
             emb, st = step_frame(self.bc_net, td)
         dist = GMM(*self.head(emb))

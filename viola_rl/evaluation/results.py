@@ -74,8 +74,8 @@ def model_record(agent: Any, model_path: str | os.PathLike | None = None, method
     train_config = base.config.to_dict()
     policy = train_config["policy"]
     ablation = {k: bool(policy_config[k]) for k in ABLATION_FLAGS}
-    # the trainer erases only for VIOLA and VIOLA-Patch, whatever the (recorded-only) config flag says
-    ablation["random_erasing"] = bool(train_config.get("random_erasing", True)) and policy in ERASING_POLICIES
+    # the trainer erases only for VIOLA and VIOLA-Patch, whatever a (hand-made) config flag says
+    ablation["random_erasing"] = bool(policy_config["random_erasing"]) and policy in ERASING_POLICIES
     if model_path is not None:
         model_id = _file_sha256(model_path)
     else:  # an unsaved agent, or a fine-tuner (its checkpoint is a folder): hash the weights it acts with

@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 
-from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
+from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder, missing_proposals
 from viola_rl.modules.gmm import GMM, GMMHead
 
 __all__ = [
@@ -280,7 +280,8 @@ class IBRLPolicy(TensorDictModuleBase):
       the acting policy of the filtered-BC baseline.
     - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
 
-    ``proposal_module`` (``agentview_image`` -> ``proposals``) runs when the observations lack proposals.
+    A VIOLA encoder reads ``proposals`` from the observations (the collector envs carry a
+    :class:`~viola_rl.proposals.transform.ProposalTransform`); without them the policy raises ``KeyError``.
     Writes ``action``, ``("viola", "embedding")``, ``("viola", "frame_tokens")`` and ``chose_bc`` (bool (1,)).
     The encoder, BC head and actor are the SAME module objects as the agent's (not copies).
     """
@@ -296,7 +297,6 @@ class IBRLPolicy(TensorDictModuleBase):
         sigma: float = 0.1,
         mode: ActMode = "ibrl",
         explore: bool = True,
-        proposal_module: nn.Module | None = None,
         il_sample: bool = False,
         il_samples: int = 1,
         rl_proposal: bool = True,
@@ -313,7 +313,6 @@ class IBRLPolicy(TensorDictModuleBase):
         self.encoder, self.bc_head, self.rl_actor, self.selector = encoder, bc_head, rl_actor, selector
         self.history, self.sigma, self.mode, self.explore = history, sigma, mode, explore
         self.il_sample = il_sample
-        self.proposal_module = proposal_module
         self.in_keys = list(encoder.in_keys) + ["is_init"]
         self.out_keys = ["action", EMBEDDING_KEY, FRAME_TOKENS_KEY, "chose_bc"]
         self._window: torch.Tensor | None = None
@@ -364,10 +363,7 @@ class IBRLPolicy(TensorDictModuleBase):
         if td.batch_dims != 1:
             raise ValueError(f"IBRLPolicy expects batch [] or [B], got {tuple(td.batch_size)}")
         if self.encoder.uses_proposals and "proposals" not in td.keys():
-            if self.proposal_module is None:
-                raise KeyError("IBRLPolicy: observations lack `proposals` and no proposal_module was given")
-            td = td.clone(False)
-            td.set("proposals", self.proposal_module(td.select("agentview_image")).get("proposals"))
+            raise KeyError(missing_proposals("IBRLPolicy", td))
         tokens = self.encoder.encode_frames(td)  # (B, N, D)
         is_init = td.get("is_init", None)
         if is_init is None:

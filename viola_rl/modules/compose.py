@@ -17,7 +17,9 @@ Contract of :class:`EncoderEmbedding` (the module other agents put in front of t
   ``robot0_eye_in_hand_image`` (*B, T, 3, H, W) uint8, ``robot0_joint_pos`` (*B, T, 7) and
   ``robot0_gripper_qpos`` (*B, T, 2) float: the last ``T`` steps, oldest first, as
   :func:`history_transform` stacks them (a key without the ``T`` dimension is taken as a window of one step).
-  Optionally ``proposals`` (*B, T, K, 4) XYXY pixels; without them the proposal source runs on the frames.
+  ``proposals`` (*B, T, K, 4) XYXY pixels for a VIOLA encoder (a Patch encoder reads none): the env computes
+  them, e.g. ``history_transform(..., proposal_module=default_proposal_module(...), num_proposals=K)``;
+  without them the embedding raises ``KeyError``.
   Optionally ``step_count`` (*B, 1) (TorchRL's ``StepCounter``): the window's first ``T - min(step_count + 1,
   T)`` steps are padding of a young episode (copies of its first frame) and are masked out, exactly as VIOLA
   trains and acts.
@@ -48,7 +50,7 @@ from torchrl.envs import CatFrames, Compose, InitTracker, StepCounter, Unsqueeze
 
 from viola_rl.hardware import saved_policy_config
 from viola_rl.keys import IMAGE_KEYS, OBS_KEYS, PROPOSALS, PROPRIO_KEYS
-from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder
+from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder, missing_proposals
 from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
 from viola_rl.modules.saved import read_model_file
 from viola_rl.proposals.transform import ProposalTransform
@@ -73,14 +75,14 @@ STEP_COUNT_KEY = "step_count"
 def load_encoder(
     checkpoint_path: str | os.PathLike,
     *,
-    proposal_module: nn.Module | None = None,
     device: str | torch.device = "cpu",
 ) -> ObjectCentricEncoder:
     """The object-centric encoder of a saved VIOLA (or VIOLA-Patch) policy, with its trained weights.
 
     ``checkpoint_path``: a :meth:`viola_rl.VIOLA.save` file, or an ``OnlineFinetuner.save()`` directory (its
     ``bc.pt`` gives the architecture, its ``online.pt`` the possibly fine-tuned encoder weights).
-    ``proposal_module`` (``agentview_image`` -> ``proposals``) becomes the encoder's own proposal source.
+    The encoder reads ``proposals`` from its input; :func:`default_proposal_module` with the same
+    checkpoint gives the module that proposes them, for :func:`history_transform` on the env.
     Its :class:`~viola_rl.modules.PolicyConfig` is ``encoder.net.config``. The encoder comes back in eval mode
     and trainable; freeze it with :class:`EncoderEmbedding` (``frozen=True``) or
     ``encoder.requires_grad_(False).eval()``.
@@ -103,7 +105,7 @@ def load_encoder(
             f"{path} holds a {kind!r} policy, which has no object-centric encoder; use a 'viola' or 'patch' one"
         )
     config = PolicyConfig(**saved_policy_config(data))
-    actor = make_viola_actor(config, proposal_module) if kind == "viola" else make_patch_actor(config)
+    actor = make_viola_actor(config) if kind == "viola" else make_patch_actor(config)
     actor.load_state_dict(data["policy"])
     encoder = find_module(actor, ObjectCentricEncoder)
     if online is not None and online.exists():
@@ -176,8 +178,6 @@ class EncoderEmbedding(TensorDictModuleBase):
 
     Args:
         encoder: an :class:`ObjectCentricEncoder` (shared, not copied; e.g. from :func:`load_encoder`).
-        proposal_module: ``agentview_image`` (N, 3, H, W) -> ``proposals`` (N, K, 4), run on the frames when the
-            input has no ``proposals``; default: the encoder's own ``proposal_module``.
         frozen: freeze the encoder (no gradients, eval mode, no autograd graph); see the module docstring.
         out_key: where the embedding goes.
     """
@@ -186,7 +186,6 @@ class EncoderEmbedding(TensorDictModuleBase):
         self,
         encoder: ObjectCentricEncoder,
         *,
-        proposal_module: nn.Module | None = None,
         frozen: bool = True,
         out_key: str | tuple[str, ...] = EMBEDDING_KEY,
     ) -> None:
@@ -194,7 +193,6 @@ class EncoderEmbedding(TensorDictModuleBase):
         if not isinstance(encoder, ObjectCentricEncoder):
             raise TypeError(f"EncoderEmbedding needs an ObjectCentricEncoder, got {type(encoder).__name__}")
         self.encoder = encoder
-        self.proposal_module = proposal_module if proposal_module is not None else encoder.proposal_module
         self.frozen = frozen
         self.in_keys = list(encoder.in_keys) + [STEP_COUNT_KEY]
         self.out_keys = [out_key]
@@ -223,25 +221,14 @@ class EncoderEmbedding(TensorDictModuleBase):
         for key in keys:
             if key not in td.keys():
                 if key == PROPOSALS_KEY:
-                    continue
+                    how = "ProposalTransform (history_transform(..., proposal_module=..., num_proposals=K))"
+                    raise KeyError(missing_proposals("EncoderEmbedding", td, how))
                 raise KeyError(f"EncoderEmbedding needs {key!r}; the input has {sorted(map(str, td.keys()))}")
             x = td.get(key)
             x = x if stacked else x.unsqueeze(td.batch_dims)
             out[key] = x.reshape(n, *x.shape[td.batch_dims :])
         t = out[IMAGE_KEYS[0]].shape[1]
-        window = TensorDict(out, batch_size=[n, t], device=img.device)
-        if self.encoder.uses_proposals and PROPOSALS_KEY not in window.keys():
-            if self.proposal_module is None:
-                raise KeyError(
-                    "the observations have no `proposals` and there is no proposal source: pass "
-                    "EncoderEmbedding(..., proposal_module=default_proposal_module(image_size, K)) or add "
-                    "proposals to the env"
-                )
-            with torch.no_grad():
-                frames = window.select(IMAGE_KEYS[0]).reshape(-1)
-                boxes = self.proposal_module(frames).get(PROPOSALS_KEY)
-            window.set(PROPOSALS_KEY, boxes.reshape(n, t, *boxes.shape[1:]))
-        return window
+        return TensorDict(out, batch_size=[n, t], device=img.device)
 
     def _mask(self, td: TensorDictBase, n: int, t: int, device: torch.device) -> torch.Tensor | None:
         count = td.get(STEP_COUNT_KEY, None)

@@ -1,5 +1,7 @@
 """``PolicyConfig``: the sizes and switches of every policy (VIOLA, VIOLA-Patch, BC, BC-RNN) and of the
 object-centric encoder. Plain values only, so a checkpoint stores it as a dict (``dataclasses.asdict``).
+It is the one home of the network's settings (image size, K, history, ...): a training preset
+(``viola_rl.agents.presets``) sets them in its ``model`` dict.
 
 It has a module of its own so that the encoder and the policy builders both import it, and neither imports
 the other's module for it.
@@ -44,6 +46,7 @@ class PolicyConfig:
     min_std: float = 1e-4
     roi_impl: Literal["grid_sample", "torchvision"] = "grid_sample"
     channels_last: bool = True
+    """Store conv weights and images channels-last (the fast convolution layout on CPU, fp32 or bf16)."""
     cnn_autocast: bool | None = None
     """Precision of the CNN trunks. None (default): decided at run time from the hardware of the device the
     trunks run on (:func:`viola_rl.hardware.autocast_dtype`: bf16 on CPUs with AMX / AVX-512-bf16 and on
@@ -55,7 +58,8 @@ class PolicyConfig:
     region_visual: bool = True
     region_position: bool = True
     random_erasing: bool = True
-    """Recorded only: the trainer applies random erasing."""
+    """Random erasing on both images in training: the trainer applies what this records (an agent's
+    config has it off for BC / BC-RNN, as the paper trained them; :func:`viola_rl.agents.settings.make_policy_config`)."""
     proprio_norm: bool = False
     """Standardise joint/gripper positions with the training demos' statistics (:class:`ProprioNorm`);
     the paper did not normalise observations."""

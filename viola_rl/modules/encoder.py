@@ -27,6 +27,7 @@ __all__ = [
     "ImageProprioNet",
     "ProprioNorm",
     "grid_boxes",
+    "missing_proposals",
     "set_cnn_autocast",
     "OBS_KEYS",
 ]
@@ -34,6 +35,18 @@ __all__ = [
 AGENTVIEW, EYE, JOINT, GRIPPER = OBS_KEYS
 TOKENS_KEY = ("viola", "tokens")
 EMBEDDING_KEY = ("viola", "embedding")
+
+
+def missing_proposals(
+    who: str, td: TensorDictBase, how: str = "ProposalTransform(agent.get_proposal_module(), K)"
+) -> str:
+    """The message of the ``KeyError`` a VIOLA network raises when its input has no ``proposals``: networks
+    never propose boxes themselves, the env does (``how``: the transform to add)."""
+    return (
+        f"{who}: the input has no `proposals` (..., K, 4), which a VIOLA policy reads: add a "
+        f"viola_rl.envs.{how} to the env (or pass `proposals` with the observations); the input has "
+        f"{sorted(map(str, td.keys()))}"
+    )
 
 
 def grid_boxes(image_size: int, grid: int) -> torch.Tensor:
@@ -232,7 +245,10 @@ class ViolaEncoderNet(nn.Module):
         if self.fixed_boxes is not None:
             return self.fixed_boxes.expand(n, -1, -1)
         if proposals is None:
-            raise KeyError("the encoder needs `proposals` (..., K, 4): add them or give a proposal_module")
+            raise KeyError(
+                "the encoder needs `proposals` (..., K, 4): add a viola_rl.envs.ProposalTransform to the env "
+                "(or pass `proposals` with the observations)"
+            )
         if proposals.shape != (*lead, self.num_boxes, 4):
             raise ValueError(
                 f"proposals must be {(*lead, self.num_boxes, 4)} (K = PolicyConfig.num_proposals = "
@@ -275,8 +291,9 @@ class ObjectCentricEncoder(TensorDictModuleBase):
 
     Closed loop: ``encode_frames(obs_td)`` runs the CNNs on new frames only (any batch dims) and returns
     their tokens; keep the last ``history`` of them and call ``aggregate(tokens_window (B, T, N, D), mask)``
-    for the embedding of the newest step (B, D). ``proposal_module`` (a TensorDictModule reading
-    ``agentview_image`` and writing ``proposals``) is run when ``proposals`` is missing.
+    for the embedding of the newest step (B, D). The encoder never proposes boxes itself: ``proposals`` comes
+    with the observations (a :class:`~viola_rl.proposals.transform.ProposalTransform` on the env, or the
+    dataset's ``obs/proposals``); without it a VIOLA encoder raises ``KeyError``.
     ``image_size`` sets the ResNet map (image_size / 8) and so the ROI scale (1/8).
     To freeze it: ``encoder.requires_grad_(False).eval()``.
 
@@ -288,12 +305,11 @@ class ObjectCentricEncoder(TensorDictModuleBase):
     def __init__(
         self,
         config: PolicyConfig,
-        proposal_module: TensorDictModuleBase | None = None,
+        *,
         fixed_boxes: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.net = ViolaEncoderNet(config, fixed_boxes=fixed_boxes)
-        self.proposal_module = proposal_module
         self.uses_proposals = fixed_boxes is None and self.net.has_regions
         self.in_keys = list(OBS_KEYS) + ([PROPOSALS] if self.uses_proposals else [])
         self.out_keys = [TOKENS_KEY, EMBEDDING_KEY]
@@ -301,11 +317,9 @@ class ObjectCentricEncoder(TensorDictModuleBase):
     def _proposals(self, td: TensorDictBase) -> torch.Tensor | None:
         if not self.uses_proposals:
             return None
-        if PROPOSALS not in td.keys() and self.proposal_module is not None:
-            flat = td.select(AGENTVIEW).reshape(-1)
-            props = self.proposal_module(flat).get(PROPOSALS)
-            return props.reshape(*td.batch_size, *props.shape[1:])
-        return td.get(PROPOSALS, None)
+        if PROPOSALS not in td.keys():
+            raise KeyError(missing_proposals("ObjectCentricEncoder", td))
+        return td.get(PROPOSALS)
 
     def encode_frames(self, obs_td: TensorDictBase) -> torch.Tensor:
         """Tokens (*batch, N_tok, D) of the frames in ``obs_td`` (no temporal code)."""

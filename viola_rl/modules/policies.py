@@ -55,14 +55,11 @@ def _gmm_actor(
     )
 
 
-def make_viola_actor(
-    config: PolicyConfig, proposal_module: TensorDictModuleBase | None = None
-) -> ProbabilisticActor:
+def make_viola_actor(config: PolicyConfig) -> ProbabilisticActor:
     """VIOLA: :class:`ObjectCentricEncoder` -> MLP(1024, 1024) -> 5-mode GMM. Samples by default (as the
-    authors did); use ``set_interaction_type("deterministic")`` for the most probable mode's mean."""
-    return _gmm_actor(
-        ObjectCentricEncoder(config, proposal_module), config.embed_dim, config, config.mlp_dims
-    )
+    authors did); use ``set_interaction_type("deterministic")`` for the most probable mode's mean. Reads
+    ``proposals`` from its input (a :class:`~viola_rl.proposals.transform.ProposalTransform` on the env)."""
+    return _gmm_actor(ObjectCentricEncoder(config), config.embed_dim, config, config.mlp_dims)
 
 
 def make_patch_actor(config: PolicyConfig) -> ProbabilisticActor:

@@ -22,8 +22,9 @@ buffers), ``common.py`` (collector envs, :func:`episode_transitions`, the featur
 finetune``).
 
 Data: TorchRL collectors (``Collector``, or ``MultiSyncCollector`` with ``num_workers > 1``) over
-``viola_rl.envs.make_env`` + ``InitTracker``; complete episodes are turned into n-step transitions (own code,
-see :func:`episode_transitions`) and written to an ``OfflineToOnlineReplayBuffer`` whose offline part holds
+``viola_rl.envs.make_env`` + ``InitTracker`` (+ a ``ProposalTransform`` with the BC agent's own proposal
+module for a VIOLA policy, which reads ``proposals`` from the TensorDict); complete episodes are turned into
+n-step transitions (own code, see :func:`episode_transitions`) and written to an ``OfflineToOnlineReplayBuffer`` whose offline part holds
 the demonstrations. The filtered-BC baseline clones demos + successful online episodes with the same
 acting budget and update-to-data ratio.
 """

@@ -111,7 +111,7 @@ class OnlineFinetuner(abc.ABC):
         self.frames, self.updates, self.episodes = 0, 0, 0
         self._update_debt = 0.0
         self.curve: dict[str, list[float]] = {"frames": [], "success": [], "episode_length": []}
-        self.data = OnlineReplay(cfg, self.encoder, self.history, lambda: self.proposal_module)
+        self.data = OnlineReplay(cfg, self.encoder, self.history)
         self._demos_loaded = False
         self.pretrain_metrics: dict[str, float] | None = None
         """Set by :meth:`warm_start` (None until it ran); saved in the checkpoint, so it runs once."""
@@ -175,7 +175,7 @@ class OnlineFinetuner(abc.ABC):
         # mode "bc" reads neither an RL actor nor a selector, and a BC method builds neither
         return IBRLPolicy(
             self.encoder, self.bc_head, None, None, history=self.history, sigma=self.config.sigma, mode="bc",
-            explore=explore, proposal_module=self.proposal_module, il_sample=self.config.il_proposal == "sample",
+            explore=explore, il_sample=self.config.il_proposal == "sample",
         )  # fmt: skip
 
     # -------------------------------------------------------------- properties
@@ -196,6 +196,8 @@ class OnlineFinetuner(abc.ABC):
 
     @property
     def proposal_module(self) -> nn.Module | None:
+        """The module the collector envs propose boxes with (their :class:`~viola_rl.envs.ProposalTransform`;
+        None when the policy reads no proposals)."""
         if not self.encoder.uses_proposals:
             return None
         if self._proposal_module is None:
@@ -298,10 +300,13 @@ class OnlineFinetuner(abc.ABC):
     # -------------------------------------------------------------- collection
     def _make_collector(self, policy: IBRLPolicy, total_frames: int):
         # roll out in envs of the quality the BC policy's demos were rendered in (unknown: the default)
-        cfg = self.config
+        # a VIOLA policy reads `proposals`: every env proposes them with the BC agent's own module
+        cfg, module = self.config, self.proposal_module
+        proposals = None if module is None else (module, int(self.policy_config.num_proposals))
         return make_collector(
             policy, total_frames, self.task, cfg, self.policy_config.image_size,
             seed=cfg.seed + 1000 * self.episodes, render_quality=self.render_quality or "fast",
+            proposals=proposals,
         )  # fmt: skip
 
     def learn(

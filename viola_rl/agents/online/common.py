@@ -15,6 +15,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from viola_rl.agents.online.config import OnlineConfig
@@ -29,6 +30,22 @@ WINDOW_KEY, WINDOW_MASK_KEY = ("viola", "window"), ("viola", "window_mask")
 #: the proprioception the collector envs give the policy (the BC policies read these two)
 
 
+class _OnModuleDevice(nn.Module):
+    """Runs a proposal module on its own device (a GPU agent's RPN) for an env whose frames are on the CPU, and
+    brings its outputs back to the frames' device."""
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        param = next(self.module.parameters(), None)
+        frames = next(iter(tensordict.values())).device
+        if param is None or param.device == frames:
+            return self.module(tensordict)
+        return self.module(tensordict.to(param.device)).to(frames)
+
+
 def make_collector_env(
     task: str,
     variant: str,
@@ -37,20 +54,30 @@ def make_collector_env(
     seed: int,
     proprio_keys: Sequence[str],
     render_quality: str = "fast",
+    proposal_module: nn.Module | None = None,
+    num_proposals: int | None = None,
 ):
     """``make_env`` + ``InitTracker`` (writes ``is_init``, which resets the policy's token history), with the
     evaluation protocol's warm-up after every reset (5 zero-motion steps, gripper open, as the demos and the
-    evaluation start). Module-level so ``functools.partial``
-    of it pickles into collector workers."""
-    from torchrl.envs import InitTracker, TransformedEnv
+    evaluation start). With ``proposal_module`` (and ``num_proposals``, its K) a
+    :class:`~viola_rl.proposals.transform.ProposalTransform` adds ``proposals`` to every observation, so a
+    VIOLA policy reads them like any other key (in a worker process: proposed there, next to the simulator).
+    Module-level so ``functools.partial`` of it (module included) pickles into collector workers, as
+    :func:`viola_rl.evaluation.parallel.worker_env_fn` does for the evaluation's workers."""
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-    from viola_rl.envs import make_env
+    from viola_rl.envs import ProposalTransform, make_env
     from viola_rl.evaluation.engine import WARMUP_STEPS
 
     kwargs = {} if horizon is None else {"horizon": horizon}
     env = make_env(task, variant, image_size=image_size, proprio_keys=proprio_keys, seed=seed,
                    warmup_steps=WARMUP_STEPS, render_quality=render_quality, **kwargs)  # fmt: skip
-    return TransformedEnv(env, InitTracker())
+    if proposal_module is None:
+        return TransformedEnv(env, InitTracker())
+    if num_proposals is None:
+        raise ValueError("make_collector_env: proposal_module needs num_proposals (K)")
+    proposals = ProposalTransform(_OnModuleDevice(proposal_module), int(num_proposals))
+    return TransformedEnv(env, Compose(proposals, InitTracker()))
 
 
 def make_collector(
@@ -62,15 +89,19 @@ def make_collector(
     *,
     seed: int,
     render_quality: str = "fast",
+    proposals: tuple[nn.Module, int] | None = None,
 ):
     """A TorchRL collector of ``config.num_workers`` envs of :func:`make_collector_env` (worker ``w`` seeded
-    ``seed + w``): the in-process ``Collector`` for one worker, else a ``MultiSyncCollector``."""
+    ``seed + w``): the in-process ``Collector`` for one worker, else a ``MultiSyncCollector``. ``proposals``
+    (the policy's proposal module, K): every env proposes the boxes of its frames (the policy reads
+    ``proposals``); None for a policy that reads none."""
     from torchrl.collectors import Collector, MultiSyncCollector
 
     cfg = config
+    module, k = proposals if proposals is not None else (None, None)
     fns = [
         functools.partial(make_collector_env, task, cfg.variant, image_size, cfg.horizon, seed + w,
-                          PROPRIO_KEYS, render_quality)
+                          PROPRIO_KEYS, render_quality, module, k)
         for w in range(cfg.num_workers)
     ]  # fmt: skip
     if cfg.num_workers == 1:

@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torch import nn
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
 
 from viola_rl.agents.online.common import episode_transitions
@@ -38,8 +36,10 @@ class OnlineReplay:
         encoder: the BC policy's encoder: its CNNs give each frame's tokens, and with the frozen encoder its
             temporal transformer gives the stored embeddings.
         history: the policy's window of steps.
-        proposal_module: returns the module that adds ``proposals`` to observations that lack them (None for
-            encoders without proposals); called only when needed.
+
+    The frames of a VIOLA policy carry ``proposals``: the demos' from the HDF5 (``obs/proposals``), the online
+    episodes' from the collector envs' :class:`~viola_rl.envs.ProposalTransform` (the final next observation's
+    included), so both buffers hold the same keys, made by the same proposal weights.
     """
 
     def __init__(
@@ -47,14 +47,12 @@ class OnlineReplay:
         config: OnlineConfig,
         encoder: ObjectCentricEncoder,
         history: int,
-        proposal_module: Callable[[], nn.Module | None],
     ) -> None:
         self.config, self.encoder, self.history = config, encoder, history
         self.store = "tokens" if config.finetune_encoder else "embedding"
         # the Monte-Carlo return: AWR's target and Cal-QL's floor (this rule also wrote the format-1 buffers,
         # so a resumed run's new transitions have the keys of the stored ones)
         self.mc_return = (config.cql_alpha > 0 and config.cql_calibrated) or config.method == "awr"
-        self._proposal_module = proposal_module
         self.reset()
 
     def reset(self, demo_capacity: int = 1) -> None:
@@ -80,10 +78,7 @@ class OnlineReplay:
 
     @torch.no_grad()
     def frame_tokens(self, obs: TensorDictBase) -> torch.Tensor:
-        """(L, N_tok, D) per-frame tokens of L observations (proposals added where they lack them)."""
-        if self.encoder.uses_proposals and "proposals" not in obs.keys():
-            obs = obs.clone(False)
-            obs.set("proposals", self._proposal_module()(obs.select("agentview_image")).get("proposals"))
+        """(L, N_tok, D) per-frame tokens of L observations (with ``proposals`` for a VIOLA encoder)."""
         return torch.cat([self.encoder.encode_frames(obs[i : i + 64]) for i in range(0, obs.shape[0], 64)])
 
     def transitions(self, tokens, actions, rewards, terminated: bool) -> TensorDict:  # noqa: ANN001
@@ -141,7 +136,7 @@ class OnlineReplay:
         """Split a collector batch into per-trajectory pieces (unfinished ones wait in ``pending``) and add the
         finished episodes; returns the rows read and each finished episode's (length, success)."""
         keep = ["action", FRAME_TOKENS_KEY, ("collector", "traj_ids"), ("next", "reward"), ("next", "done"),
-                ("next", "terminated"), *[("next", k) for k in self.encoder.in_keys if k != "proposals"]]  # fmt: skip
+                ("next", "terminated"), *[("next", k) for k in self.encoder.in_keys]]  # fmt: skip
         rows = batch.select(*keep, strict=False).reshape(-1)
         ids = rows.get(("collector", "traj_ids")).reshape(-1)
         done = rows.get(("next", "done")).reshape(-1)

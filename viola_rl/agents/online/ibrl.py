@@ -92,7 +92,7 @@ class IBRLFinetuner(OnlineFinetuner):
         mode = "rl" if self.config.bootstrap == "td3" else "ibrl"
         return IBRLPolicy(
             self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
-            sigma=self.config.sigma, mode=mode, explore=explore, proposal_module=self.proposal_module,
+            sigma=self.config.sigma, mode=mode, explore=explore,
             il_sample=self.config.il_proposal == "sample", il_samples=self._il_samples,
             rl_proposal=self.config.rl_proposal or mode != "ibrl",
         )  # fmt: skip
