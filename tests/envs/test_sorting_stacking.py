@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import viola_envs
+from tests.envs.scene_edit import teleport
 from viola_envs.base import TABLE_OFFSET
 from viola_envs.objects import BOX_A_HALF, BOX_B_HALF
 
@@ -21,14 +22,6 @@ def yaw_of(quat: np.ndarray) -> float:
 
 def in_regions(xy: np.ndarray, regions) -> bool:
     return any(r[0] <= xy[0] <= r[1] and r[2] <= xy[1] <= r[3] for r in regions)
-
-
-def teleport(env, name: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
-    sim = env.env.sim
-    joint = env.env.objects[name].joints[0]
-    sim.data.set_joint_qpos(joint, np.concatenate([pos, quat]))
-    sim.data.set_joint_qvel(joint, np.zeros(6))
-    sim.forward()
 
 
 @pytest.fixture(scope="module")

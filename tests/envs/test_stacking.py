@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import viola_envs
+from tests.envs.scene_edit import teleport
 from viola_envs.experts import CLOSED, OPEN, Waypoint, WaypointFollower
 from viola_envs.stacking import PAIRS, TARGET_REGION_CENTER, TARGET_REGION_SIZE
 
@@ -17,14 +18,6 @@ def env():
     e = viola_envs.make_task("stacking", camera_obs=False)
     yield e
     e.close()
-
-
-def teleport(env, name: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
-    sim = env.env.sim
-    joint = env.env.objects[name].joints[0]
-    sim.data.set_joint_qpos(joint, np.concatenate([pos, quat]))
-    sim.data.set_joint_qvel(joint, np.zeros(6))
-    sim.forward()
 
 
 def half_z(env, name: str) -> float:
