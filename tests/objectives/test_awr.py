@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from viola_rl.agents.online import _head_actor
+from viola_rl.agents.online.common import _head_actor
 from viola_rl.modules.actor_critic import make_value_net
 from viola_rl.modules.encoder import EMBEDDING_KEY
 from viola_rl.modules.gmm import GMM, GMMHead

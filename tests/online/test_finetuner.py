@@ -194,7 +194,7 @@ def test_viola_finetuner_collects_with_proposals_from_the_env(viola_demos):
     collector = ft._make_collector(policy, 16)
     try:
         (transform,) = [t for t in collector.env.transform if isinstance(t, ProposalTransform)]
-        assert transform.proposal_module.module is bc.get_proposal_module() and transform.k == 4
+        assert transform.proposal_module is bc.get_proposal_module() and transform.k == 4
         batch = next(iter(collector)).reshape(-1)
     finally:
         collector.shutdown()

@@ -27,12 +27,10 @@ def load_agent_for_eval(
     if task is None:
         raise SystemExit(f"{model} does not record its task; pass --task")
     if rpn is not None:
-        from viola_rl.proposals.base import ProposalModule
-        from viola_rl.proposals.rpn import pretrained_proposals
+        from viola_rl.proposals.rpn import rpn_proposal_module
 
         cfg = agent.policy_config
-        agent.proposal_module = ProposalModule(pretrained_proposals(cfg.image_size, cfg.num_proposals, rpn))
-        agent.proposal_module.to(agent.device)
+        agent.proposal_module = rpn_proposal_module(rpn, cfg.image_size, cfg.num_proposals, agent.device)
     return agent, task
 
 

@@ -330,5 +330,12 @@ def proposal_module_for(
     ``image_size`` px frames, as a TensorDict module (``agentview_image`` -> ``proposals``, ``proposal_scores``).
     The one resolver from a saved policy to its proposals: the agent, the encoder's composition and the
     evaluation all come here."""
-    weights = weights_for_source(source)
+    return rpn_proposal_module(weights_for_source(source), image_size, k, device)
+
+
+def rpn_proposal_module(
+    weights: str | Path | None, image_size: int, k: int, device: str | torch.device = "cpu"
+) -> ProposalModule:
+    """The sim RPN of ``weights`` (None: the shipped default) as a TensorDict module for ``k`` boxes on
+    ``image_size`` px frames (upsampled for the RPN below its training size)."""
     return ProposalModule(pretrained_proposals(image_size, k, weights)).to(device)

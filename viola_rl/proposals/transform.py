@@ -29,7 +29,8 @@ class ProposalTransform(Transform):
 
     Args:
         proposal_module: a TensorDict module reading ``image_key`` of (N, 3, H, W) frames and writing
-            ``boxes_key`` (N, K, 4) (and ``scores_key`` (N, K)); put in eval mode, run without gradients.
+            ``boxes_key`` (N, K, 4) (and ``scores_key`` (N, K)); put in eval mode, run without gradients, on
+            the device of its weights.
         k: K, the boxes per frame it writes (declared in the spec).
         scores_key: None for a module that writes boxes only.
     """
@@ -55,7 +56,11 @@ class ProposalTransform(Transform):
         img = next_tensordict.get(self.in_keys[0])
         lead = img.shape[:-3]
         flat = img.reshape(-1, *img.shape[-3:])
-        out = self.proposal_module(TensorDict({self.in_keys[0]: flat}, [flat.shape[0]]))
+        # the module runs where its weights are (a GPU agent's RPN beside CPU envs); outputs come back here
+        param = next(self.proposal_module.parameters(), None)
+        if param is not None:
+            flat = flat.to(param.device)
+        out = self.proposal_module(TensorDict({self.in_keys[0]: flat}, [flat.shape[0]])).to(img.device)
         boxes = out.get(self.boxes_key)
         if boxes.shape[-2] != self.k:
             raise ValueError(

@@ -36,11 +36,9 @@ from viola_rl.agents.online.awr import AWRFinetuner
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.checkpoint import FORMAT
 from viola_rl.agents.online.cli import finetune_main
-from viola_rl.agents.online.common import (  # noqa: F401  (_head_actor, _WindowEmbedding: old import paths)
+from viola_rl.agents.online.common import (
     WINDOW_KEY,
     WINDOW_MASK_KEY,
-    _head_actor,
-    _WindowEmbedding,
     episode_transitions,
     make_collector_env,
 )

@@ -27,23 +27,6 @@ from viola_rl.processes import require_main_guard
 __all__ = ["WINDOW_KEY", "WINDOW_MASK_KEY", "episode_transitions", "make_collector", "make_collector_env"]
 
 WINDOW_KEY, WINDOW_MASK_KEY = ("viola", "window"), ("viola", "window_mask")
-#: the proprioception the collector envs give the policy (the BC policies read these two)
-
-
-class _OnModuleDevice(nn.Module):
-    """Runs a proposal module on its own device (a GPU agent's RPN) for an env whose frames are on the CPU, and
-    brings its outputs back to the frames' device."""
-
-    def __init__(self, module: nn.Module) -> None:
-        super().__init__()
-        self.module = module
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        param = next(self.module.parameters(), None)
-        frames = next(iter(tensordict.values())).device
-        if param is None or param.device == frames:
-            return self.module(tensordict)
-        return self.module(tensordict.to(param.device)).to(frames)
 
 
 def make_collector_env(
@@ -76,7 +59,7 @@ def make_collector_env(
         return TransformedEnv(env, InitTracker())
     if num_proposals is None:
         raise ValueError("make_collector_env: proposal_module needs num_proposals (K)")
-    proposals = ProposalTransform(_OnModuleDevice(proposal_module), int(num_proposals))
+    proposals = ProposalTransform(proposal_module, int(num_proposals))
     return TransformedEnv(env, Compose(proposals, InitTracker()))
 
 
