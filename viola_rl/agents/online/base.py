@@ -13,11 +13,12 @@ hash). ``OnlineFinetuner(bc, method="awr", ...)`` returns the subclass of that n
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -116,6 +117,7 @@ class OnlineFinetuner(abc.ABC):
         self.pretrain_metrics: dict[str, float] | None = None
         """Set by :meth:`warm_start` (None until it ran); saved in the checkpoint, so it runs once."""
         self._proposal_module = None
+        self._eval_mode(True)  # acting mode between updates: collectors copy the policy in this mode
         self._eval_policy: IBRLPolicy | None = None
         self._legacy_weights: dict[str, torch.Tensor] | None = None  # see checkpoint.upgrade
 
@@ -167,7 +169,8 @@ class OnlineFinetuner(abc.ABC):
         return not deterministic
 
     def _eval_mode(self, on: bool) -> None:  # noqa: B027 (an optional hook)
-        """Put the method's own networks in eval mode for :meth:`predict` (``on``) and back to training."""
+        """Put the method's own networks in acting mode (``on``: eval, no dropout) or training mode; the agent
+        is in acting mode except inside :meth:`_training_mode` (updates and the warm start)."""
 
     def make_policy(self, explore: bool = True) -> IBRLPolicy:
         """The acting policy (shares every module with this agent): here the BC policy's GMM head, sampled
@@ -264,7 +267,8 @@ class OnlineFinetuner(abc.ABC):
             if not len(self.demo_buffer):
                 raise RuntimeError("warm_start() needs the demonstrations: call load_demos() first")
             t0 = time.perf_counter()
-            metrics.update(self._warm_start())
+            with self._training_mode():
+                metrics.update(self._warm_start())
             metrics["seconds"] = time.perf_counter() - t0
             log.info("%s warm start: %s", self.config.method, {k: round(v, 4) for k, v in metrics.items()})
         self.pretrain_metrics = metrics
@@ -285,14 +289,26 @@ class OnlineFinetuner(abc.ABC):
             o.zero_grad(set_to_none=True)
         return out
 
+    @contextlib.contextmanager
+    def _training_mode(self) -> Iterator[None]:
+        """The networks in training mode (the RL actor's dropout on) for an update, back in acting mode after:
+        the collectors' policy (in-process, or copied into worker processes when they start) always acts
+        with dropout off, as IBRL acts."""
+        self._eval_mode(False)
+        try:
+            yield
+        finally:
+            self._eval_mode(True)
+
     def update(self) -> dict[str, float]:
         """One gradient update: the method's loss, every optimiser's step, then its targets."""
-        total, metrics = self._losses()
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
-        total.backward()
-        for opt in self.optimizers.values():
-            opt.step()
+        with self._training_mode():
+            total, metrics = self._losses()
+            for opt in self.optimizers.values():
+                opt.zero_grad(set_to_none=True)
+            total.backward()
+            for opt in self.optimizers.values():
+                opt.step()
         self._after_step()
         self.updates += 1
         return metrics
@@ -391,11 +407,7 @@ class OnlineFinetuner(abc.ABC):
             np.asarray(episode_start, dtype=bool).reshape(-1)
         ).expand(n)  # fmt: skip
         td.set("is_init", starts.clone())
-        self._eval_mode(True)
-        try:
-            action = pol(td).get("action").cpu().numpy()
-        finally:
-            self._eval_mode(False)
+        action = pol(td).get("action").cpu().numpy()  # acting mode: see _training_mode
         single = np.ndim(np.asarray(observation["agentview_image"])) == 3
         return (action[0] if single else action), None
 

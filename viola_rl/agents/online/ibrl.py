@@ -101,7 +101,7 @@ class IBRLFinetuner(OnlineFinetuner):
         return False  # the RL actor's mean; the BC proposal's sampling follows il_sample
 
     def _eval_mode(self, on: bool) -> None:
-        self.actor.train(not on)  # no dropout while acting for predict()
+        self.actor.train(not on)  # dropout only in updates: IBRL acts with the actor in eval mode
 
     # -------------------------------------------------------------- updates
     def _warm_start_steps(self) -> bool:
