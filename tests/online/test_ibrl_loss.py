@@ -402,3 +402,27 @@ def test_policy_without_rl_proposal_acts_with_the_critics_best_bc_draw():
     single = IBRLPolicy(enc, head, _Boom(), sel, history=1, il_sample=True, il_samples=1, rl_proposal=False)
     share = float((single.act(torch.zeros(2000, D))[0] > 0).all(-1).float().mean())
     assert 0.45 < share < 0.55  # one draw: the BC policy's own odds
+
+
+def test_target_policy_noise_past_a_bound_keeps_the_actor_gradient():
+    """The actor loss's noisy action is clamped to the bounds with the gradient passed straight through: an
+    action the noise pushed past a bound still tells the actor which way Q rises (a hard clamp gave 0)."""
+    loss = IBRLLoss(_zero_actor(), make_critic(D, A, (16,)), None, bounds=(-1.0, 1.0), policy_noise=10.0, bootstrap="td3",
+                    noise_clip=0.5)  # fmt: skip
+    action = torch.full((64, A), 0.9, requires_grad=True)
+    noisy = loss._noisy(action)
+    assert float(noisy.max()) <= 1.0 and float(noisy.min()) >= -1.0
+    assert bool((noisy == 1.0).any())  # most draws are +-0.5 here: about half land past 1 and are cut
+    noisy.sum().backward()
+    torch.testing.assert_close(action.grad, torch.ones_like(action))
+
+
+def test_residual_actor_past_a_bound_can_be_pulled_back():
+    """A BC draw at the bound plus a positive correction is cut to 1, and Q asking for a smaller action still
+    reaches the correction's weights (a hard clamp left the actor stuck at the bound)."""
+    actor = ResidualActorNet(D, A, (16,), dropout=0.0, scale=0.2)
+    nn.init.constant_(actor.out.bias, 1.0)  # tanh(1) > 0: base 1 + correction > 1
+    out = actor(torch.randn(4, D), torch.ones(4, A))
+    torch.testing.assert_close(out, torch.ones(4, A))
+    (out - 0.5).pow(2).sum().backward()  # minimise |a - 0.5|^2: pull the action down
+    assert float(actor.out.bias.grad.abs().min()) > 0

@@ -39,6 +39,7 @@ __all__ = [
     "RLActorNet",
     "VNet",
     "ResidualActorNet",
+    "clamp_straight_through",
     "critic_heads_like",
     "ibrl_select",
     "is_residual",
@@ -51,6 +52,16 @@ __all__ = [
 #: the tokens of the newest frame only (N_tok, D), written by :class:`IBRLPolicy` for the replay buffer.
 FRAME_TOKENS_KEY = ("viola", "frame_tokens")
 ActMode = Literal["ibrl", "bc", "rl"]
+
+
+def clamp_straight_through(
+    x: torch.Tensor, low: float | torch.Tensor, high: float | torch.Tensor
+) -> torch.Tensor:
+    """``x`` clamped to ``[low, high]`` in the forward pass, with the identity's gradient (as DrQ-v2's and
+    IBRL's truncated-normal samples pass it): a hard clamp gives zero gradient to every action it cut, so an
+    actor whose action (plus target-policy noise, or plus its residual) lands past a bound gets no signal,
+    not even one pulling it back."""
+    return x + (x.clamp(low, high) - x).detach()
 
 
 def _mlp(in_dim: int, hidden: Sequence[int], dropout: float) -> nn.Sequential:
@@ -88,6 +99,7 @@ class ResidualActorNet(nn.Module):
     """Residual RL actor: a correction of at most ``scale`` per action dimension added to the BC proposal.
 
     ``forward(embedding (..., D), base (..., A))`` -> ``clamp(base + scale * tanh(MLP([embedding, base])), -1, 1)``
+    (the clamp passes the gradient straight through: :func:`clamp_straight_through`)
     with the MLP of :class:`RLActorNet`. The output layer starts at zero, so the actor starts as the BC policy
     itself and the critic only ever ranks small corrections of the BC policy's own (sampled, multi-modal)
     actions; a deterministic actor fitted to the demos acts like the GMM's mode, which acts much worse than
@@ -120,7 +132,7 @@ class ResidualActorNet(nn.Module):
     def forward(self, embedding: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         base = base.float()
         delta = torch.tanh(self.out(self.body(torch.cat([embedding.float(), base], dim=-1))))
-        return (base + self.scale * delta).clamp(-1, 1)
+        return clamp_straight_through(base + self.scale * delta, -1.0, 1.0)
 
 
 def is_residual(actor: nn.Module) -> bool:

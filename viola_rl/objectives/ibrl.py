@@ -47,7 +47,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import TD3Loss
 from torchrl.objectives.utils import distance_loss
 
-from viola_rl.modules.actor_critic import ibrl_select
+from viola_rl.modules.actor_critic import clamp_straight_through, ibrl_select
 from viola_rl.modules.encoder import EMBEDDING_KEY
 
 __all__ = ["IBRLLoss"]
@@ -154,7 +154,8 @@ class IBRLLoss(TD3Loss):
 
     def _noisy(self, action: torch.Tensor) -> torch.Tensor:
         noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
-        return (action + noise).clamp(self.min_action, self.max_action)
+        # straight through: the actor loss keeps its gradient where the noise pushed an action past a bound
+        return clamp_straight_through(action + noise, self.min_action, self.max_action)
 
     def _q_all(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """(num_qvalue_nets, *batch) Q-values of ``td``'s embedding and action under ``params``."""
