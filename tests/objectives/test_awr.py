@@ -105,3 +105,22 @@ def test_bad_settings_are_rejected():
                 torch.randn(4, D), torch.zeros(4, A), torch.zeros(4), torch.zeros(4, dtype=torch.bool)
             ).reshape(2, 2)
         )
+
+
+def test_a_common_shift_of_the_advantages_leaves_the_weights_alone():
+    """Normalised advantages are centred before the clip: a value function that lags every return by the same
+    amount (all advantages shifted up) gives the same weights, instead of clipping most of them to
+    ``max_weight`` (where the weighted mean turns into plain BC on the batch)."""
+    torch.manual_seed(0)
+    loss = _loss(GMMHead(D, A, num_modes=2, hidden=(16,)), beta=0.5, max_weight=20.0)
+    with torch.no_grad():  # V = 0 everywhere: the advantage is the stored return
+        loss.value_network_params["module", "out", "weight"].zero_()
+        loss.value_network_params["module", "out", "bias"].zero_()
+    emb, action = torch.randn(64, D), torch.randn(64, A)
+    returns = torch.rand(64)
+    done = torch.zeros(64, dtype=torch.bool)
+    low = loss(_batch(emb, action, returns, done))
+    high = loss(_batch(emb, action, returns + 5.0, done))
+    torch.testing.assert_close(high["loss_actor"], low["loss_actor"])
+    torch.testing.assert_close(high["weight_ess"], low["weight_ess"])
+    assert float(low["weight_ess"]) < 60  # the weights do differ between samples: the check can fail

@@ -39,11 +39,14 @@ class AWRLoss(LossModule):
 
     Keyword Args:
         gamma: discount; the bootstrap factor is ``gamma ** steps_to_next_obs`` (n-step transitions).
-        beta: temperature of the weights ``exp(A / beta)``; with ``normalize`` A is first divided by its
-            standard deviation over the batch, so ``beta`` is in units of that spread.
+        beta: temperature of the weights ``exp(A / beta)``; with ``normalize`` A is first centred and divided
+            by its standard deviation over the batch, so ``beta`` is in units of that spread.
         max_weight: weights are clipped here (AWR: 20).
-        normalize: divide the advantages by their batch standard deviation (the sparse-reward values here are
-            in [0, 1] and their n-step differences are small; without it ``beta`` would have to track them).
+        normalize: centre the advantages and divide them by their batch standard deviation (the sparse-reward
+            values here are in [0, 1] and their differences are small; without it ``beta`` would have to track
+            them). The weighted mean below cancels a common factor of the weights, so the centring matters
+            through ``max_weight`` only: a V that lags the returns (every A > 0) no longer clips most weights
+            to the same ``max_weight``, which turned the update into plain BC on the batch.
         target: ``"mc"`` (regress V on ``mc_return``, the return that followed each step) or ``"td"``.
 
     The actor loss is the weighted mean ``-sum(w * log pi(a|s)) / sum(w)``, so its gradient has the size of
@@ -144,7 +147,9 @@ class AWRLoss(LossModule):
         loss_value = (value - target).pow(2).mean()
         with torch.no_grad():
             adv = target - value
-            scaled = adv / adv.std().clamp_min(1e-6) if self.normalize and adv.numel() > 1 else adv
+            scaled = adv  # normalised: centred first, so a shift of every A does not reach the clip
+            if self.normalize and adv.numel() > 1:
+                scaled = (adv - adv.mean()) / adv.std().clamp_min(1e-6)
             weight = torch.exp(scaled / self.beta).clamp_max(self.max_weight)
         dist = self.actor_network.get_dist(tensordict.copy())
         log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
