@@ -210,13 +210,21 @@ class TaskEnv:
         return self._get_obs()
 
     def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
+        fix = f"pass a ({self.action_dim},) float array in [-1, 1] (env.action_dim values for {self.controller})"
+        try:
+            a = np.asarray(action)
+        except ValueError as e:  # ragged nested sequences
+            raise ValueError(f"action {action!r:.80} is not an array ({e}); {fix}") from e
+        if a.dtype.kind not in "fiu":  # bool, complex, strings, objects (None) are no actions
+            raise TypeError(f"action has dtype {a.dtype} ({action!r:.60}); {fix}")
         if a.shape != (self.action_dim,):
             raise ValueError(
-                f"action has shape {a.shape}, expected ({self.action_dim},) for controller {self.controller}"
+                f"action has shape {a.shape}, expected ({self.action_dim},) for controller {self.controller}; "
+                f"{fix}"
             )
+        a = a.astype(np.float64)
         if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN or inf: {a}")
+            raise ValueError(f"action contains NaN or inf: {a}; {fix}")
         return np.clip(a, -1.0, 1.0)
 
     def step(self, action) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:

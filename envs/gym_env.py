@@ -159,7 +159,7 @@ class ViolaGymEnv(gymnasium.Env):
         return self._read_obs(obs), {"success": False, "sim_failure": False, "step": 0}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self._task.step(np.asarray(action, dtype=np.float64))
+        obs, reward, terminated, truncated, info = self._task.step(action)  # checked and cast there
         info = {
             "success": bool(info.get("success", terminated)),
             "sim_failure": bool(info.get("sim_failure", False)),

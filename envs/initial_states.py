@@ -29,6 +29,7 @@ import io
 import json
 import logging
 import sys
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -195,6 +196,58 @@ def model_state_dim(task: str, variant: str) -> int:
     return _state_dims[key]
 
 
+def _read_npz(path: Path, data: bytes, task: str, variant: str, regen: str) -> InitialStates:
+    """The scenes stored in ``data`` (the bytes of ``path``); ``ValueError`` for a file that is not one."""
+    try:
+        with np.load(io.BytesIO(data)) as npz:
+            arrays = {k: npz[k] for k in ("states", "episode_index", "seeds") if k in npz.files}
+    # not an .npz (BadZipFile, OSError), truncated (EOFError), object arrays refused (ValueError)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} cannot be read as an .npz file ({e}); regenerate it with `{regen}`") from e
+    missing = [k for k in ("states", "episode_index", "seeds") if k not in arrays]
+    if missing:
+        raise ValueError(
+            f"{path} has no {missing} arrays, so it is not an initial-states file; regenerate it with `{regen}`"
+        )
+    scenes = InitialStates(
+        task,
+        variant,
+        arrays["states"].astype(np.float64),
+        arrays["episode_index"].astype(np.int64),
+        arrays["seeds"].astype(np.int64),
+    )
+    if (
+        scenes.states.ndim != 3
+        or not scenes.seeds.shape == scenes.episode_index.shape == scenes.states.shape[:2]
+    ):
+        raise ValueError(
+            f"{path} holds states {scenes.states.shape}, seeds {scenes.seeds.shape} and episode_index "
+            f"{scenes.episode_index.shape}; expected (runs, episodes, S) and (runs, episodes): regenerate it "
+            f"with `{regen}`"
+        )
+    return scenes
+
+
+def _check_seeds(path: Path, scenes: InitialStates, regen: str) -> None:
+    """Scene ``(run, episode)`` was sampled from :func:`episode_seed` of its task and variant, so the stored
+    seeds say whose scenes a file holds (Sorting's and Stacking's states have the same size)."""
+    runs, episodes = scenes.seeds.shape
+    expected = [
+        [episode_seed(scenes.task, scenes.variant, r, e) for e in range(episodes)] for r in range(runs)
+    ]
+    if np.array_equal(scenes.seeds, np.asarray(expected, dtype=np.int64).reshape(runs, episodes)):
+        return
+    first = int(scenes.seeds.reshape(-1)[0]) if scenes.seeds.size else None
+    owner = next(
+        (f"{t}/{v}" for t in TASKS for v in VARIANTS if first == episode_seed(t, v, 0, 0)),
+        "another scene set",
+    )
+    raise ValueError(
+        f"{path} holds the scenes of {owner}, not {scenes.task}/{scenes.variant} (its seeds are not that "
+        f"task's); put the {scenes.task}/{scenes.variant} file there or regenerate it with `{regen}`"
+    )
+
+
 def load(
     task: str,
     variant: str = "canonical",
@@ -223,14 +276,13 @@ def load(
         raise ValueError(
             f"{path} does not match the sha256 in its manifest (modified or corrupt); regenerate with `{regen}`"
         )
-    with np.load(io.BytesIO(data)) as npz:
-        scenes = InitialStates(
-            task,
-            variant,
-            npz["states"].astype(np.float64),
-            npz["episode_index"].astype(np.int64),
-            npz["seeds"].astype(np.int64),
+    if entry is not None and (entry.get("task"), entry.get("variant")) != (task, variant):
+        raise ValueError(
+            f"{path} holds the scenes of {entry.get('task')}/{entry.get('variant')} (its manifest entry), not "
+            f"{task}/{variant}; put the {task}/{variant} file there or regenerate it with `{regen}`"
         )
+    scenes = _read_npz(path, data, task, variant, regen)
+    _check_seeds(path, scenes, regen)
     if env is not None:
         expected = int(np.asarray(env.get_state()).size)
     elif check_model:

@@ -253,7 +253,13 @@ class ViolaEnv(EnvBase):
         return TensorDict(out, batch_size=(), device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        action = tensordict.get("action")
+        if not action.dtype.is_floating_point:  # the numpy task would take integers; the spec says float32
+            raise TypeError(
+                f"action has dtype {action.dtype}; the action_spec is float32 of shape "
+                f"({self._task.action_dim},) in [-1, 1]: pass a float tensor (e.g. env.action_spec.rand())"
+            )
+        action = action.detach().cpu().numpy().astype(np.float64)
         obs, reward, terminated, truncated, info = self._task.step(action)
         out = self._read_obs(obs)
         out["reward"] = torch.tensor([float(reward)], dtype=torch.float32)

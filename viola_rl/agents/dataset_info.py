@@ -8,7 +8,6 @@ of the frames).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -38,15 +37,29 @@ def _render_quality(env_kwargs: Mapping[str, Any]) -> str | None:
 
 def read_dataset_info(path: str | os.PathLike) -> dict[str, Any]:
     """Image size, action/proprio sizes, K and split names of a robomimic HDF5 file."""
-    from viola_rl.data.hdf5 import demo_names, open_dataset
+    from viola_rl.data.hdf5 import DatasetError, demo_names, obs_problem, open_dataset, read_env_args
 
     with open_dataset(path) as f:
         names = demo_names(f, "train") if "mask" in f and "train" in f["mask"] else demo_names(f)
-        obs = f["data"][names[0]]["obs"]
+        if not names:
+            raise DatasetError(f"{path}: no demo_<i> groups in data/; collect demos with `viola-rl collect`")
+        demo = f["data"][names[0]]
+        if "actions" not in demo or "obs" not in demo:
+            raise DatasetError(
+                f"{path}: data/{names[0]} has no 'actions' or 'obs'; pass a dataset written by `viola-rl collect`"
+            )
+        obs = demo["obs"]
         missing = [k for k in (*IMAGE_KEYS, *PROPRIO_KEYS) if k not in obs]
         if missing:
-            raise KeyError(f"{path}: demos lack observation keys {missing} (have {sorted(obs.keys())})")
-        env_args = json.loads(f["data"].attrs.get("env_args", "{}") or "{}")
+            raise DatasetError(
+                f"{path}: demos lack observation keys {missing} (have {sorted(obs.keys())}); collect the "
+                "dataset with the task's cameras and proprioception (`viola-rl collect`)"
+            )
+        for key in (*IMAGE_KEYS, "proposals"):
+            problem = obs_problem(key, obs[key].shape, obs[key].dtype) if key in obs else None
+            if problem is not None:
+                raise DatasetError(f"{path}: data/{names[0]}/{problem}")
+        env_args = read_env_args(f)
         valid = demo_names(f, "valid") if "mask" in f and "valid" in f["mask"] else []
         return {
             "names": names,

@@ -18,14 +18,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
 from viola_rl.agents.dataset_info import read_dataset_info
 from viola_rl.agents.presets import TrainConfig
 from viola_rl.atomic import atomic_torch_save
 from viola_rl.modules import PolicyConfig
-from viola_rl.modules.saved import FORMAT, read_model_file
+from viola_rl.modules.saved import FORMAT, CheckpointError, load_weights_only, read_model_file
 
 __all__ = [
     "FORMAT",
@@ -84,14 +83,23 @@ def saved_render_quality(data: Mapping[str, Any]) -> str | None:
     return quality
 
 
-def read_policy_weights(path: str | os.PathLike, policy_config: PolicyConfig) -> dict[str, Any]:
-    """The contents of a file holding weights for a policy built from ``policy_config``: a model file, or a
-    trainer checkpoint (``best.pt``, ``last.pt``, ``checkpoints/step_<N>.pt``, whose ``extra`` holds the policy
-    config). ``ValueError`` when it holds no weights or records another architecture (``cnn_autocast`` is a
-    runtime choice and may differ)."""
-    data = torch.load(path, map_location="cpu", weights_only=True)
+def read_policy_weights(
+    path: str | os.PathLike, policy_config: PolicyConfig, policy: str | None = None
+) -> dict[str, Any]:
+    """The contents of a file holding weights for a ``policy`` (``"viola"``, ``"bc"``, ...; None: not checked)
+    built from ``policy_config``: a model file, or a trainer checkpoint (``best.pt``, ``last.pt``,
+    ``checkpoints/step_<N>.pt``, whose ``extra`` holds the policy config). ``ValueError`` when it holds no
+    weights, was made by another policy type or records another architecture (``cnn_autocast`` is a runtime
+    choice and may differ)."""
+    data = load_weights_only(path, "policy weights file", "pass a VIOLA.save or Trainer checkpoint file")
     if not isinstance(data, dict) or not isinstance(data.get("policy"), Mapping):
-        raise ValueError(f"{path} holds no policy weights (expected a VIOLA.save or Trainer checkpoint)")
+        raise CheckpointError(f"{path} holds no policy weights (expected a VIOLA.save or Trainer checkpoint)")
+    kind = (data.get("train_config") or {}).get("policy") or (data.get("extra") or {}).get("policy")
+    if policy is not None and kind is not None and kind != policy:
+        raise CheckpointError(
+            f"{path} holds the weights of a policy={kind!r} agent, not {policy!r}; load it as its own agent "
+            "with VIOLA.load (model files), or into an agent built with the same policy"
+        )
     saved = data.get("policy_config") or (data.get("extra") or {}).get("policy_config")
     if saved is not None:
         mine = policy_config_dict(policy_config)
@@ -100,7 +108,7 @@ def read_policy_weights(path: str | os.PathLike, policy_config: PolicyConfig) ->
             if k != "cnn_autocast" and saved.get(k) != mine.get(k)
         )  # fmt: skip
         if differ:
-            raise ValueError(
+            raise CheckpointError(
                 f"{path} was trained with another policy config ({', '.join(differ)} differ); "
                 "load it with the model file of its own run"
             )

@@ -117,17 +117,19 @@ class TrainConfig:
         if unknown:
             raise TypeError(f"TrainConfig.model has unknown PolicyConfig setting(s) {unknown}")
         checks = {
-            "batch_size": self.batch_size >= 1,
-            "lr": self.lr > 0,
-            "weight_decay": self.weight_decay >= 0,
-            "lr_min": 0 <= self.lr_min <= self.lr,
-            "log_every": self.log_every >= 1,
-            "checkpoint_batches": self.checkpoint_batches >= 1,
-            "crop_pad": self.crop_pad >= 0,
+            "batch_size": (self.batch_size >= 1, ">= 1"),
+            "lr": (self.lr > 0, "> 0"),
+            "weight_decay": (self.weight_decay >= 0, ">= 0"),
+            "lr_min": (0 <= self.lr_min <= self.lr, "in [0, lr]"),
+            "log_every": (self.log_every >= 1, ">= 1"),
+            "checkpoint_batches": (self.checkpoint_batches >= 1, ">= 1"),
+            "crop_pad": (self.crop_pad >= 0, ">= 0 (0 disables the shift)"),
         }
-        for name, ok in checks.items():
+        for name, (ok, rule) in checks.items():
             if not ok:
-                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range")
+                raise ValueError(
+                    f"TrainConfig.{name}={getattr(self, name)!r} is out of range; it must be {rule}"
+                )
         choices = {
             "policy": ("viola", "bc", "bc_rnn", "patch"),
             "lr_schedule": ("cosine", "cosine_restarts", "constant"),

@@ -101,6 +101,6 @@ def make_trainer(
         channels_last=policy_config.channels_last,
         logger=logger,
         checkpoint_dir=checkpoint_dir,
-        extra={"policy_config": policy_config_dict(policy_config), "task": task},
+        extra={"policy_config": policy_config_dict(policy_config), "task": task, "policy": config.policy},
         heldout_sample=None if heldout is None else (lambda: top_k(heldout.sample())),
     )

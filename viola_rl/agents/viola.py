@@ -362,7 +362,7 @@ class VIOLA:
             agent.load_weights("runs/sorting_viola/checkpoints/step_002000.pt")
             agent.save("model_step2000.pt")
         """
-        data = read_policy_weights(path, self.policy_config)
+        data = read_policy_weights(path, self.policy_config, self.config.policy)
         self.policy.load_state_dict(data["policy"])
         self.reset()
         return {"step": data.get("step"), "loss": data.get("loss")}

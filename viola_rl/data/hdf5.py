@@ -41,6 +41,7 @@ __all__ = [
     "DatasetError",
     "demo_names",
     "iter_demos",
+    "obs_problem",
     "load_demos",
     "obs_stats",
     "open_dataset",
@@ -60,7 +61,7 @@ class DatasetError(ValueError):
 def open_dataset(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     """Open an HDF5 file, turning h5py's low-level errors into a :class:`DatasetError` naming the file."""
     path = Path(path)
-    if mode == "r" and not path.exists():
+    if mode in ("r", "r+") and not path.exists():
         raise DatasetError(f"dataset file {path} does not exist (collect it with `viola-rl collect`)")
     try:
         return h5py.File(path, mode)
@@ -71,6 +72,23 @@ def open_dataset(path: str | os.PathLike, mode: str = "r") -> h5py.File:
         ) from e
 
 
+def read_env_args(f: h5py.File) -> dict[str, Any]:
+    """``data.attrs["env_args"]`` (robomimic: a JSON object with ``env_name``, ``type``, ``env_kwargs``);
+    :class:`DatasetError` when it is missing or not a JSON object."""
+    if "data" not in f or "env_args" not in f["data"].attrs:
+        raise DatasetError(f"{f.filename}: data has no attr env_args; {ENV_ARGS_FIX}")
+    raw = f["data"].attrs["env_args"]
+    try:
+        env_args = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (TypeError, ValueError):
+        env_args = None
+    if not isinstance(env_args, dict):
+        raise DatasetError(
+            f"{f.filename}: data attr env_args is not a JSON object ({raw!r:.60}); {ENV_ARGS_FIX}"
+        )
+    return env_args
+
+
 def _demo_sort_key(name: str) -> int:
     m = _DEMO_RE.match(name)
     return int(m.group(1)) if m else -1
@@ -79,7 +97,10 @@ def _demo_sort_key(name: str) -> int:
 def demo_names(f: h5py.File, split: str | Sequence[str] | None = None) -> list[str]:
     """Demo names in numeric order; ``split`` = ``"train"``/``"valid"`` (from ``mask/``) or a list."""
     if "data" not in f:
-        raise DatasetError(f"{f.filename}: no 'data' group; not a robomimic-layout dataset")
+        raise DatasetError(
+            f"{f.filename}: no 'data' group, so it is not a robomimic-layout dataset; pass a file written by "
+            "`viola-rl collect` (or viola_rl.data.DemoWriter)"
+        )
     names = sorted((k for k in f["data"].keys() if _DEMO_RE.match(k)), key=_demo_sort_key)
     if split is None:
         return names
@@ -92,8 +113,56 @@ def demo_names(f: h5py.File, split: str | Sequence[str] | None = None) -> list[s
         wanted = list(split)
     missing = [n for n in wanted if n not in f["data"]]
     if missing:
-        raise DatasetError(f"{f.filename}: split refers to demos not in data/: {missing[:5]}")
+        raise DatasetError(
+            f"{f.filename}: split refers to demos not in data/: {missing[:5]}; rewrite mask/ with the demos "
+            "that exist (DemoWriter.finalize does) or pass another split"
+        )
     return sorted(wanted, key=_demo_sort_key)
+
+
+# --------------------------------------------------------------------------- checks
+#: what to do about a demo whose content is unusable (it cannot be repaired in place)
+REDO_DEMO = "re-collect the dataset, or delete that demo (h5py: del f['data/<demo>']) and its name in mask/"
+#: what to do about a missing or unreadable ``data.attrs["env_args"]``
+ENV_ARGS_FIX = (
+    "set it to the JSON of the env that made the demos (h5py: f['data'].attrs['env_args'] = "
+    "json.dumps(env.env_args()) for a viola_envs task) or re-collect the dataset"
+)
+
+
+def obs_problem(key: str, shape: Sequence[int], dtype: Any) -> str | None:
+    """What is wrong with an ``obs/<key>`` dataset of this shape and dtype (with what to do), or None.
+
+    Images (``*_image`` keys, or any 4-D array) must be ``(T, H, W, 3)`` uint8, as robomimic stores them;
+    ``proposals`` must be ``(T, K, 4)`` boxes."""
+    shape, dtype = tuple(int(n) for n in shape), np.dtype(dtype)
+    if key.endswith("_image") or len(shape) == 4:
+        if len(shape) == 4 and shape[-1] != 3 and shape[1] == 3:
+            return (
+                f"obs/{key} is channels-first {shape}; robomimic images are channels-last (T, H, W, 3): "
+                "rewrite it as arr.transpose(0, 2, 3, 1)"
+            )
+        if len(shape) != 4 or shape[-1] != 3:
+            return f"obs/{key} has shape {shape}; images must be (T, H, W, 3) RGB: re-collect the dataset"
+        if dtype != np.uint8:
+            return (
+                f"obs/{key} is {dtype}; images must be uint8 in 0..255 (robomimic's layout): convert them "
+                "(e.g. (x >> 8).astype(np.uint8) for 16-bit frames) and rewrite the dataset"
+            )
+    if key == "proposals" and (len(shape) != 3 or shape[-1] != 4):
+        return (
+            f"obs/{key} has shape {shape}; proposals must be (T, K, 4) XYXY boxes: re-run "
+            "`viola-rl propose --dataset PATH`"
+        )
+    return None
+
+
+def _first_nonfinite(arr: np.ndarray) -> int | None:
+    """The first step of ``arr`` (float, (T, ...)) holding a NaN or inf, or None."""
+    if arr.dtype.kind != "f":
+        return None
+    bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(1)
+    return int(np.argmax(bad)) if bad.any() else None
 
 
 # --------------------------------------------------------------------------- writing
@@ -187,34 +256,53 @@ def _read_demo(
     grp = f["data"][name]
     path = f.filename
     if action_key not in grp:
-        raise DatasetError(f"{path}: data/{name} has no {action_key!r} dataset")
+        raise DatasetError(f"{path}: data/{name} has no {action_key!r} dataset; {REDO_DEMO}")
     try:
         action = np.asarray(grp[action_key][()], dtype=np.float32)
+        if action.ndim != 2:
+            raise DatasetError(
+                f"{path}: data/{name}/{action_key} has shape {action.shape}, expected (T, A); {REDO_DEMO}"
+            )
         t = action.shape[0]
-        if not np.isfinite(action).all():
-            bad = int(np.argwhere(~np.isfinite(action))[0, 0])
-            raise DatasetError(f"{path}: data/{name}/{action_key} has a NaN/inf action at step {bad}")
+        if t == 0:
+            raise DatasetError(f"{path}: data/{name} has 0 samples (an empty demo); {REDO_DEMO}")
+        bad = _first_nonfinite(action)
+        if bad is not None:
+            raise DatasetError(
+                f"{path}: data/{name}/{action_key} has a NaN/inf action at step {bad}; {REDO_DEMO}"
+            )
         out: dict[str, torch.Tensor] = {"action": torch.from_numpy(action)}
         for key in obs_keys:
             if key not in grp.get("obs", {}):
                 have = sorted(grp["obs"].keys()) if "obs" in grp else []
-                raise DatasetError(f"{path}: data/{name}/obs has no key {key!r} (has {have})")
-            arr = grp["obs"][key][()]
+                raise DatasetError(
+                    f"{path}: data/{name}/obs has no key {key!r} (has {have}); collect the dataset with "
+                    "that observation, or leave the key out"
+                )
+            ds = grp["obs"][key]
+            problem = obs_problem(key, ds.shape, ds.dtype)
+            if problem is not None:
+                raise DatasetError(f"{path}: data/{name}/{problem}")
+            arr = ds[()]
             if arr.shape[0] != t:
                 raise DatasetError(
-                    f"{path}: data/{name}/obs/{key} has {arr.shape[0]} steps but {action_key} has {t}"
+                    f"{path}: data/{name}/obs/{key} has {arr.shape[0]} steps but {action_key} has {t}; "
+                    f"{REDO_DEMO}"
                 )
+            bad = _first_nonfinite(arr)
+            if bad is not None:
+                raise DatasetError(f"{path}: data/{name}/obs/{key} has NaN/inf at step {bad}; {REDO_DEMO}")
             if arr.dtype == np.uint8 and arr.ndim == 4:
                 out[key] = torch.from_numpy(np.ascontiguousarray(arr.transpose(0, 3, 1, 2)))
             else:
                 out[key] = torch.from_numpy(np.asarray(arr, dtype=np.float32))
         for key in extra_keys:
             if key not in grp:
-                raise DatasetError(f"{path}: data/{name} has no {key!r} dataset")
+                raise DatasetError(f"{path}: data/{name} has no {key!r} dataset; {REDO_DEMO}")
             arr = np.asarray(grp[key][()])
             if arr.shape[0] != t:
                 raise DatasetError(
-                    f"{path}: data/{name}/{key} has {arr.shape[0]} steps but {action_key} has {t}"
+                    f"{path}: data/{name}/{key} has {arr.shape[0]} steps but {action_key} has {t}; {REDO_DEMO}"
                 )
             if key == "dones":
                 val = torch.from_numpy(arr.astype(bool)).reshape(t, 1)
@@ -225,11 +313,12 @@ def _read_demo(
             out[_RENAME.get(key, key)] = val
     except OSError as e:
         raise DatasetError(
-            f"{path}: data/{name} cannot be read ({e}); the file is truncated or corrupt"
+            f"{path}: data/{name} cannot be read ({e}); the file is truncated or corrupt: re-create it"
         ) from e
     if "num_samples" in grp.attrs and int(grp.attrs["num_samples"]) != t:
         raise DatasetError(
-            f"{path}: data/{name} attr num_samples={grp.attrs['num_samples']} but it has {t} steps"
+            f"{path}: data/{name} attr num_samples={grp.attrs['num_samples']} but it has {t} steps; "
+            f"{REDO_DEMO}"
         )
     td = TensorDict(out, batch_size=[t])
     td["step"] = torch.arange(t, dtype=torch.int64)
@@ -281,8 +370,24 @@ def iter_demos(
         if not names:
             raise DatasetError(f"{path}: no demonstrations (split={split!r})")
         keys = list(obs_keys) if obs_keys is not None else _default_obs_keys(f, names)
+        first: tuple[str, dict[str, tuple[int, ...]]] | None = None
         for name in names:
-            yield name, _read_demo(f, name, keys, action_key, extra_keys)
+            td = _read_demo(f, name, keys, action_key, extra_keys)
+            shapes = {k: tuple(td.get(k).shape[1:]) for k in keys}
+            if first is None:
+                first = (name, shapes)
+            for key in keys:  # demos are concatenated / stored in one buffer: per-step shapes must agree
+                if shapes[key] != first[1][key]:
+                    fix = (
+                        "re-run `viola-rl propose --dataset PATH` so every demo has the same K"
+                        if key == "proposals"
+                        else "every demo must be collected with the same settings: re-collect the dataset"
+                    )
+                    raise DatasetError(
+                        f"{path}: data/{name}/obs/{key} is {shapes[key]} per step but data/{first[0]} has "
+                        f"{first[1][key]}; {fix}"
+                    )
+            yield name, td
 
 
 def load_demos(

@@ -15,7 +15,14 @@ from typing import Any
 import h5py
 import numpy as np
 
-from viola_rl.data.hdf5 import DatasetError, demo_names, open_dataset
+from viola_rl.data.hdf5 import (
+    REDO_DEMO,
+    DatasetError,
+    demo_names,
+    obs_problem,
+    open_dataset,
+    read_env_args,
+)
 
 __all__ = ["info", "info_main", "validate"]
 
@@ -34,36 +41,51 @@ class _Summary:
 
 def _check_demo(grp: h5py.Group, name: str, s: _Summary, obs_keys: Sequence[str] | None) -> None:
     if "actions" not in grp:
-        s.problems.append(f"data/{name}: no 'actions'")
+        s.problems.append(f"data/{name}: no 'actions'; {REDO_DEMO}")
         return
     act = grp["actions"][()]
+    if act.ndim != 2:
+        s.problems.append(f"data/{name}/actions: shape {act.shape}, expected (T, A); {REDO_DEMO}")
+        return
     t = act.shape[0]
     s.lengths.append(t)
     s.samples += t
-    if not np.isfinite(act).all():
-        s.problems.append(f"data/{name}/actions: NaN/inf at step {int(np.argwhere(~np.isfinite(act))[0, 0])}")
+    if t == 0:
+        s.problems.append(f"data/{name}: 0 samples (an empty demo); {REDO_DEMO}")
+    elif not np.isfinite(act).all():
+        step = int(np.argwhere(~np.isfinite(act))[0, 0])
+        s.problems.append(f"data/{name}/actions: NaN/inf at step {step}; {REDO_DEMO}")
     else:
         s.action_min = act.min(0) if s.action_min is None else np.minimum(s.action_min, act.min(0))
         s.action_max = act.max(0) if s.action_max is None else np.maximum(s.action_max, act.max(0))
     if int(grp.attrs.get("num_samples", -1)) != t:
-        s.problems.append(f"data/{name}: attr num_samples={grp.attrs.get('num_samples')} but actions has {t}")
+        s.problems.append(
+            f"data/{name}: attr num_samples={grp.attrs.get('num_samples')} but actions has {t}; {REDO_DEMO}"
+        )
     if "model_file" not in grp.attrs:
-        s.problems.append(f"data/{name}: no attr model_file")
+        s.problems.append(f"data/{name}: no attr model_file (the MJCF of the demo's scene); {REDO_DEMO}")
     for key in ("rewards", "dones", "states"):
         if key not in grp:
-            s.problems.append(f"data/{name}: no '{key}'")
+            s.problems.append(f"data/{name}: no '{key}'; {REDO_DEMO}")
         elif grp[key].shape[0] != t:
-            s.problems.append(f"data/{name}/{key}: {grp[key].shape[0]} steps, actions has {t}")
+            s.problems.append(f"data/{name}/{key}: {grp[key].shape[0]} steps, actions has {t}; {REDO_DEMO}")
     obs = grp.get("obs")
     have = set(obs.keys()) if obs is not None else set()
     for key in obs_keys if obs_keys is not None else []:
         if key not in have:
-            s.problems.append(f"data/{name}/obs: missing key {key!r}")
+            s.problems.append(
+                f"data/{name}/obs: missing key {key!r}; collect the dataset with that observation"
+            )
     for key in sorted(have):
         ds = obs[key]
         s.keys.setdefault(f"obs/{key}", (ds.shape[1:], str(ds.dtype)))
+        problem = obs_problem(key, ds.shape, ds.dtype)
+        if problem is not None:
+            s.problems.append(f"data/{name}/{problem}")
         if ds.shape[0] != t:
-            s.problems.append(f"data/{name}/obs/{key}: {ds.shape[0]} steps, actions has {t}")
+            s.problems.append(f"data/{name}/obs/{key}: {ds.shape[0]} steps, actions has {t}; {REDO_DEMO}")
+        elif ds.dtype.kind == "f" and not np.isfinite(ds[()]).all():
+            s.problems.append(f"data/{name}/obs/{key}: NaN/inf values; {REDO_DEMO}")
     s.keys.setdefault("actions", (act.shape[1:], str(act.dtype)))
 
 
@@ -79,25 +101,28 @@ def _summarise(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -
             except OSError as e:
                 s.problems.append(f"data/{name}: unreadable ({e}); truncated or corrupt file")
         if not s.demos:
-            s.problems.append("no demo_<i> groups in data/")
+            s.problems.append("no demo_<i> groups in data/; collect demos with `viola-rl collect`")
         if int(s.attrs.get("total", -1)) != s.samples:
             s.problems.append(
-                f"data attr total={s.attrs.get('total')} but the demos hold {s.samples} samples"
+                f"data attr total={s.attrs.get('total')} but the demos hold {s.samples} samples; set it to "
+                f"{s.samples} (h5py: f['data'].attrs['total'] = {s.samples})"
             )
-        if "env_args" not in s.attrs:
-            s.problems.append("data has no attr env_args")
-        else:
-            try:
-                json.loads(s.attrs["env_args"])
-            except (TypeError, ValueError):
-                s.problems.append("data attr env_args is not valid JSON")
+        try:
+            read_env_args(f)
+        except DatasetError as e:
+            s.problems.append(str(e).split(": ", 1)[1])  # without the file name, as the other problems
         if "mask" not in f:
-            s.problems.append("no mask/ group (train/valid splits)")
+            s.problems.append(
+                "no mask/ group (train/valid splits); write it with DemoWriter.finalize or `viola-rl collect`"
+            )
         else:
             for split in f["mask"]:
                 missing = [n.decode() for n in f["mask"][split][()] if n.decode() not in data]
                 if missing:
-                    s.problems.append(f"mask/{split} names demos not in data/: {missing[:5]}")
+                    s.problems.append(
+                        f"mask/{split} names demos not in data/: {missing[:5]}; rewrite mask/ with the demos "
+                        "that exist"
+                    )
     return s
 
 

@@ -52,7 +52,7 @@ from viola_rl.hardware import saved_policy_config
 from viola_rl.keys import IMAGE_KEYS, OBS_KEYS, PROPOSALS, PROPRIO_KEYS
 from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder, missing_proposals
 from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
-from viola_rl.modules.saved import read_model_file
+from viola_rl.modules.saved import load_weights_only, read_model_file
 from viola_rl.proposals.transform import ProposalTransform
 
 __all__ = [
@@ -109,7 +109,9 @@ def load_encoder(
     actor.load_state_dict(data["policy"])
     encoder = find_module(actor, ObjectCentricEncoder)
     if online is not None and online.exists():
-        state = torch.load(online, map_location="cpu", weights_only=True)
+        state = load_weights_only(
+            online, "OnlineFinetuner checkpoint", "pass an OnlineFinetuner.save() folder"
+        )
         encoder.load_state_dict(state["encoder"])
     log.info("loaded the %s encoder of %s (D = %d, T = %d)", kind, path, config.embed_dim, config.history)
     return encoder.to(device).eval()

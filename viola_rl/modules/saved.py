@@ -1,26 +1,104 @@
 """The tag and reader of a model file (what :meth:`viola_rl.VIOLA.save` writes), at the networks' layer, so the
 encoder can be loaded from one (:func:`viola_rl.modules.compose.load_encoder`) without the agent. The writer and
-the rest of the layout are in :mod:`viola_rl.agents.model_file`."""
+the rest of the layout are in :mod:`viola_rl.agents.model_file`.
+
+:func:`load_weights_only` is the one reader of every torch file the library saves (model files, trainer and
+fine-tuner checkpoints): ``torch.load(weights_only=True)``, with a missing, corrupt or code-carrying file
+turned into a one-line error that names the file and what to do.
+"""
 
 from __future__ import annotations
 
 import os
+import pickle
+import re
+from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["FORMAT", "read_model_file"]
+__all__ = ["FORMAT", "CheckpointError", "load_weights_only", "newer_format", "read_model_file"]
 
 #: the ``"format"`` entry of every model file
 FORMAT = "viola_rl.VIOLA/1"
+_REMAKE = "pass the model file written by `VIOLA.save` / `viola-rl train`"
+
+
+class CheckpointError(ValueError):
+    """A saved file is corrupt, refused by ``weights_only=True``, of another kind, or of a newer format."""
+
+
+def _refusal(err: BaseException) -> str:
+    """The reason torch's weights-only unpickler gave, in a few words."""
+    m = re.search(
+        r"WeightsUnpickler error:\s*(.+?)(?: was not an allowed global|\.? Please|\n\n|$)", str(err)
+    )
+    reason = " ".join(m.group(1).split()) if m else type(err).__name__
+    if reason.startswith("Unsupported global"):
+        return f"it holds pickled Python objects ({reason.split(':', 1)[1].strip()})"
+    return f"not a torch.save file of tensors ({reason})"
+
+
+def load_weights_only(path: str | os.PathLike, what: str, fix: str) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU. ``what`` names the kind of file (``"model file"``)
+    and ``fix`` says what to do; both go into the errors: ``FileNotFoundError`` (no such file),
+    ``IsADirectoryError`` (a folder), :class:`CheckpointError` (refused by the weights-only unpickler, so
+    nothing in the file ran; or truncated / corrupt)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} {path} does not exist; {fix}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a {what}; {fix}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(
+            f"{path} is not a viola_rl {what}: torch.load(weights_only=True) refused it ({_refusal(e)}) and "
+            f"nothing in it was run; {fix}"
+        ) from e
+    except (RuntimeError, EOFError, KeyError, ValueError, OSError) as e:
+        reason = " ".join(str(e).split())[:120] or type(e).__name__
+        raise CheckpointError(
+            f"{path} cannot be read as a {what}: it is truncated or corrupt ({reason}); {fix}"
+        ) from e
+
+
+def newer_format(found: Any, expected: str) -> bool:
+    """True when ``found`` names a later version of ``expected``'s format (``"x/2"`` for ``"x/1"``)."""
+    if not isinstance(found, str):
+        return False
+    name, _, version = expected.rpartition("/")
+    found_name, _, found_version = found.rpartition("/")
+    return found_name == name and found_version.isdigit() and int(found_version) > int(version)
 
 
 def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
     """The payload of a model file (``weights_only=True``); ``ValueError`` for any other file."""
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ValueError(
-            f"{path} is not a VIOLA.save() file (format {FORMAT!r}); pass the model file written by "
-            "`VIOLA.save` / `viola-rl train`, or an OnlineFinetuner.save() directory"
+    path = Path(path)
+    if path.is_dir() and (path / "online.pt").exists():
+        raise IsADirectoryError(
+            f"{path} is an OnlineFinetuner.save() folder, not a model file; load it with "
+            f"OnlineFinetuner.load({str(path)!r}) (its BC agent alone: VIOLA.load of {path / 'bc.pt'})"
         )
-    return data
+    data = load_weights_only(path, "model file", _REMAKE)
+    fmt = data.get("format") if isinstance(data, dict) else None
+    if fmt == FORMAT:
+        return data
+    if newer_format(fmt, FORMAT):
+        raise CheckpointError(
+            f"{path} was written by a newer viola_rl (format {fmt!r}; this version reads {FORMAT!r}); "
+            "upgrade viola_rl (`pip install -U viola_rl`) to load it"
+        )
+    if isinstance(fmt, str) and fmt.startswith("viola_rl.online/"):
+        raise CheckpointError(
+            f"{path} is an OnlineFinetuner checkpoint, not a model file; load its folder with "
+            f"OnlineFinetuner.load({str(path.parent)!r})"
+        )
+    if isinstance(data, dict) and "policy" in data and "extra" in data:
+        raise CheckpointError(
+            f"{path} is a Trainer checkpoint (best.pt / last.pt / step_<N>.pt), not a model file; load the "
+            "run's model file, then agent.load_weights(path)"
+        )
+    raise CheckpointError(
+        f"{path} is not a VIOLA.save() file (format {fmt!r}, expected {FORMAT!r}); {_REMAKE}"
+    )

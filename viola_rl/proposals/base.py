@@ -82,6 +82,11 @@ class ProposalModel(nn.Module):
     k: int = DEFAULT_K
     nms_iou: float | None = NMS_IOU
 
+    @property
+    def max_k(self) -> int | None:
+        """The most candidate boxes a frame gets from :meth:`raw_proposals` (None: no fixed bound)."""
+        return None
+
     def raw_proposals(self, images: torch.Tensor) -> tuple[Sequence[torch.Tensor], Sequence[torch.Tensor]]:
         raise NotImplementedError(f"{type(self).__name__} must implement raw_proposals(images)")
 
@@ -89,7 +94,14 @@ class ProposalModel(nn.Module):
         """Set the number of boxes ``k`` and the NMS IoU (None: no extra NMS); returns self."""
         if k is not None:
             if k < 1:
-                raise ValueError(f"k must be >= 1, got {k}")
+                raise ValueError(
+                    f"k (proposals kept per frame) must be >= 1, got {k}; pass num_proposals / --k >= 1"
+                )
+            if self.max_k is not None and k > self.max_k:
+                raise ValueError(
+                    f"k={k} is more boxes than {type(self).__name__} gives per frame ({self.max_k}); the rest would "
+                    f"be padding: pass num_proposals / --k <= {self.max_k}"
+                )
             self.k = int(k)
         if nms_iou != "keep":
             self.nms_iou = nms_iou
@@ -116,6 +128,10 @@ class ResizedProposals(ProposalModel):
     def __init__(self, model: ProposalModel, size: int) -> None:
         super().__init__()
         self.model, self.size = model, int(size)
+
+    @property
+    def max_k(self) -> int | None:
+        return self.model.max_k
 
     def raw_proposals(self, images: torch.Tensor) -> tuple[Sequence[torch.Tensor], Sequence[torch.Tensor]]:
         scale = self.size / images.shape[-1]

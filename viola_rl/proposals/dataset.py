@@ -29,9 +29,21 @@ logger = logging.getLogger(__name__)
 BOXES_KEY, SCORES_KEY = PROPOSALS, PROPOSAL_SCORES
 
 
-def _demo_names(data: h5py.Group) -> list[str]:
-    names = [n for n in data.keys() if n.startswith("demo_")]
-    return sorted(names, key=lambda n: int(n.split("_")[1]) if n.split("_")[1].isdigit() else n)
+def _frames(f: h5py.File, name: str, image_key: str) -> h5py.Dataset:
+    """``data/<name>/obs/<image_key>``, checked to be (T, H, W, 3) uint8 frames (:class:`DatasetError` else)."""
+    from viola_rl.data.hdf5 import DatasetError, obs_problem
+
+    grp = f["data"][name]
+    obs = grp["obs"] if "obs" in grp else {}
+    if image_key not in obs:
+        raise DatasetError(
+            f"{f.filename}: data/{name}/obs has no {image_key!r} (keys: {sorted(obs.keys())}); pass the key of "
+            "the workspace camera's frames (--image-key)"
+        )
+    problem = obs_problem(image_key, obs[image_key].shape, obs[image_key].dtype)
+    if problem is not None:
+        raise DatasetError(f"{f.filename}: data/{name}/{problem}")
+    return obs[image_key]
 
 
 def has_proposals(obs: h5py.Group, source: str, k: int) -> bool:
@@ -79,22 +91,21 @@ def propose_dataset(
     progress: bool = True,
 ) -> dict[str, int]:
     """Add proposals to every demo of the robomimic HDF5 file at ``path``; returns counts written/skipped."""
+    from viola_rl.data.hdf5 import demo_names, open_dataset
+
     model.configure(k=k)
     written = skipped = 0
-    with h5py.File(path, "r+") as f:
-        if "data" not in f:
-            raise ValueError(f"{path} is not a robomimic dataset (no 'data' group)")
+    with open_dataset(path, "r+") as f:
+        demos = demo_names(f)  # DatasetError without a data/ group
         data = f["data"]
-        demos = _demo_names(data)
         bar = tqdm(demos, desc="propose", unit="demo", disable=not progress)
         for name in bar:
+            frames = _frames(f, name, image_key)
             obs = data[name]["obs"]
-            if image_key not in obs:
-                raise KeyError(f"{path}: {name}/obs has no {image_key!r} (keys: {sorted(obs.keys())})")
             if has_proposals(obs, source, k):
                 skipped += 1
                 continue
-            images = obs[image_key][()]
+            images = frames[()]
             boxes, scores = propose_images(model, images, batch_size)
             _write_demo(obs, boxes, scores, source, k)
             f.flush()
@@ -121,9 +132,13 @@ def sim_rpn_source(weights: str | Path | None = None) -> str:
 
 
 def _image_size(path: str | Path, image_key: str) -> int:
-    with h5py.File(path, "r") as f:
-        first = next(iter(f["data"].values()))
-        return int(first["obs"][image_key].shape[2])
+    from viola_rl.data.hdf5 import DatasetError, demo_names, open_dataset
+
+    with open_dataset(path) as f:
+        names = demo_names(f)
+        if not names:
+            raise DatasetError(f"{path}: no demo_<i> groups in data/; collect demos with `viola-rl collect`")
+        return int(_frames(f, names[0], image_key).shape[2])
 
 
 def model_from_args(args: argparse.Namespace, image_size: int) -> tuple[ProposalModel, str]:

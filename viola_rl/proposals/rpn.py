@@ -151,6 +151,11 @@ class SimRPN(ProposalModel):
             nms_thresh=nms_thresh,
         )
 
+    @property
+    def max_k(self) -> int:
+        """The RPN's ``post_nms_top_n``: the most boxes it keeps per frame."""
+        return int(self.config["post_nms_top_n"])
+
     def _nets(self) -> tuple[SmallBackbone, FineLevel | None, nn.Module]:
         """(backbone, fine level, head): the trained modules, or when proposing (eval mode, no gradients) their
         :class:`~viola_rl.fusion.InferenceCopy` (BatchNorm folded, channels-last; same boxes)."""

@@ -422,7 +422,8 @@ class OnlineFinetuner(abc.ABC):
         state = checkpoint.read(path)
         if overrides.get("method", state["method"]) != state["method"]:
             raise ValueError(
-                f"{path} holds a method={state['method']!r} fine-tuner; it loads only as that method"
+                f"{path} holds a method={state['method']!r} fine-tuner, not {overrides['method']!r}; it loads only "
+                f"as that method: OnlineFinetuner.load(path) without method="
             )
         bc = bc_agent if bc_agent is not None else VIOLA.load(path / "bc.pt")
         ft = cls(bc, state["task"], state["dataset"], OnlineConfig(**{**state["config"], **overrides}))

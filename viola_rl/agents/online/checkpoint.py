@@ -25,10 +25,9 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
-
 from viola_rl.agents.rng import get_rng_state, set_rng_state
 from viola_rl.atomic import atomic_torch_save
+from viola_rl.modules.saved import CheckpointError, load_weights_only, newer_format
 
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
@@ -46,8 +45,13 @@ def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, A
     fmt = state.get("format") if isinstance(state, dict) else None
     if fmt == FORMAT:
         return state
+    if newer_format(fmt, FORMAT):
+        raise CheckpointError(
+            f"{where} was written by a newer viola_rl (format {fmt!r}; this version reads {FORMAT!r} and "
+            f"{FORMAT_V1!r}); upgrade viola_rl (`pip install -U viola_rl`) to load it"
+        )
     if fmt != FORMAT_V1:
-        raise ValueError(
+        raise CheckpointError(
             f"{where} is not an OnlineFinetuner checkpoint (format {fmt!r}, expected {FORMAT!r} or "
             f"{FORMAT_V1!r}); pass the folder OnlineFinetuner.save() wrote"
         )
@@ -138,8 +142,15 @@ def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = Tr
 
 def read(path: str | os.PathLike) -> dict[str, Any]:
     """``path/online.pt`` in format 2 (read with ``weights_only=True``)."""
-    file = Path(path) / "online.pt"
-    return upgrade(torch.load(file, map_location="cpu", weights_only=True), str(file))
+    path = Path(path)
+    if path.is_file():
+        raise NotADirectoryError(
+            f"{path} is a file; OnlineFinetuner.load takes the folder OnlineFinetuner.save() wrote (a VIOLA "
+            "model file loads with VIOLA.load)"
+        )
+    file = path / "online.pt"
+    fix = "pass the folder OnlineFinetuner.save() wrote (it holds online.pt, bc.pt and buffers/)"
+    return upgrade(load_weights_only(file, "OnlineFinetuner checkpoint", fix), str(file))
 
 
 def load_buffers(ft: OnlineFinetuner, path: str | os.PathLike, demo_capacity: int) -> None:
