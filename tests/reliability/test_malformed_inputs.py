@@ -1,7 +1,7 @@
 """Malformed inputs (issue 28): each case builds one bad input in ``tmp_path`` (builders: ``malformed.py``)
-from the small synthetic datasets and models the other tests use, hands it to the entry point a user would, and
-checks that it is refused with the right exception and a one-line message that names what is wrong (file, key,
-value) and says what to do.
+from the small synthetic datasets and models the other tests use, hands it to the entry point a user would,
+and checks that it is refused with the right exception and a one-line message that names what is wrong (file,
+key, value) and says what to do.
 
 The table cases are :data:`CASES` (``id`` and ``says``: the input and the expected outcome in one line); the
 cases that need more than one call are functions, with that line as their docstring.

@@ -16,7 +16,8 @@ robomimic casts every array it loads to float32 (images are converted later), so
 float32 actions are both read correctly by it.
 
 This module holds what every other one builds on: :class:`DatasetError`, opening a file, demo names and
-splits, :func:`write_shard` (one demo, checked and cast to the dtypes above, written atomically) and the
+splits, the checks every reader applies (:func:`obs_problem`: image and proposal layouts; :func:`read_env_args`),
+:func:`write_shard` (one demo, checked and cast to the dtypes above, written atomically) and the
 readers (:func:`iter_demos`, :func:`load_demos`, :func:`obs_stats`). Assembling shards into the main file
 crash-safely is :mod:`viola_rl.data.writer`; checking a whole file is :mod:`viola_rl.data.validation`.
 """
@@ -41,8 +42,8 @@ __all__ = [
     "DatasetError",
     "demo_names",
     "iter_demos",
-    "obs_problem",
     "load_demos",
+    "obs_problem",
     "obs_stats",
     "open_dataset",
     "write_shard",
@@ -51,6 +52,13 @@ __all__ = [
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 #: keys renamed on load (everything else keeps its HDF5 name)
 _RENAME = {"actions": "action", "rewards": "reward", "dones": "done", "states": "state"}
+#: what to do about a demo whose content is unusable (it cannot be repaired in place)
+REDO_DEMO = "re-collect the dataset, or delete that demo (h5py: del f['data/<demo>']) and its name in mask/"
+#: what to do about a missing or unreadable ``data.attrs["env_args"]``
+ENV_ARGS_FIX = (
+    "set it to the JSON of the env that made the demos (h5py: f['data'].attrs['env_args'] = "
+    "json.dumps(env.env_args()) for a viola_envs task) or re-collect the dataset"
+)
 
 
 class DatasetError(ValueError):
@@ -121,22 +129,13 @@ def demo_names(f: h5py.File, split: str | Sequence[str] | None = None) -> list[s
 
 
 # --------------------------------------------------------------------------- checks
-#: what to do about a demo whose content is unusable (it cannot be repaired in place)
-REDO_DEMO = "re-collect the dataset, or delete that demo (h5py: del f['data/<demo>']) and its name in mask/"
-#: what to do about a missing or unreadable ``data.attrs["env_args"]``
-ENV_ARGS_FIX = (
-    "set it to the JSON of the env that made the demos (h5py: f['data'].attrs['env_args'] = "
-    "json.dumps(env.env_args()) for a viola_envs task) or re-collect the dataset"
-)
-
-
 def obs_problem(key: str, shape: Sequence[int], dtype: Any) -> str | None:
     """What is wrong with an ``obs/<key>`` dataset of this shape and dtype (with what to do), or None.
 
-    Images (``*_image`` keys, or any 4-D array) must be ``(T, H, W, 3)`` uint8, as robomimic stores them;
-    ``proposals`` must be ``(T, K, 4)`` boxes."""
+    Images (``*_image`` keys) must be ``(T, H, W, 3)`` uint8, as robomimic stores them; ``proposals`` must be
+    ``(T, K, 4)`` boxes."""
     shape, dtype = tuple(int(n) for n in shape), np.dtype(dtype)
-    if key.endswith("_image") or len(shape) == 4:
+    if key.endswith("_image"):
         if len(shape) == 4 and shape[-1] != 3 and shape[1] == 3:
             return (
                 f"obs/{key} is channels-first {shape}; robomimic images are channels-last (T, H, W, 3): "
