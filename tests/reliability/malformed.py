@@ -1,5 +1,6 @@
-"""Builders of the bad inputs of ``test_malformed_inputs.py``: each makes one malformed file in a test's
-``tmp_path`` from the small synthetic dataset (or the shipped scenes) the other tests use."""
+"""Builders of the bad inputs of ``test_malformed_inputs.py`` (each makes one malformed file in a test's
+``tmp_path`` from the small synthetic dataset, or the shipped scenes, the other tests use) and the entry points
+a user would hand them to."""
 
 from __future__ import annotations
 
@@ -12,9 +13,16 @@ from typing import Any
 
 import h5py
 import numpy as np
+import pytest
 
 import viola_envs.initial_states as ist
+from viola_rl.agents.viola import VIOLA
+from viola_rl.data.hdf5 import DatasetError
+from viola_rl.data.sampler import SequenceDataset
 from viola_rl.data.synthetic import write_synthetic
+from viola_rl.data.validation import validate
+from viola_rl.proposals.dataset import propose_dataset
+from viola_rl.proposals.rpn import SimRPN
 
 Edit = Callable[[h5py.File], Any]
 
@@ -122,6 +130,43 @@ def file_with(name: str, data: bytes) -> Callable[[Path], Path]:
         return tmp / name
 
     return build
+
+
+# ------------------------------------------------------------------------------------------ entry points
+KEYS = ["agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos"]
+OBS_KEYS = [f"obs/{k}" for k in KEYS]
+REDO = "re-collect the dataset"  # what the readers say about a demo they cannot use
+IMAGE0, IMAGE1 = "data/demo_0/obs/agentview_image", "data/demo_1/obs/agentview_image"
+
+
+def agent(path: Path | None, **kw: Any) -> VIOLA:
+    """VIOLA(dataset=path) with the quick preset (K = 4), as a user builds one to train."""
+    return VIOLA(None, path, "quick", logger=None, **kw)
+
+
+def windows(path: Path, keys: list[str] = KEYS) -> SequenceDataset:
+    """The training dataset VIOLA.learn samples from (windows of T = 3 steps)."""
+    return SequenceDataset(path, keys, seq_len=3, batch_size=2)
+
+
+def validate_problem(word: str) -> Callable[[Path], None]:
+    """validate() raises listing every problem: re-raise the header (it names the file) and the problem
+    line holding ``word``."""
+
+    def call(path: Path) -> None:
+        with pytest.raises(DatasetError) as err:
+            validate(path)
+        header, *problems = str(err.value).splitlines()
+        lines = [line.strip() for line in problems if word in line]
+        assert lines, str(err.value)
+        raise DatasetError(f"{header} {lines[0]}")
+
+    return call
+
+
+def propose(k: int = 4) -> Callable[[Path], Any]:
+    """propose_dataset with an untrained tiny RPN (every case fails before it proposes)."""
+    return lambda path: propose_dataset(path, SimRPN(width=8, channels=16), "test", k=k, progress=False)
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
