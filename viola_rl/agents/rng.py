@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["get_rng_state", "seeded", "set_rng_state"]
+__all__ = ["get_rng_state", "seed_all", "seeded", "set_global_rng_state", "set_rng_state"]
 
 
 def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
@@ -39,6 +39,17 @@ def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
 
 def set_rng_state(state: dict[str, Any], generators: Sequence[torch.Generator] = ()) -> None:
     """Inverse of :func:`get_rng_state` (``generators`` in the same order)."""
+    set_global_rng_state(state)
+    saved = state.get("generators", [])
+    if len(saved) != len(generators):
+        raise ValueError(f"checkpoint has {len(saved)} generator states, this run has {len(generators)}")
+    for g, s in zip(generators, saved):
+        g.set_state(s)
+
+
+def set_global_rng_state(state: dict[str, Any]) -> None:
+    """Torch's, CUDA's, numpy's and Python's RNG states from :func:`get_rng_state` (not the private
+    generators')."""
     torch.set_rng_state(state["torch"])
     meta = state["numpy_meta"].tolist()
     np.random.set_state(
@@ -55,11 +66,13 @@ def set_rng_state(state: dict[str, Any], generators: Sequence[torch.Generator] =
     random.setstate((py[0], tuple(py[1:]), None if math.isnan(gauss) else gauss))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    saved = state.get("generators", [])
-    if len(saved) != len(generators):
-        raise ValueError(f"checkpoint has {len(saved)} generator states, this run has {len(generators)}")
-    for g, s in zip(generators, saved):
-        g.set_state(s)
+
+
+def seed_all(seed: int) -> None:
+    """Seed torch's (and CUDA's), numpy's and Python's global RNGs with ``seed``."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
 
 
 @contextlib.contextmanager
@@ -67,11 +80,9 @@ def seeded(seed: int, generators: Sequence[torch.Generator] = ()) -> Iterator[No
     """Run a block with every RNG seeded to ``seed``, then put the previous states back."""
     saved = get_rng_state(generators)
     try:
-        torch.manual_seed(seed)
+        seed_all(seed)
         for g in generators:
             g.manual_seed(seed)
-        np.random.seed(seed % 2**32)
-        random.seed(seed)
         yield
     finally:
         set_rng_state(saved, generators)

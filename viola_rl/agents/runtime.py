@@ -13,17 +13,27 @@ import os
 import torch
 
 from viola_rl import hardware
+from viola_rl.distributed import env_context
 
 __all__ = ["make_logger", "resolve_device", "resolve_precision"]
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """``device`` as a ``torch.device``; "auto" is CUDA when it is available, else the CPU."""
+    """``device`` as a ``torch.device``; "auto" is CUDA when it is available, else the CPU. In a torchrun job
+    "cuda" (or "auto" on a GPU machine) without an index is this rank's GPU, ``cuda:LOCAL_RANK``."""
     if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"device {device} requested but CUDA is not available; use device='cpu'")
+    ctx = env_context()
+    if device.type == "cuda" and device.index is None and ctx is not None:
+        if ctx.local_rank >= torch.cuda.device_count():
+            raise RuntimeError(
+                f"LOCAL_RANK={ctx.local_rank} but this machine has {torch.cuda.device_count()} GPU(s); "
+                "start at most one process per GPU (torchrun --nproc_per_node <= the GPU count)"
+            )
+        device = torch.device("cuda", ctx.local_rank)
     return device
 
 

@@ -14,6 +14,17 @@ Checkpoints (``torch.load(path, weights_only=True)`` loads them):
 
 Both are written atomically (:func:`viola_rl.atomic.atomic_torch_save`: temporary file in the same folder, then
 ``os.replace``).
+
+Under torchrun (:mod:`viola_rl.distributed`) the loss module runs inside ``DistributedDataParallel`` (its
+BatchNorms synchronised when there are several ranks), the training and selection losses are those of the
+global batch, and rank 0 alone writes checkpoints and logs. ``last.pt`` then also holds the world size and
+every rank's RNG states. Resuming it:
+
+* with the same number of ranks continues exactly (the same weights as a run that was never stopped);
+* with another number of ranks (or in a plain process) restores weights, optimiser, schedule, step, curve and
+  the selected best exactly; the shared sampling generator continues where it was between torchrun jobs (the
+  same global batches follow, since they do not depend on N), while each rank's augmentation and dropout
+  streams start again from ``viola_rl.distributed.rank_seed(seed, rank, step)``.
 """
 
 from __future__ import annotations
@@ -33,9 +44,16 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from viola_rl.agents.presets import TrainConfig
-from viola_rl.agents.rng import get_rng_state, seeded, set_rng_state
+from viola_rl.agents.rng import get_rng_state, seed_all, seeded, set_global_rng_state, set_rng_state
 from viola_rl.agents.runtime import resolve_device, resolve_precision
 from viola_rl.atomic import atomic_torch_save
+from viola_rl.distributed import (
+    all_gather_objects,
+    all_reduce_sum,
+    convert_batchnorm,
+    init_process_group,
+    rank_seed,
+)
 
 __all__ = ["Trainer"]
 
@@ -77,6 +95,9 @@ class Trainer:
             eval-mode loss on ``checkpoint_batches`` fixed held-out windows is measured at every selection
             pass and snapshot (``curve["heldout_step"]`` / ``curve["heldout_loss"]``, logged as
             ``val/heldout_loss``). It is recorded, not used for the selection of ``best.pt``.
+        mask_key: the loss is a mean over the batch's True entries of this key (``"mask"``: the real steps).
+            With several ranks, each rank's loss is weighted by its share of them, so the averaged gradient
+            is that of the mean over the global batch. None: the loss is a mean over equal-sized batches.
     """
 
     def __init__(
@@ -94,18 +115,29 @@ class Trainer:
         extra: dict[str, Any] | None = None,
         generators: Sequence[torch.Generator] = (),
         heldout_sample: Callable[[], TensorDictBase] | None = None,
+        mask_key: str | None = None,
     ) -> None:
         self.config = config
+        self.mask_key = mask_key
         self.heldout_sample = heldout_sample
         self.generators = list(generators)
         self.device = resolve_device(config.device)
+        #: this process's torchrun job (None: a plain process)
+        self.dist = init_process_group(self.device)
+        self.world_size = 1 if self.dist is None else self.dist.world_size
+        self.is_main = self.dist is None or self.dist.is_main
         self.policy = policy
         self.loss_module = loss_module.to(self.device)
         if channels_last:
             self.loss_module.to(memory_format=torch.channels_last)
+        if self.world_size > 1:
+            n_bn = convert_batchnorm(self.loss_module)
+            log.info("rank %d: %d BatchNorm layers use the global batch's statistics", self.dist.rank, n_bn)
+        if self.dist is not None:  # every rank its own augmentation / dropout stream
+            seed_all(rank_seed(config.seed, self.dist.rank))
         self.sample = sample
         self.augment = augment
-        self.logger = logger
+        self.logger = logger if self.is_main else None
         self.checkpoint_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
         self.extra = dict(extra or {})
         self.steps_per_epoch = max(1, int(steps_per_epoch))
@@ -118,6 +150,9 @@ class Trainer:
         use_scaler = self.autocast_dtype is torch.float16 and self.device.type == "cuda"
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
         self._forward = torch.compile(self.loss_module) if config.compile else self.loss_module
+        self._train_forward = self._forward
+        if self.dist is not None:
+            self._train_forward = self._data_parallel()
         self.step = 0
         self.best_loss = math.inf
         self.best_step = -1
@@ -144,6 +179,44 @@ class Trainer:
             )
         return torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda _: 1.0)
 
+    def _data_parallel(self) -> nn.Module:
+        """The loss module inside ``DistributedDataParallel`` (rank 0's weights and buffers broadcast to all;
+        unused-parameter detection only where a probe finds parameters without a gradient)."""
+        from torch.nn.parallel import DistributedDataParallel
+
+        unused = self._unused_parameters()
+        if unused:
+            log.warning("%d parameter(s) get no gradient (%s ...): DDP looks for them every step", len(unused),
+                        ", ".join(unused[:3]))  # fmt: skip
+        ddp = DistributedDataParallel(
+            self.loss_module,
+            device_ids=[self.device.index] if self.device.type == "cuda" else None,
+            find_unused_parameters=bool(unused),
+        )
+        return torch.compile(ddp) if self.config.compile else ddp
+
+    def _unused_parameters(self) -> list[str]:
+        """Trainable parameters the loss gives no gradient, probed once on a fixed batch in eval mode
+        (nothing is updated and every RNG is put back)."""
+        named = [(n, p) for n, p in self.loss_module.named_parameters() if p.requires_grad]
+        was_training = self.loss_module.training
+        self.loss_module.eval()
+        try:
+            with seeded(self.config.seed + 3, self.generators):
+                batch = self.sample().to(self.device)
+                with self._autocast():
+                    loss, _ = _sum_losses(self.loss_module(batch))
+                grads = torch.autograd.grad(loss, [p for _, p in named], allow_unused=True)
+        finally:
+            self.loss_module.train(was_training)
+        return [n for (n, _), g in zip(named, grads) if g is None]
+
+    def _weight(self, batch: TensorDictBase) -> float:
+        """How much this batch counts in a mean over batches: its real steps under ``mask_key``, else 1."""
+        if self.mask_key is not None and self.mask_key in batch.keys():
+            return float(batch[self.mask_key].sum())
+        return 1.0
+
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.autocast_dtype is None:
             return contextlib.nullcontext()
@@ -158,14 +231,16 @@ class Trainer:
         if self.augment is not None:
             batch = self.augment(batch)
         with self._autocast():
-            out = self._forward(batch)
+            out = self._train_forward(batch)
         loss, parts = _sum_losses(out)
-        if not torch.isfinite(loss):
+        n_pred = int(batch["mask"].sum()) if "mask" in batch.keys() else batch.numel()
+        scale, global_loss, parts, n_pred = self._reduce_step(batch, loss, parts, n_pred)
+        if not math.isfinite(global_loss):
             raise FloatingPointError(
-                f"training loss is {loss.item()} at step {self.step}; lower lr or grad_clip"
+                f"training loss is {global_loss} at step {self.step}; lower lr or grad_clip"
             )
         self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(loss).backward()
+        self.scaler.scale(loss * scale if scale != 1.0 else loss).backward()
         grad_norm = math.nan
         if self.config.grad_clip is not None:
             self.scaler.unscale_(self.optimizer)
@@ -177,30 +252,46 @@ class Trainer:
         lr = self.optimizer.param_groups[0]["lr"]
         self.scheduler.step()
         self.step += 1
-        n_pred = int(batch["mask"].sum()) if "mask" in batch.keys() else batch.numel()
         dt = max(time.perf_counter() - t0, 1e-9)
-        metrics = {f"train/{k}": float(v.detach().float().mean()) for k, v in parts.items()}
-        metrics.update({"train/loss": float(loss.detach()), "train/lr": lr, "train/grad_norm": grad_norm})
+        metrics = {f"train/{k}": v for k, v in parts.items()}
+        metrics.update({"train/loss": global_loss, "train/lr": lr, "train/grad_norm": grad_norm})
         metrics["charts/predictions_per_s"] = n_pred / dt
         return metrics
+
+    def _reduce_step(
+        self, batch: TensorDictBase, loss: torch.Tensor, parts: dict[str, torch.Tensor], n_pred: int
+    ) -> tuple[float, float, dict[str, float], int]:
+        """(the factor on this rank's loss before backward, the global batch's loss, its metrics averaged
+        over the ranks, its predictions). One small all-reduce under torchrun; none in a plain process."""
+        values = {k: float(v.detach().float().mean()) for k, v in parts.items()}
+        if self.dist is None:
+            return 1.0, float(loss.detach()), values, n_pred
+        w = self._weight(batch)
+        names = sorted(values)
+        local = torch.tensor([w, w * float(loss.detach()), float(n_pred), *(values[k] for k in names)])
+        total = all_reduce_sum(local).tolist()
+        averaged = {k: v / self.world_size for k, v in zip(names, total[3:])}
+        return self.world_size * w / total[0], total[1] / total[0], averaged, int(total[2])
 
     # ---- checkpoint selection
     @torch.no_grad()
     def _fixed_windows_loss(self, sample: Callable[[], TensorDictBase], seed: int) -> float:
         was_training = self.loss_module.training
         self.loss_module.eval()
-        total, count = 0.0, 0
+        per_batch: list[tuple[float, float]] = []  # (weight * loss, weight) of each batch on this rank
         try:
             with seeded(seed, self.generators):
                 for _ in range(self.config.checkpoint_batches):
                     batch = sample().to(self.device)
                     with self._autocast():
                         loss, _ = _sum_losses(self._forward(batch))
-                    total += float(loss)
-                    count += 1
+                    w = self._weight(batch) if self.dist is not None else 1.0
+                    per_batch.append((w * float(loss), w))
         finally:
             self.loss_module.train(was_training)
-        return total / max(count, 1)
+        # each batch's loss over the global batch (the ranks' shares summed), then the mean over batches
+        totals = all_reduce_sum(torch.tensor(per_batch, dtype=torch.float64)).tolist()
+        return sum(a / b for a, b in totals) / max(len(totals), 1)
 
     def selection_loss(self) -> float:
         """Eval-mode loss averaged over ``checkpoint_batches`` fixed windows of the training data."""
@@ -236,7 +327,9 @@ class Trainer:
         """Keep the current weights as ``checkpoints/step_<N>.pt`` (same layout as ``best.pt``)."""
         if self.checkpoint_dir is None:
             return
-        heldout = self._record_heldout()
+        heldout = self._record_heldout()  # every rank: the held-out pass is over the global batch
+        if not self.is_main:
+            return
         state = {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()}
         payload = {
             "policy": state,
@@ -257,7 +350,7 @@ class Trainer:
             self.best_state = {
                 k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()
             }
-            if self.checkpoint_dir is not None:
+            if self.checkpoint_dir is not None and self.is_main:
                 atomic_torch_save(self.best_checkpoint(), self.checkpoint_dir / "best.pt")
         if self.logger is not None:
             self.logger.log_scalar("train/selection_loss", loss, step=self.step)
@@ -277,7 +370,8 @@ class Trainer:
         from tqdm.auto import tqdm
 
         end = self.total_steps if total_steps is None else int(total_steps)
-        bar = tqdm(total=end, initial=self.step, disable=not progress_bar, desc="train", unit="step")
+        show = progress_bar and self.is_main
+        bar = tqdm(total=end, initial=self.step, disable=not show, desc="train", unit="step")
         metrics: dict[str, float] = {}
         try:
             while self.step < end:
@@ -300,7 +394,9 @@ class Trainer:
                 if self.step % self.checkpoint_every == 0 or self.step == end:
                     self._select()
                     if self.checkpoint_dir is not None:
-                        atomic_torch_save(self.state_dict(), self.checkpoint_dir / "last.pt")
+                        state = self.state_dict()  # every rank: it gathers their RNG states
+                        if self.is_main:
+                            atomic_torch_save(state, self.checkpoint_dir / "last.pt")
                 if callback is not None and callback(self, metrics) is False:
                     log.info("callback stopped training at step %d", self.step)
                     break
@@ -326,8 +422,9 @@ class Trainer:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything for an exact resume (plain containers and tensors only)."""
-        return {
+        """Everything for an exact resume (plain containers and tensors only). Under torchrun every rank
+        must call it (it gathers the ranks' RNG states)."""
+        state = {
             "format": "viola_rl.trainer/1",
             "policy": self.policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -342,7 +439,11 @@ class Trainer:
             "config": self.config.to_dict(),
             "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
             "extra": copy.deepcopy(self.extra),
+            "world_size": self.world_size,
         }
+        if self.dist is not None:
+            state["rank_rng"] = all_gather_objects(get_rng_state())
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("format") != "viola_rl.trainer/1":
@@ -351,14 +452,34 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
-        set_rng_state(state["rng"], self.generators)
         self.step = int(state["step"])
+        self._restore_rng(state)
         self.best_loss = float(state["best_loss"])
         self.best_step = int(state["best_step"])
         self.best_state = state["best_state"]
         self.curve = {k: list(v) for k, v in state["curve"].items()}
         for key in ("heldout_step", "heldout_loss"):  # checkpoints from before the held-out loss
             self.curve.setdefault(key, [])
+
+    def _restore_rng(self, state: dict[str, Any]) -> None:
+        """The RNG states of ``state`` (:meth:`load_state_dict`), as the module docstring describes."""
+        ranks = state.get("rank_rng")
+        if self.dist is None and ranks is None:  # plain process, plain checkpoint: exact
+            set_rng_state(state["rng"], self.generators)
+            return
+        saved = state["rng"].get("generators", [])
+        if len(saved) == len(self.generators):
+            for g, s in zip(self.generators, saved):
+                g.set_state(s)
+        else:  # a plain checkpoint in a torchrun job, or the reverse: a fresh shared stream from this step
+            for i, g in enumerate(self.generators):
+                g.manual_seed(rank_seed(self.config.seed, 2**16 + i, self.step))
+        if self.dist is None:
+            set_global_rng_state(state["rng"])  # rank 0's
+        elif ranks is not None and len(ranks) == self.world_size:
+            set_global_rng_state(ranks[self.dist.rank])
+        else:
+            seed_all(rank_seed(self.config.seed, self.dist.rank, self.step))
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_torch_save(self.state_dict(), path)

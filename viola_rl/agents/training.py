@@ -5,6 +5,10 @@ of them when that is set; the held-out demos (``mask/valid`` minus the training 
 trained on. A window is ``seq_len`` consecutive steps of the image and proprio keys, plus ``proposals`` for
 policies that read them, cut to the policy's top K. Proprio normalisation statistics come from the training
 demos and are stored with the weights.
+
+In a torchrun job (:mod:`viola_rl.distributed`) each rank's sampler holds the rank's share of the global
+batch (``batch_size / WORLD_SIZE`` windows, refused when it does not divide) and draws from a private
+generator seeded alike on every rank, so the ranks' windows are disjoint parts of one global batch.
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ from torch import nn
 from viola_rl.agents.model_file import policy_config_dict
 from viola_rl.agents.observations import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.agents.presets import TrainConfig
+from viola_rl.agents.runtime import resolve_device
 from viola_rl.agents.trainer import Trainer
+from viola_rl.distributed import env_context, per_rank_batch
 from viola_rl.modules import PolicyConfig, ProprioNorm
 
 __all__ = ["demo_windows", "fill_proprio_norms", "make_trainer", "training_names"]
@@ -48,12 +54,26 @@ def fill_proprio_norms(policy: nn.Module, dataset: str | os.PathLike, names: Seq
 def demo_windows(
     dataset: str | os.PathLike, names: Sequence[str], *, seq_len: int, batch_size: int, proposals: bool
 ):
-    """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked."""
+    """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked; in a
+    torchrun job, this rank's share of a global batch of ``batch_size`` windows."""
     from viola_rl.data.sampler import SequenceDataset
 
     keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
-    # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
-    return SequenceDataset(dataset, keys, split=list(names), seq_len=seq_len, batch_size=batch_size)
+    ctx = env_context()
+    if ctx is None:
+        # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
+        return SequenceDataset(dataset, keys, split=list(names), seq_len=seq_len, batch_size=batch_size)
+    # every rank draws the global batch from its own generator, in the same state on every rank (seeded
+    # from the config by make_trainer, checkpointed by the trainer), and keeps its rows
+    return SequenceDataset(
+        dataset,
+        keys,
+        split=list(names),
+        seq_len=seq_len,
+        batch_size=per_rank_batch(batch_size, ctx.world_size),
+        seed=0,
+        shard=(ctx.rank, ctx.world_size),
+    )
 
 
 def make_trainer(
@@ -85,6 +105,16 @@ def make_trainer(
     def sample() -> TensorDictBase:
         return top_k(data.sample())
 
+    device = resolve_device(config.device)
+    generators = []  # the samplers' private generators (torchrun jobs): checkpointed with the trainer
+    for i, source in enumerate((data, heldout)):
+        if source is not None and hasattr(source, "to"):
+            source.to(device)  # CUDA: pinned host memory, non-blocking copies
+        gen = getattr(source, "generator", None)
+        if gen is not None:
+            gen.manual_seed(config.seed + i)
+            generators.append(gen)
+
     augment = make_augmentation(
         shift=config.crop_pad,
         random_erasing=policy_config.random_erasing,
@@ -103,4 +133,6 @@ def make_trainer(
         checkpoint_dir=checkpoint_dir,
         extra={"policy_config": policy_config_dict(policy_config), "task": task},
         heldout_sample=None if heldout is None else (lambda: top_k(heldout.sample())),
+        generators=generators,
+        mask_key="mask",  # ViolaBCLoss is a mean over the real steps
     )

@@ -1,4 +1,8 @@
-"""``viola-rl train``: behavioural cloning of a VIOLA (or baseline) policy on a robomimic HDF5 dataset."""
+"""``viola-rl train``: behavioural cloning of a VIOLA (or baseline) policy on a robomimic HDF5 dataset.
+
+``torchrun --nproc_per_node N -m viola_rl train ...`` trains with N data-parallel processes
+(:mod:`viola_rl.distributed`): the preset's batch is the global batch, rank 0 writes the run folder.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +26,12 @@ def _parse_value(text: str) -> Any:
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    p = command_parser("viola-rl train", "Train a VIOLA (or baseline) policy by behavioural cloning.")
+    p = command_parser(
+        "viola-rl train",
+        "Train a VIOLA (or baseline) policy by behavioural cloning. Under torchrun (torchrun "
+        "--nproc_per_node N -m viola_rl train ...) N processes share the preset's batch (gloo on the CPU, "
+        "NCCL with --device cuda); rank 0 writes checkpoints, logs and the model.",
+    )
     add_common(
         p, "dataset", "task", "preset",
         dataset={"required": True, "help": "robomimic-layout HDF5 file of demonstrations with obs/proposals"},
@@ -65,6 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ).is_file():  # refused before torch builds anything (one line at the command line)
         raise FileNotFoundError(f"dataset not found: {args.dataset}")
     from viola_rl.agents.viola import VIOLA  # torch and the model stack: only once the arguments are good
+    from viola_rl.distributed import env_context
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     hp: dict[str, Any] = {}
@@ -82,6 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.device:
         hp["device"] = args.device
     logger = None if args.logger == "none" else args.logger
+    ctx = env_context()
     model = VIOLA(
         args.task,
         args.dataset,
@@ -91,10 +102,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         exp_name=args.exp_name,
         **hp,
     )
-    model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
-    out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
-    model.save(out)
-    print(
-        f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step {model.trainer.best_step})"
-    )
+    if ctx is not None and args.exp_name is None:  # one run folder for the job: rank 0's default name
+        model.exp_name = _shared_name(model.exp_name, model.device)
+    try:
+        model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
+        if ctx is None or ctx.is_main:
+            out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
+            model.save(out)
+            print(
+                f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step "
+                f"{model.trainer.best_step})"
+            )
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
     return 0
+
+
+def _shared_name(name: str, device: Any) -> str:
+    """Rank 0's ``name``, given to every rank (a default run name holds each process's start time)."""
+    import torch.distributed as dist
+
+    from viola_rl.distributed import init_process_group
+
+    init_process_group(device)
+    names = [name]
+    dist.broadcast_object_list(names, src=0)
+    return names[0]

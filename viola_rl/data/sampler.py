@@ -11,6 +11,13 @@ frame. :class:`EpisodeStartSliceSampler` moves the padding to the left by rewrit
 indices (cheap: no data is copied twice), and picks episodes with probability proportional to their
 length, so every step is equally likely to end a window (robomimic samples uniformly over steps; the
 stock sampler picks episodes uniformly, which over-samples short demonstrations).
+
+Data-parallel runs (``viola_rl.distributed``): with ``shard=(rank, world_size)`` every rank's sampler draws
+the same global batch of ``world_size * batch_size`` windows from a generator seeded alike on every rank,
+and keeps rows ``rank * batch_size`` to ``(rank + 1) * batch_size``: the ranks train on disjoint draws, and
+the global batch of a step is the same whatever the number of ranks. Only indices are drawn for the whole
+batch; each rank gathers the data of its own windows. On CUDA, batches are gathered into pinned host memory
+and copied with ``non_blocking=True``.
 """
 
 from __future__ import annotations
@@ -46,11 +53,18 @@ class EpisodeStartSliceSampler(SliceSampler):
     Args:
         slice_len: window length T.
         traj_key: the storage key holding episode ids.
+        shard: ``(rank, world_size)``: draw ``world_size`` times the asked windows and return the rank's
+            contiguous share of them (every rank's generator must be in the same state).
 
     Seed it through the replay buffer (``TensorDictReplayBuffer(generator=...)``), which sets ``_rng``.
     """
 
-    def __init__(self, slice_len: int = 10, *, traj_key: str = "episode") -> None:
+    def __init__(
+        self, slice_len: int = 10, *, traj_key: str = "episode", shard: tuple[int, int] = (0, 1)
+    ) -> None:
+        rank, world = shard
+        if not 0 <= rank < world:
+            raise ValueError(f"shard=(rank, world_size) needs 0 <= rank < world_size, got {shard}")
         super().__init__(
             slice_len=slice_len,
             traj_key=traj_key,
@@ -62,6 +76,7 @@ class EpisodeStartSliceSampler(SliceSampler):
             truncated_key=None,
         )
         self.slice_len = slice_len
+        self.shard = (int(rank), int(world))
 
     def _sample_slices(
         self, lengths, start_idx, stop_idx, seq_length, num_slices, storage_length, traj_idx=None, *, storage
@@ -73,7 +88,12 @@ class EpisodeStartSliceSampler(SliceSampler):
         )
 
     def sample(self, storage, batch_size: int) -> tuple[Any, dict]:
-        index, info = super().sample(storage, batch_size)
+        rank, world = self.shard
+        index, info = super().sample(storage, batch_size * world)
+        if world > 1:  # the rank's rows of the global batch (index and info are (B * world, T, ...))
+            rows = slice(rank * (batch_size // self.slice_len), (rank + 1) * (batch_size // self.slice_len))
+            index = tuple(i[rows] for i in index)
+            info = {k: (v[rows] if torch.is_tensor(v) and v.ndim >= 2 else v) for k, v in info.items()}
         mask = info.get(_MASK)
         t = self.slice_len
         if mask is None:  # not emitted by this torchrl version when no window is short: all real
@@ -102,7 +122,9 @@ class SequenceDataset:
         transform: optional callable applied to each (B, T) batch (e.g. ``make_augmentation()``).
         device: device of the returned batches.
         prefetch: number of batches prepared ahead by TorchRL's buffer threads (0 = none).
-        seed: seed of the sampling generator.
+        seed: seed of the sampling generator (None: torch's global RNG).
+        shard: ``(rank, world_size)`` of a data-parallel run: ``batch_size`` is this rank's share of a
+            global batch of ``world_size * batch_size`` windows (needs ``seed``, the same on every rank).
     """
 
     def __init__(
@@ -119,11 +141,13 @@ class SequenceDataset:
         device: torch.device | str = "cpu",
         prefetch: int = 0,
         seed: int | None = None,
+        shard: tuple[int, int] = (0, 1),
     ) -> None:
         if storage not in ("memory", "memmap"):
             raise ValueError(f"storage must be 'memory' or 'memmap', got {storage!r}")
+        if shard[1] > 1 and seed is None:
+            raise ValueError("a sharded SequenceDataset needs a seed, the same on every rank")
         self.seq_len, self.batch_size = seq_len, batch_size
-        self.device = torch.device(device)
         self.transform = transform
         self._scratch: Path | None = None
         n = self._count(source, split)
@@ -136,16 +160,18 @@ class SequenceDataset:
             store = LazyMemmapStorage(n, scratch_dir=self._scratch)
         else:
             store = LazyTensorStorage(n)
-        gen = torch.Generator().manual_seed(seed) if seed is not None else None
-        self.sampler = EpisodeStartSliceSampler(seq_len)
+        #: the sampling generator (None: torch's global RNG); a trainer checkpoints its state
+        self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        self.sampler = EpisodeStartSliceSampler(seq_len, shard=shard)
         # the buffer hands its generator to the sampler (ReplayBuffer.set_rng)
         self.buffer = TensorDictReplayBuffer(
             storage=store,
             sampler=self.sampler,
             batch_size=batch_size * seq_len,
             prefetch=prefetch or None,
-            generator=gen,
+            generator=self.generator,
         )
+        self.to(device)
         self.num_episodes = self._fill(source, obs_keys, split)
         log.info("SequenceDataset: %d episodes, %d steps (%s storage)", self.num_episodes, n, storage)
 
@@ -174,6 +200,12 @@ class SequenceDataset:
             count += 1
         return count
 
+    def to(self, device: torch.device | str) -> SequenceDataset:
+        """Return batches on ``device``; for CUDA, each batch is put in pinned host memory and copied without
+        blocking (as the replay buffer's ``pin_memory`` would, after the mask is in place)."""
+        self.device = torch.device(device)
+        return self
+
     def __len__(self) -> int:
         """Number of steps stored (= number of distinct windows)."""
         return len(self.buffer)
@@ -184,7 +216,10 @@ class SequenceDataset:
         mask = td.get(_MASK)
         td = td.exclude("collector", "index")
         td.set("mask", mask)
-        td = td.to(self.device)
+        if self.device.type == "cuda":
+            td = td.pin_memory().to(self.device, non_blocking=True)
+        else:
+            td = td.to(self.device)
         if self.transform is not None:
             td = self.transform(td)
         return td
