@@ -7,6 +7,7 @@ as a policy without a cache would. Both run in the same process on the same fram
 
     python benchmarks/inference_latency.py                  # paper (128 px, K 20, T 10) and cpu presets
     python benchmarks/inference_latency.py --steps 100 --threads 2
+    python benchmarks/inference_latency.py --presets paper --device cuda --out $OUT   # on a GPU
 
 Writes ``results/inference_latency.json`` and ``results/inference_latency.md``. Weights are random (latency
 does not depend on them). The machine's load average is recorded: other processes inflate the numbers.
@@ -33,6 +34,21 @@ from viola_rl.hardware import machine_info
 
 TARGET_MS = 25.0
 OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
+
+
+def random_frames(image_size: int, n: int) -> list[dict[str, np.ndarray]]:
+    """``n`` random observations of Sorting's shapes (where no renderer is available)."""
+    rng = np.random.default_rng(0)
+    img = lambda: rng.integers(0, 256, (3, image_size, image_size), dtype=np.uint8)  # noqa: E731
+    return [
+        {
+            "agentview_image": img(),
+            "robot0_eye_in_hand_image": img(),
+            "robot0_joint_pos": rng.normal(size=7).astype(np.float32),
+            "robot0_gripper_qpos": rng.normal(size=2).astype(np.float32),
+        }  # fmt: skip
+        for _ in range(n)
+    ]
 
 
 def sim_frames(image_size: int, n: int) -> list[dict[str, np.ndarray]]:
@@ -63,13 +79,15 @@ def proposal_module(k: int, image_size: int):
     return ProposalModule(pretrained_proposals(image_size, k)), source
 
 
-def measure(preset: str, steps: int, warmup: int) -> dict:
-    cfg = get_preset(preset, device="cpu")
+def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_from: str = "sim") -> dict:
+    cfg = get_preset(preset, device=device)
     torch.manual_seed(0)
     agent = VIOLA("sorting", None, cfg, logger=None, action_dim=4)
     net = agent.policy_config
-    agent.proposal_module, source = proposal_module(net.num_proposals, net.image_size)
-    frames = sim_frames(net.image_size, min(steps + warmup, 60))
+    module, source = proposal_module(net.num_proposals, net.image_size)
+    agent.proposal_module = module.to(agent.device)
+    make_frames = sim_frames if frames_from == "sim" else random_frames
+    frames = make_frames(net.image_size, min(steps + warmup, 60))
     t = net.history
     cached, full, prep = [], [], []
     window: list[TensorDict] = []
@@ -78,7 +96,7 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
             obs = frames[i % len(frames)]
             # cached path: VIOLA.predict (proposals + new frame's encoder + transformer + sample)
             t0 = time.perf_counter()
-            agent.predict(obs, episode_start=i == 0)
+            agent.predict(obs, episode_start=i == 0)  # returns numpy actions: synchronised on CUDA
             dt_cached = time.perf_counter() - t0
             # re-encode path: proposals on the new frame, then the full actor over the last T frames
             t0 = time.perf_counter()
@@ -88,7 +106,7 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
             pad = [window[0]] * (t - len(window))
             batch = torch.stack(pad + window, dim=1)  # (1, T)
             batch["mask"] = torch.arange(t)[None] >= len(pad)
-            agent.action_distribution(batch).sample()[:, -1]
+            agent.action_distribution(batch).sample()[:, -1].cpu()
             dt_full = time.perf_counter() - t0
             if i >= warmup:
                 cached.append(dt_cached * 1e3)
@@ -103,6 +121,8 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
         }
     return {
         "preset": preset,
+        "device": str(agent.device),
+        "frames": frames_from,
         "image_size": net.image_size,
         "num_proposals": net.num_proposals,
         "history": net.history,
@@ -116,7 +136,7 @@ def measure(preset: str, steps: int, warmup: int) -> dict:
 
 def write_markdown(result: dict, path: Path) -> None:
     lines = [
-        "# Closed-loop inference latency (batch 1, CPU)",
+        f"# Closed-loop inference latency (batch 1, {result['runs'][0].get('device', 'cpu')})",
         "",
         f"One step = proposals on the new frame + encoding + transformer + GMM sample. Target: median <= "
         f"{TARGET_MS:.0f} ms. Torch threads: {result['threads']}; load average at start: "
@@ -154,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default="results")
+    p.add_argument("--device", default="cpu", help="torch device of the policy and the proposals (cpu, cuda)")
+    p.add_argument("--frames", default="sim", choices=["sim", "random"],
+                   help="Sorting frames from the simulator, or random ones of the same shapes (no renderer)")  # fmt: skip
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     result = {
@@ -166,9 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
         "target_ms": TARGET_MS,
-        "runs": [measure(name, args.steps, args.warmup) for name in args.presets],
+        "runs": [measure(name, args.steps, args.warmup, args.device, args.frames) for name in args.presets],
     }
-    result["machine"] = machine_info()
+    result["machine"] = machine_info(args.device)
     out = Path(args.out)
     atomic_write_json(out / "inference_latency.json", result)
     write_markdown(result, out / "inference_latency.md")

@@ -8,6 +8,7 @@ cached path (one new frame through the CNNs + the transformer over the 10-step w
 On CUDA (if available): bf16 AMP, batch 16 and 64.
 
     python benchmarks/train_throughput.py --threads 2 --iters 3
+    python benchmarks/train_throughput.py --cuda-only --iters 20 --out $OUT/train_throughput   # a GPU check
 Writes results/train_throughput.json and .md (atomically).
 """
 
@@ -118,7 +119,10 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--out", type=Path, default=Path("results/train_throughput"))
+    p.add_argument("--cuda-only", action="store_true", help="only the CUDA measurements (needs a GPU)")
     args = p.parse_args()
+    if args.cuda_only and not torch.cuda.is_available():
+        raise SystemExit("--cuda-only needs a CUDA device; torch.cuda.is_available() is False")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     b, t, k, size = args.batch, 10, 20, 128
@@ -128,13 +132,14 @@ def main() -> None:
         "ours": PolicyConfig(),
         "naive": PolicyConfig(channels_last=False, cnn_autocast=False, roi_impl="torchvision"),
     }
-    for name, times in time_training(variants, batch, args.iters, "cpu").items():
-        med = statistics.median(times)
-        res[f"cpu_{name}"] = {"step_s": med, "predictions_per_s": b * t / med, "times": times}
-        log.info("cpu %s: %.2f s/step, %.1f predictions/s", name, med, b * t / med)
-    res["speedup"] = res["cpu_naive"]["step_s"] / res["cpu_ours"]["step_s"]
-    res["cached_step_batch1"] = cached_latency(PolicyConfig(), 10)
-    log.info("speed-up %.2fx; cached step %s", res["speedup"], res["cached_step_batch1"])
+    if not args.cuda_only:
+        for name, times in time_training(variants, batch, args.iters, "cpu").items():
+            med = statistics.median(times)
+            res[f"cpu_{name}"] = {"step_s": med, "predictions_per_s": b * t / med, "times": times}
+            log.info("cpu %s: %.2f s/step, %.1f predictions/s", name, med, b * t / med)
+        res["speedup"] = res["cpu_naive"]["step_s"] / res["cpu_ours"]["step_s"]
+        res["cached_step_batch1"] = cached_latency(PolicyConfig(), 10)
+        log.info("speed-up %.2fx; cached step %s", res["speedup"], res["cached_step_batch1"])
     if torch.cuda.is_available():
         for bb in (16, 64):
             cfg = PolicyConfig(cnn_autocast=False)  # the whole step under CUDA AMP instead
@@ -142,6 +147,7 @@ def main() -> None:
             times = time_training({"ours": cfg}, cuda_batch, args.iters, "cuda", amp=True)["ours"]
             med = statistics.median(times)
             res[f"cuda_amp_b{bb}"] = {"step_s": med, "predictions_per_s": bb * t / med}
+            log.info("cuda bf16 batch %d: %.4f s/step, %.1f predictions/s", bb, med, bb * t / med)
         res["cuda_device"] = torch.cuda.get_device_name()
     atomic_write_json(args.out.with_suffix(".json"), res)
     lines = [
@@ -153,13 +159,16 @@ def main() -> None:
     for key, val in res.items():
         if isinstance(val, dict) and "step_s" in val:
             lines.append(f"| {key} | {val['step_s']:.3f} | {val['predictions_per_s']:.1f} |")
-    lines += ["", f"Speed-up ours/naive (CPU): {res['speedup']:.2f}x", ""]
-    lat = res["cached_step_batch1"]
-    lines.append(
-        f"Cached closed-loop step, batch 1: {lat['total_ms']:.1f} ms "
-        f"(new frame CNNs + tokens {lat['encode_frame_ms']:.1f} ms, transformer over the window "
-        f"{lat['aggregate_ms']:.1f} ms)"
-    )
+    if "speedup" in res:
+        lines += ["", f"Speed-up ours/naive (CPU): {res['speedup']:.2f}x", ""]
+        lat = res["cached_step_batch1"]
+        lines.append(
+            f"Cached closed-loop step, batch 1: {lat['total_ms']:.1f} ms "
+            f"(new frame CNNs + tokens {lat['encode_frame_ms']:.1f} ms, transformer over the window "
+            f"{lat['aggregate_ms']:.1f} ms)"
+        )
+    if "cuda_device" in res:
+        lines += ["", f"GPU: {res['cuda_device']} (bf16 autocast over the whole step)"]
     lines.append(f"Load average at the end: {os.getloadavg()[0]:.1f} (shared CPU)")
     atomic_write_text(args.out.with_suffix(".md"), "\n".join(lines) + "\n")
 

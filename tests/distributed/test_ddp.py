@@ -4,12 +4,17 @@ The default suite checks the pieces in one process: the torchrun environment, th
 the global batch, the batch-size check, BatchNorm conversion. The ``slow`` tests start real torchrun jobs of
 ``python -m viola_rl train`` on a tiny synthetic dataset (20 steps of the ``quick`` preset):
 
-* 2 ranks at per-rank batch 2 follow 1 rank at batch 4. Tolerance: parameters within ``PARAM_ATOL`` and
-  losses within ``LOSS_RTOL``. The two runs compute the same sums in a different order (gloo adds the two
-  ranks' gradient halves and BatchNorm's statistics; one process reduces over the whole batch at once),
-  which changes float32 results in the last bits; AdamW divides by sqrt(v), so those bits grow a little
-  over 20 steps (measured here: below 1e-5 on parameters). Random augmentation, dropout and box noise
-  are off there: they draw from each rank's own RNG, so they only match in distribution.
+* 2 ranks at per-rank batch 2 follow 1 rank at batch 4 over 20 steps: every step's training loss and every
+  selection loss within ``LOSS_TOL`` = 1e-4 (absolute + relative: NLLs cross zero), and the final weights within ``PARAM_RTOL`` = 1e-2
+  of the distance they moved from their initial values (L2 over all weights). The two runs compute the same
+  sums in another order (gloo adds the ranks' gradient halves and BatchNorm's statistics; one process
+  reduces over the whole batch at once), which changes float32 results in the last bits. Measured on this
+  machine: losses within 7e-6 absolute (2e-6 relative), weights 5.5e-4 of their travel. Weights are compared
+  by travel rather than one by one because AdamW moves a weight whose gradient is near zero by about +-lr
+  whatever the gradient's size, so rounding can flip single steps. For scale: with BatchNorm left per rank
+  (statistics of half the batch) the selection loss at step 10 differed by 25 % (-3.41 vs -2.70).
+  Random augmentation, dropout and box noise are off there: they draw from each rank's own RNG, so they
+  match one process only in distribution.
 * a 2-rank job killed with SIGKILL and resumed with 2 ranks ends with exactly the weights of the job that
   was never stopped (augmentation and dropout on: each rank's RNG state is restored);
 * the same checkpoint resumed by a 1-rank job finishes, on the same global batches.
@@ -33,8 +38,8 @@ from viola_rl.distributed import DistributedBatchNorm2d, convert_batchnorm, env_
 
 from ..agents.test_viola import make_dataset
 
-PARAM_ATOL = 1e-4
-LOSS_RTOL = 1e-4
+PARAM_RTOL = 1e-2
+LOSS_TOL = 1e-4
 STEPS = 20
 #: no random regulariser: the comparison with one process is sample for sample
 DETERMINISTIC = ["crop_pad=0", "random_erasing=false", "dropout=0", "drop_path=0", "box_noise=0"]
@@ -164,16 +169,18 @@ def test_two_ranks_follow_one_rank_at_the_same_global_batch(dataset, tmp_path):
     one, two = _last(tmp_path, "one"), _last(tmp_path, "two")
     assert one["step"] == two["step"] == STEPS and two["world_size"] == 2 and len(two["rank_rng"]) == 2
     losses = torch.tensor([one["curve"]["loss"], two["curve"]["loss"]])
-    torch.testing.assert_close(losses[1], losses[0], rtol=LOSS_RTOL, atol=0)
+    torch.testing.assert_close(losses[1], losses[0], rtol=LOSS_TOL, atol=LOSS_TOL)
     assert losses[0, -5:].mean() < losses[0, :5].mean()  # it learned something: the comparison means a run
     torch.testing.assert_close(
-        torch.tensor(two["curve"]["ckpt_loss"]), torch.tensor(one["curve"]["ckpt_loss"]), rtol=LOSS_RTOL, atol=0
+        torch.tensor(two["curve"]["ckpt_loss"]),
+        torch.tensor(one["curve"]["ckpt_loss"]),
+        rtol=LOSS_TOL,
+        atol=LOSS_TOL,
     )
-    for key, value in one["policy"].items():
-        if value.is_floating_point():
-            torch.testing.assert_close(two["policy"][key], value, atol=PARAM_ATOL, rtol=0, msg=key)
-    moved = max((one["policy"][k] - v).abs().max() for k, v in _initial(dataset, tmp_path).items())
-    assert moved > 100 * PARAM_ATOL  # the weights moved far more than the tolerance
+    initial = _initial(dataset, tmp_path)
+    gap = sum(float(((two["policy"][k] - one["policy"][k]) ** 2).sum()) for k in initial) ** 0.5
+    travel = sum(float(((one["policy"][k] - v) ** 2).sum()) for k, v in initial.items()) ** 0.5
+    assert gap < PARAM_RTOL * travel, (gap, travel)
     assert (tmp_path / "two" / "model.pt").is_file()
 
 
@@ -181,7 +188,8 @@ def _initial(dataset: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
     from viola_rl.agents.viola import VIOLA
 
     agent = VIOLA(None, dataset, "quick", logger=None, log_dir=tmp_path)
-    return {k: v for k, v in agent.policy.state_dict().items() if v.is_floating_point()}
+    state = agent.policy.state_dict()  # the weights (not BatchNorm's running statistics)
+    return {k: v for k, v in state.items() if v.is_floating_point() and "running_" not in k}
 
 
 @pytest.mark.slow
