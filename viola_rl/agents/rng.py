@@ -16,7 +16,16 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["get_rng_state", "seed_all", "seeded", "set_global_rng_state", "set_rng_state"]
+from viola_rl.distributed import rank_seed
+
+__all__ = [
+    "get_rng_state",
+    "restore_rng_state",
+    "seed_all",
+    "seeded",
+    "set_global_rng_state",
+    "set_rng_state",
+]
 
 
 def get_rng_state(generators: Sequence[torch.Generator] = ()) -> dict[str, Any]:
@@ -73,6 +82,38 @@ def seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)
+
+
+def restore_rng_state(
+    state: dict[str, Any],
+    generators: Sequence[torch.Generator],
+    rank: int | None,
+    world_size: int,
+    seed: int,
+    step: int,
+) -> None:
+    """The RNG states of a trainer checkpoint ``state`` for rank ``rank`` of ``world_size`` (None: a plain
+    process) resuming at ``step``: exact when the checkpoint was written by as many ranks (or by a plain
+    process, for a plain process); otherwise the shared sampling generators continue where they were when
+    their number matches (fresh from ``seed`` and ``step`` when not) and each rank's own streams start again
+    from :func:`viola_rl.distributed.rank_seed`."""
+    ranks = state.get("rank_rng")
+    if rank is None and ranks is None:
+        set_rng_state(state["rng"], generators)
+        return
+    saved = state["rng"].get("generators", [])
+    if len(saved) == len(generators):
+        for g, s in zip(generators, saved):
+            g.set_state(s)
+    else:  # a plain checkpoint in a torchrun job, or the reverse
+        for i, g in enumerate(generators):
+            g.manual_seed(rank_seed(seed, 2**16 + i, step))
+    if rank is None:
+        set_global_rng_state(state["rng"])  # rank 0's
+    elif ranks is not None and len(ranks) == world_size:
+        set_global_rng_state(ranks[rank])
+    else:
+        seed_all(rank_seed(seed, rank, step))
 
 
 @contextlib.contextmanager

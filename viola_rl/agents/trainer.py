@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from viola_rl.agents.presets import TrainConfig
-from viola_rl.agents.rng import get_rng_state, seed_all, seeded, set_global_rng_state, set_rng_state
+from viola_rl.agents.rng import get_rng_state, restore_rng_state, seed_all, seeded
 from viola_rl.agents.runtime import resolve_device, resolve_precision
 from viola_rl.atomic import atomic_torch_save
 from viola_rl.distributed import (
@@ -453,33 +453,14 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
         self.step = int(state["step"])
-        self._restore_rng(state)
+        rank = None if self.dist is None else self.dist.rank
+        restore_rng_state(state, self.generators, rank, self.world_size, self.config.seed, self.step)
         self.best_loss = float(state["best_loss"])
         self.best_step = int(state["best_step"])
         self.best_state = state["best_state"]
         self.curve = {k: list(v) for k, v in state["curve"].items()}
         for key in ("heldout_step", "heldout_loss"):  # checkpoints from before the held-out loss
             self.curve.setdefault(key, [])
-
-    def _restore_rng(self, state: dict[str, Any]) -> None:
-        """The RNG states of ``state`` (:meth:`load_state_dict`), as the module docstring describes."""
-        ranks = state.get("rank_rng")
-        if self.dist is None and ranks is None:  # plain process, plain checkpoint: exact
-            set_rng_state(state["rng"], self.generators)
-            return
-        saved = state["rng"].get("generators", [])
-        if len(saved) == len(self.generators):
-            for g, s in zip(self.generators, saved):
-                g.set_state(s)
-        else:  # a plain checkpoint in a torchrun job, or the reverse: a fresh shared stream from this step
-            for i, g in enumerate(self.generators):
-                g.manual_seed(rank_seed(self.config.seed, 2**16 + i, self.step))
-        if self.dist is None:
-            set_global_rng_state(state["rng"])  # rank 0's
-        elif ranks is not None and len(ranks) == self.world_size:
-            set_global_rng_state(ranks[self.dist.rank])
-        else:
-            seed_all(rank_seed(self.config.seed, self.dist.rank, self.step))
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_torch_save(self.state_dict(), path)
