@@ -113,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--out", default="results/distributed_train")
     p.add_argument("--caveat", default="a long training job (nice 10) and other work shared the 2 cores "
-                   "while this ran; the load averages in the table say how much.")  # fmt: skip
+                   "while this ran; the load averages in the table say how much. Under such contention the "
+                   "scheduler shares the cores per runnable thread, so 2 ranks get about twice the CPU time "
+                   "of 1 rank and their speed-up here overstates an idle machine's (at most 2x on 2 cores, "
+                   "less the gradient all-reduce and BatchNorm's synchronisation); 2 OpenMP threads of one "
+                   "rank spin-wait against the other processes.")  # fmt: skip
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     for name in ("--dataset", "--log-dir", "--result"):
         p.add_argument(name, help=argparse.SUPPRESS)

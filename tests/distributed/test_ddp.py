@@ -250,3 +250,15 @@ def test_two_gpu_ranks_follow_one(dataset, tmp_path):
     for key, value in one["policy"].items():
         if value.is_floating_point():
             torch.testing.assert_close(two["policy"][key], value, atol=1e-3, rtol=0, msg=key)
+
+
+@pytest.mark.gpu
+def test_cpu_and_gpu_forward_passes_agree(tmp_path, load_script):
+    """The paper-size actor's GMM and NLL on the CPU (fp32) vs CUDA, fp32 and bf16 (benchmarks/gpu_check.py)."""
+    if not torch.cuda.is_available():
+        pytest.fail("the gpu marker needs a CUDA device")
+    check = load_script("benchmarks/gpu_check.py")
+    result = check.forward_equality(tmp_path / "forward.json")
+    assert result["bf16_trunks"] == 2
+    assert result["pass"]["cuda_fp32"], result["max_abs_diff"]
+    assert result["pass"]["cuda_bf16"], result["max_abs_diff"]
