@@ -120,6 +120,7 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--frames", type=int, required=True, help="total env steps (counted over resumes)")
     p.add_argument("--checkpoint-every", type=int, default=5000, help="env steps between checkpoints")
+    add_common(p, "device")
     _add_config_options(p)
     return p
 
@@ -133,11 +134,14 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
     overrides = {name: value for name, value in vars(args).items() if name in names and value is not None}
     src = Path(args.model)
     if src.is_dir():
-        ft = OnlineFinetuner.load(src, **overrides)
+        bc = VIOLA.load(src / "bc.pt", device=args.device) if args.device else None
+        ft = OnlineFinetuner.load(src, bc_agent=bc, **overrides)
     elif not src.is_file():
         raise FileNotFoundError(f"no model file or fine-tuning folder at {src}")
     else:
-        ft = OnlineFinetuner(VIOLA.load(src), args.task, dataset=args.dataset, **overrides)
+        ft = OnlineFinetuner(
+            VIOLA.load(src, device=args.device), args.task, dataset=args.dataset, **overrides
+        )
     ft.learn(args.frames, checkpoint_dir=args.out, checkpoint_every=args.checkpoint_every)
     ft.save(args.out)
     logging.getLogger(__name__).info("saved %s after %d frames", args.out, ft.frames)
