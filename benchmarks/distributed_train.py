@@ -100,7 +100,7 @@ def write_markdown(res: dict, path: Path) -> None:
         f"CPU: {m['cpu']} ({m['cpu_count']} cores, bf16 hardware: {m['cpu_has_bf16']}); torch {m['torch']}; "
         f"commit `{m['git_commit']}`.",
         "",
-        f"**Contaminated timings**: {res['caveat']} Compare the rows with each other only.",
+        f"**Contaminated timings**: {res['caveat']}",
         "",
     ]
     atomic_write_text(path, "\n".join(lines))
@@ -114,10 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="results/distributed_train")
     p.add_argument("--caveat", default="a long training job (nice 10) and other work shared the 2 cores "
                    "while this ran; the load averages in the table say how much. Under such contention the "
-                   "scheduler shares the cores per runnable thread, so 2 ranks get about twice the CPU time "
-                   "of 1 rank and their speed-up here overstates an idle machine's (at most 2x on 2 cores, "
-                   "less the gradient all-reduce and BatchNorm's synchronisation); 2 OpenMP threads of one "
-                   "rank spin-wait against the other processes.")  # fmt: skip
+                   "scheduler shares the cores per runnable thread, so the CPU time a job gets depends on its "
+                   "number of processes, and the ratio of the rows is not what an idle machine gives (there "
+                   "at most 2x from 2 cores, less the gradient all-reduce and BatchNorm's synchronisation); "
+                   "2 OpenMP threads of one rank spin-wait against the other processes.")  # fmt: skip
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     for name in ("--dataset", "--log-dir", "--result"):
         p.add_argument(name, help=argparse.SUPPRESS)

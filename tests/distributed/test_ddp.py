@@ -109,6 +109,39 @@ def test_converted_batchnorm_is_batchnorm_alone():
     assert torch.equal(net[1].running_mean, ref[1].running_mean)
 
 
+def test_rng_restore_for_another_number_of_ranks():
+    from viola_rl.agents.rng import get_rng_state, restore_rng_state
+    from viola_rl.distributed import rank_seed
+
+    gen = torch.Generator().manual_seed(1)
+    torch.rand(3, generator=gen)
+    ranks = []
+    for r in range(2):  # what two ranks would have gathered
+        torch.manual_seed(100 + r)
+        ranks.append(get_rng_state())
+    state = {"rng": get_rng_state([gen]), "rank_rng": ranks}
+    expected_shared = torch.rand(4, generator=gen)
+    # same number of ranks: the shared generator and this rank's own stream continue exactly
+    torch.manual_seed(100 + 1)
+    own = torch.rand(2)
+    other = torch.Generator()
+    restore_rng_state(state, [other], rank=1, world_size=2, seed=7, step=10)
+    assert torch.equal(torch.rand(4, generator=other), expected_shared) and torch.equal(torch.rand(2), own)
+    # three ranks now: the shared stream still continues; rank 2's own stream starts from rank_seed
+    restore_rng_state(state, [other], rank=2, world_size=3, seed=7, step=10)
+    assert torch.equal(torch.rand(4, generator=other), expected_shared)
+    torch.manual_seed(rank_seed(7, 2, 10))
+    fresh = torch.rand(2)
+    restore_rng_state(state, [other], rank=2, world_size=3, seed=7, step=10)
+    assert torch.equal(torch.rand(2), fresh)
+    # a plain process's checkpoint (no private generators) in a torchrun job: a stream fixed by seed and step
+    plain = {"rng": get_rng_state()}
+    a, b = torch.Generator(), torch.Generator()
+    restore_rng_state(plain, [a], rank=0, world_size=2, seed=7, step=10)
+    restore_rng_state(plain, [b], rank=1, world_size=2, seed=7, step=10)
+    assert torch.equal(torch.rand(3, generator=a), torch.rand(3, generator=b))
+
+
 # ------------------------------------------------------------------------ torchrun jobs (slow)
 def _train_cmd(nproc: int, data: Path, log_dir: Path, name: str, *extra: str) -> list[str]:
     return [
