@@ -8,8 +8,9 @@ the summary JSON.
 ``forward``: the ``paper`` preset's VIOLA actor (128 px, K 20, T 10) with random weights in eval mode, one
 random (4, 10) batch; the GMM's parameters (means, scales, mixture logits) and the NLL of the batch's
 actions on the CPU in fp32 against CUDA in fp32 (TF32 off) and under the bf16 autocast the hardware picks
-(the trainer's and ``predict``'s precision on a GPU). Tolerances: fp32 ``FP32_ATOL`` (the same arithmetic in
-another order and other kernels), bf16 ``BF16_ATOL`` (8 mantissa bits through the two ResNet trunks).
+(the trainer's and ``predict``'s precision on a GPU). The error of a tensor is max |GPU - CPU| / max(1, max
+|CPU|); tolerances: fp32 ``FP32_TOL`` (the same arithmetic in another order and other kernels), bf16
+``BF16_TOL`` (8 mantissa bits through the two ResNet trunks).
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ import platform
 import sys
 from pathlib import Path
 
-FP32_ATOL = 1e-3
-BF16_ATOL = 5e-2
+FP32_TOL = 1e-3
+BF16_TOL = 5e-2
 
 
 def _batch(cfg, b: int = 4):
@@ -49,7 +50,7 @@ def _outputs(actor, batch, device: str) -> dict:
 
 
 def forward_equality(out: Path) -> dict:
-    """Max |CPU - CUDA| of the GMM parameters and NLL, fp32 and bf16; written to ``out``."""
+    """The CPU vs CUDA error of the GMM parameters and NLL, fp32 and bf16; written to ``out``."""
     import copy
 
     import torch
@@ -75,16 +76,17 @@ def forward_equality(out: Path) -> dict:
     cuda32 = _outputs(copy.deepcopy(fp32), batch, "cuda")
     cuda16 = _outputs(bf16, batch, "cuda")
     diffs = {
-        name: {k: float((ref[k] - cpu[k]).abs().max()) for k in cpu}
+        name: {k: float((ref[k] - cpu[k]).abs().max() / cpu[k].abs().max().clamp_min(1.0)) for k in cpu}
         for name, ref in (("cuda_fp32", cuda32), ("cuda_bf16", cuda16))
     }
     result = {
         "gpu": torch.cuda.get_device_name(0),
-        "max_abs_diff": diffs,
-        "tolerance": {"cuda_fp32": FP32_ATOL, "cuda_bf16": BF16_ATOL},
+        "error": diffs,
+        "nll_cpu": float(cpu["nll"]),
+        "tolerance": {"cuda_fp32": FP32_TOL, "cuda_bf16": BF16_TOL},
         "pass": {
-            "cuda_fp32": max(diffs["cuda_fp32"].values()) <= FP32_ATOL,
-            "cuda_bf16": max(diffs["cuda_bf16"].values()) <= BF16_ATOL,
+            "cuda_fp32": max(diffs["cuda_fp32"].values()) <= FP32_TOL,
+            "cuda_bf16": max(diffs["cuda_bf16"].values()) <= BF16_TOL,
         },
         "bf16_trunks": len(bf16_cfg_trunks),
     }

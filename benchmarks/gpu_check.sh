@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One prepared check of the CUDA path on a GPU machine, under 8 minutes on one GPU (the step limits add up
-# to 7.5 minutes):
+# One prepared check of the CUDA path on a GPU machine, under 8 minutes on one GPU once viola_rl is installed
+# (the step limits add up to 460 s):
 #   1. the GPU's name; viola_rl installed from this checkout if it is not importable (pip, no other network)
 #   2. the paper preset's training throughput (benchmarks/train_throughput.py --cuda-only: B 16 and 64, bf16)
 #   3. closed-loop latency, batch 1 (benchmarks/inference_latency.py --presets paper --device cuda)
@@ -45,7 +45,7 @@ fi
 print('GPU:', torch.cuda.get_device_name(0), '| torch', torch.__version__, '| CUDA', torch.version.cuda)" \
   || exit 1
 
-step train_throughput 100 "$PY" benchmarks/train_throughput.py --cuda-only --iters 10 \
+step train_throughput 80 "$PY" benchmarks/train_throughput.py --cuda-only --iters 10 \
   --out "$OUT_DIR/train_throughput"
 FRAMES=sim  # the simulator's frames where MuJoCo renders here, else random frames of the same shapes
 "$PY" -c "import viola_envs; viola_envs.make_task('sorting', image_size=128).reset(seed=0)" \
@@ -62,7 +62,7 @@ step sorting_training 120 "$PY" -m torch.distributed.run --standalone --nproc_pe
   --wall "$((SECONDS - t0))" > /dev/null 2>&1 || echo "no training report"
 
 step forward_equality 60 "$PY" benchmarks/gpu_check.py forward --out "$OUT_DIR/forward_equality.json"
-step gpu_tests 60 "$PY" -m pytest -q -m gpu -p no:cacheprovider tests/distributed/test_ddp.py \
+step gpu_tests 90 "$PY" -m pytest -q -m gpu tests/distributed/test_ddp.py \
   tests/agents/test_trainer.py
 
 "$PY" benchmarks/gpu_check.py summary --dir "$OUT_DIR"

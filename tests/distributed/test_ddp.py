@@ -293,5 +293,5 @@ def test_cpu_and_gpu_forward_passes_agree(tmp_path, load_script):
     check = load_script("benchmarks/gpu_check.py")
     result = check.forward_equality(tmp_path / "forward.json")
     assert result["bf16_trunks"] == 2
-    assert result["pass"]["cuda_fp32"], result["max_abs_diff"]
-    assert result["pass"]["cuda_bf16"], result["max_abs_diff"]
+    assert result["pass"]["cuda_fp32"], result["error"]
+    assert result["pass"]["cuda_bf16"], result["error"]
