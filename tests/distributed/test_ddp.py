@@ -198,7 +198,7 @@ def dataset(tmp_path_factory) -> Path:
 def test_two_ranks_follow_one_rank_at_the_same_global_batch(dataset, tmp_path):
     deterministic = ["--set", *DETERMINISTIC]
     _run(_train_cmd(1, dataset, tmp_path, "one", *deterministic))
-    _run(_train_cmd(2, dataset, tmp_path, "two", *deterministic))
+    _run(_train_cmd(2, dataset, tmp_path, "two", *deterministic, "--logger", "csv"))
     one, two = _last(tmp_path, "one"), _last(tmp_path, "two")
     assert one["step"] == two["step"] == STEPS and two["world_size"] == 2 and len(two["rank_rng"]) == 2
     losses = torch.tensor([one["curve"]["loss"], two["curve"]["loss"]])
@@ -215,6 +215,9 @@ def test_two_ranks_follow_one_rank_at_the_same_global_batch(dataset, tmp_path):
     travel = sum(float(((one["policy"][k] - v) ** 2).sum()) for k, v in initial.items()) ** 0.5
     assert gap < PARAM_RTOL * travel, (gap, travel)
     assert (tmp_path / "two" / "model.pt").is_file()
+    # rank 0 alone logs: one row per step (the quick preset logs every step), not one per rank
+    rows = (tmp_path / "two" / "scalars" / "train" / "loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, STEPS + 1))
 
 
 def _initial(dataset: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
