@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import Any
 
 from viola_rl.agents.viola import VIOLA
 from viola_rl.args import add_common, command_parser
+from viola_rl.distributed_ray import add_ray_argument, check_ray
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import summary_line
 from viola_rl.evaluation.splits import SPLITS, runs_for
@@ -32,6 +34,11 @@ def load_agent_for_eval(
         cfg = agent.policy_config
         agent.proposal_module = rpn_proposal_module(rpn, cfg.image_size, cfg.num_proposals, agent.device)
     return agent, task
+
+
+def _agent_on_gpu(model: str | Path, task: str, rpn: str | Path | None) -> Any:
+    """The agent of ``model`` on this process's GPU (what a Ray actor with a GPU fraction acts with)."""
+    return load_agent_for_eval(model, task=task, rpn=rpn, device="cuda")[0]
 
 
 def parse_ints(text: str) -> list[int]:
@@ -87,6 +94,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--video-dir", default=None, help="write MP4s of --video-episodes here")
     p.add_argument("--video-episodes", default="0", help="scene ids to film (with --video-dir), e.g. 0,3-5")
+    add_ray_argument(p, "play on --workers Ray actors of the cluster at ADDRESS (alone: a local cluster)")
+    p.add_argument(
+        "--ray-gpus", type=float, default=0.0,
+        help="GPU fraction per Ray actor; each actor then loads MODEL itself onto its GPU (the path must be "
+        "readable on every node)",
+    )  # fmt: skip
     add_common(p, "progress")
     return p
 
@@ -113,14 +126,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         variants = _variants(args.variants)
     except ValueError as e:
         raise SystemExit(f"viola-rl eval: {e}") from None
+    check_ray(args.ray, "viola-rl eval")
     agent, task = load_agent_for_eval(args.model, task=args.task, rpn=args.rpn, device=args.device)
+    # with GPUs each actor loads its own copy onto its GPU (a pickled copy keeps this process's device)
+    ray_agent = functools.partial(_agent_on_gpu, args.model, task, args.rpn) if args.ray_gpus > 0 else None
     results = args.results or f"results/eval/{Path(args.model).stem}_{task}.jsonl"
     summary = evaluate_parallel(
         agent, task, variants, runs, parse_ints(args.episode_ids) if args.episode_ids else args.episodes,
         results_path=results, num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic,
         seed=args.seed, model_path=args.model, method=args.method, video_dir=args.video_dir,
         video_episodes=parse_ints(args.video_episodes), progress_bar=not args.no_progress,
-        inference_threads=args.inference_threads,
+        inference_threads=args.inference_threads, ray=args.ray, ray_gpus=args.ray_gpus,
+        ray_agent=ray_agent,
     )  # fmt: skip
     print(f"{summary.get('method', '?')} on {task} ({results}):")
     for variant, s in summary["variants"].items():

@@ -22,7 +22,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -34,6 +34,7 @@ from viola_rl.args import add_common, command_parser
 from viola_rl.data.hdf5 import DatasetError, open_dataset, write_shard
 from viola_rl.data.validation import validate
 from viola_rl.data.writer import DemoWriter
+from viola_rl.distributed_ray import add_ray_argument, check_ray
 from viola_rl.keys import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.processes import require_main_guard
 
@@ -128,54 +129,104 @@ def _render_after(env: Any, states: list[np.ndarray]) -> dict[str, list[np.ndarr
     return frames
 
 
-def _attempt(k: int) -> dict[str, Any]:
+def _attempt(k: int, store: bool = True) -> dict[str, Any]:
+    """Play attempt ``k``; with ``store`` write its shard (or failure marker) here, else return the demo in
+    the result (``"demo"``) for the caller to :func:`_store` (a Ray actor on another machine)."""
     env, cfg = _W["env"], _W["cfg"]
     seed = attempt_seed(cfg["seed"], k)
     expert = _W["make_expert"](env, noise=cfg["noise"], seed=seed)
     t0 = time.perf_counter()
     success, rec, steps = _rollout(env, expert, seed, cfg)
     sim_s = time.perf_counter() - t0
-    key = f"attempt_{k:08d}"
-    parts = Path(cfg["parts_dir"])
     env_args = env.env_args()
     env_args.setdefault("env_kwargs", {})["camera_obs"] = True
-    if not success:
-        tmp = parts / f"{key}.fail.tmp"
-        tmp.write_text(json.dumps({"steps": steps}))
-        os.replace(tmp, parts / f"{key}.fail")
-        return {
-            "k": k,
-            "success": False,
-            "steps": steps,
-            "sim_s": sim_s,
-            "render_s": 0.0,
-            "env_args": env_args,
+    result = {"k": k, "success": success, "steps": steps, "sim_s": sim_s, "render_s": 0.0, "env_args": env_args,
+              "stored": store}  # fmt: skip
+    if success:
+        t1 = time.perf_counter()
+        obs = {
+            key_: np.stack([o[key_] for o in rec["obs"]]) for key_ in rec["obs"][0]
+        }  # images too if online
+        if cfg["render"] == "after":
+            frames = _render_after(env, rec["states"])
+            obs.update({key_: np.stack(v) for key_, v in frames.items()})
+        result["render_s"] = time.perf_counter() - t1
+        dones = np.zeros(steps, dtype=np.int64)
+        dones[-1] = 1
+        result["demo"] = {
+            "obs": obs,
+            "actions": np.asarray(rec["actions"], dtype=np.float32),
+            "rewards": np.asarray(rec["rewards"], dtype=np.float64),
+            "dones": dones,
+            "states": np.stack(rec["states"]),
+            "model_file": env.model_xml(),
         }
-    t1 = time.perf_counter()
-    obs = {key_: np.stack([o[key_] for o in rec["obs"]]) for key_ in rec["obs"][0]}  # images too if online
-    if cfg["render"] == "after":
-        frames = _render_after(env, rec["states"])
-        obs.update({key_: np.stack(v) for key_, v in frames.items()})
-    render_s = time.perf_counter() - t1
-    dones = np.zeros(steps, dtype=np.int64)
-    dones[-1] = 1
-    demo = {
-        "obs": obs,
-        "actions": np.asarray(rec["actions"], dtype=np.float32),
-        "rewards": np.asarray(rec["rewards"], dtype=np.float64),
-        "dones": dones,
-        "states": np.stack(rec["states"]),
-        "model_file": env.model_xml(),
-    }
-    write_shard(parts, key, demo, env_args=env_args)
-    return {
-        "k": k,
-        "success": True,
-        "steps": steps,
-        "sim_s": sim_s,
-        "render_s": render_s,
-        "env_args": env_args,
-    }
+    return _store(Path(cfg["parts_dir"]), result) if store else result
+
+
+def _store(parts: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """Write an attempt's shard (a success) or its empty ``.fail`` marker; the result without its demo."""
+    key = f"attempt_{result['k']:08d}"
+    demo = result.pop("demo", None)
+    if not result["success"]:
+        tmp = parts / f"{key}.fail.tmp"
+        tmp.write_text(json.dumps({"steps": result["steps"]}))
+        os.replace(tmp, parts / f"{key}.fail")
+    else:
+        write_shard(parts, key, demo, env_args=result["env_args"])
+    return result
+
+
+class _CollectActor:
+    """A Ray actor's state for :func:`collect_demos` (``ray=``): one env and expert factory, as a worker."""
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        _init_worker(cfg)
+
+    def attempt(self, k: int) -> dict[str, Any]:
+        return _attempt(k, store=False)  # the driver stores it: the parts folder may be on another machine
+
+
+class _ProcessPool:
+    """The worker processes of :func:`collect_demos`, with :class:`viola_rl.distributed_ray.ActorPool`'s
+    interface (``submit``, ``next_result``, ``free``, ``pending``, ``close``)."""
+
+    def __init__(self, cfg: dict[str, Any], workers: int) -> None:
+        require_main_guard(f"collect_demos(workers={workers})")
+        self.workers, self.running = workers, {}
+        self.pool = ProcessPoolExecutor(
+            workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,)
+        )
+
+    @property
+    def free(self) -> int:
+        return self.workers - len(self.running)
+
+    @property
+    def pending(self) -> int:
+        return len(self.running)
+
+    def submit(self, key: int, method: str, k: int) -> None:
+        self.running[self.pool.submit(_attempt, k)] = key
+
+    def next_result(self) -> tuple[int, dict[str, Any]]:
+        done, _ = wait(self.running, return_when=FIRST_COMPLETED)
+        fut = next(iter(done))
+        return self.running.pop(fut), fut.result()
+
+    def close(self) -> None:
+        for fut in self.running:  # attempts beyond the first n successes are not needed
+            fut.cancel()  # (one already running still finishes; its shard is ignored)
+        self.pool.shutdown(wait=True)
+
+
+def _make_pool(cfg: dict[str, Any], workers: int, ray: str | bool | None) -> Any:
+    if ray in (None, False):
+        return _ProcessPool(cfg, workers)
+    from viola_rl.distributed_ray import ActorPool, connect
+
+    remote = connect(None if ray is True else ray).remote(_CollectActor).options(num_cpus=1, max_restarts=0)
+    return ActorPool(lambda: remote.remote(cfg), workers)
 
 
 # --------------------------------------------------------------------------- main side
@@ -243,50 +294,53 @@ def _existing(path: Path, n_demos: int) -> bool:
 
 
 def _run_pool(
-    cfg: dict[str, Any], stats: CollectStats, max_attempts: int, workers: int
+    cfg: dict[str, Any], stats: CollectStats, max_attempts: int, workers: int, ray: str | bool | None = None
 ) -> dict[str, Any] | None:
+    """Deal the needed attempts to the workers (local processes, or Ray actors with ``ray``) until the first
+    ``n_demos`` successes are known. An attempt's result is counted once, when it arrives (a Ray actor that
+    dies mid-attempt has its attempt re-dealt; the attempt's seed, so its demo, stays the same)."""
     from tqdm import tqdm
 
-    require_main_guard(f"collect_demos(workers={workers})")
     parts = Path(cfg["parts_dir"])
     ok, failed = _done_attempts(parts)
     stats.resumed_demos = len(ok)
-    pending: dict[Future, int] = {}
+    pending: set[int] = set()
     env_args = None
     bar = tqdm(
         total=stats.n_demos, initial=min(len(ok), stats.n_demos), unit="demo", desc=f"collect {cfg['task']}"
     )
-    ctx = get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg,)) as pool:
+    pool = _make_pool(cfg, workers, ray)
+    try:
         while not _finished(ok, failed, stats.n_demos):
-            while len(pending) < workers:
-                k = _next_needed(ok, failed, set(pending.values()), stats.n_demos, max_attempts)
+            while pool.free > 0:
+                k = _next_needed(ok, failed, pending, stats.n_demos, max_attempts)
                 if k is None:
                     break
-                pending[pool.submit(_attempt, k)] = k
+                pool.submit(k, "attempt", k)
+                pending.add(k)
             if not pending:
                 raise RuntimeError(
                     f"only {len(ok)} of {stats.n_demos} demos succeeded within max_attempts={max_attempts} "
                     f"({len(failed)} failures); raise max_attempts or lower the expert noise. Re-running resumes."
                 )
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                pending.pop(fut)
-                r = fut.result()
-                env_args = r["env_args"]
-                stats.attempts += 1
-                stats.steps += r["steps"]
-                stats.sim_s += r["sim_s"]
-                stats.render_s += r["render_s"]
-                (ok if r["success"] else failed).add(r["k"])
-                stats.successes += int(r["success"])
-                stats.failures += int(not r["success"])
-                bar.n = min(len(ok), stats.n_demos)
-                bar.set_postfix(success=len(ok), failed=len(failed))
-                bar.refresh()
-        for fut in pending:  # attempts beyond the first n successes are not needed
-            fut.cancel()  # (one already running still finishes; its shard is ignored)
-    bar.close()
+            k, r = pool.next_result()
+            pending.discard(k)
+            if not r.pop("stored"):
+                r = _store(parts, r)  # a Ray actor's attempt: the driver writes it
+            env_args = r["env_args"]
+            stats.attempts += 1
+            stats.steps += r["steps"]
+            stats.sim_s += r["sim_s"]
+            stats.render_s += r["render_s"]
+            (ok if r["success"] else failed).add(r["k"])
+            stats.successes += int(r["success"])
+            stats.failures += int(not r["success"])
+            bar.n = min(len(ok), stats.n_demos)
+            bar.set_postfix(success=len(ok), failed=len(failed))
+            bar.refresh()
+    finally:
+        pool.close()
+        bar.close()
     return env_args
 
 
@@ -308,6 +362,7 @@ def collect_demos(
     expert_factory: str | Callable | None = None,
     env_factory: str | Callable | None = None,
     render_quality: str = "fast",
+    ray: str | bool | None = None,
 ) -> CollectStats:
     """Collect ``n_demos`` successful expert demonstrations into ``path`` (resumable, crash-safe).
 
@@ -316,6 +371,9 @@ def collect_demos(
     ``viola_envs.make_task``;
     both may be ``"module:function"`` strings (they must be importable by the spawned workers).
     ``max_attempts`` (default ``3 * n_demos + 10``) bounds the attempt indices tried overall.
+    ``ray``: ``workers`` Ray actors instead of local processes (True: a local cluster or ``RAY_ADDRESS``'s; a
+    string: the cluster's address); they send each demo back and this process writes it, so the demos are the
+    ones a local run keeps for the same seed.
     """
     if n_demos < 1:
         raise ValueError(f"n_demos must be >= 1, got {n_demos}")
@@ -337,7 +395,7 @@ def collect_demos(
     )  # fmt: skip
     _check_config(writer.parts_dir, cfg)
     max_attempts = max_attempts if max_attempts is not None else 3 * n_demos + 10
-    env_args = _run_pool(cfg, stats, max_attempts, max(1, workers))
+    env_args = _run_pool(cfg, stats, max_attempts, max(1, workers), ray)
     ok, _ = _done_attempts(writer.parts_dir)
     keys = [f"attempt_{k:08d}" for k in sorted(ok)[:n_demos]]
     writer.env_args = env_args
@@ -385,13 +443,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="expert factory as module:function (default: viola_envs.experts.make_expert)")  # fmt: skip
     p.add_argument("--env-factory", default=None,
                    help="environment factory as module:function (default: viola_envs.make_task)")  # fmt: skip
+    add_ray_argument(p, "run the --workers as Ray actors on the cluster at ADDRESS (alone: a local cluster)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    check_ray(a.ray, "viola-rl collect")
     stats = collect_demos(
         a.task, a.demos, a.dataset, variant=a.variant, workers=a.workers, image_size=a.image_size,
         controller=a.controller, noise=a.noise, seed=a.seed, drop_first=a.drop_first,
         color_aug=not a.no_color_aug, render=a.render, max_attempts=a.max_attempts,
-        expert_factory=a.expert, env_factory=a.env_factory, render_quality=a.render_quality,
+        expert_factory=a.expert, env_factory=a.env_factory, render_quality=a.render_quality, ray=a.ray,
     )  # fmt: skip
     log.info("stats: %s", json.dumps(asdict(stats)))
     return 0

@@ -99,13 +99,15 @@ def play(
     on_video: Callable[[Any, list[np.ndarray]], None] | None = None,
     progress: Any = None,
     started: float | None = None,
+    on_begin: Callable[[Any], None] | None = None,
 ) -> dict[str, float]:
     """Play every worker's queue of episodes on ``batch`` with ``policy``.
 
     ``on_episode(episode, record)`` is called as each episode ends, with ``record`` = ``success``, ``length``
     (policy steps) and ``sim_failure``. ``horizon``: policy steps, one for all workers or one per worker.
     ``video_episodes(episode)`` says which episodes keep the agentview frames the policy saw; they go to
-    ``on_video(episode, frames)``. ``progress``: anything with ``update(1)`` (a tqdm bar).
+    ``on_video(episode, frames)``. ``progress``: anything with ``update(1)`` (a tqdm bar). ``on_begin(episode)``
+    is called as each episode is taken from its queue, before its first step (e.g. to seed its action draws).
 
     Returns timing: env steps (warm-up included), loop seconds, steps/s, and ``build_s``, the seconds from
     ``started`` (a ``time.perf_counter()`` taken before the batch was built; default: now) to the end of the
@@ -117,7 +119,7 @@ def play(
     workers = [_Worker(own.setdefault(id(q), list(q)), h) for q, h in zip(queues, horizons)]
     zero = np.tile(warmup_action(batch.action_dim), (n, 1))
     state, total = None, 0
-    batch.reset([_begin(w, video_episodes) for w in workers])
+    batch.reset([_begin(w, video_episodes, on_begin) for w in workers])
     build_s = time.perf_counter() - t_build
     t0 = time.perf_counter()
     while any(w.episode is not None for w in workers):
@@ -139,7 +141,7 @@ def play(
             if progress is not None:
                 progress.update(1)
             w.episode = None
-            starting[i] = _begin(w, video_episodes)
+            starting[i] = _begin(w, video_episodes, on_begin)
         if any(e is not None for e in starting):
             batch.reset(starting)
     seconds = time.perf_counter() - t0
@@ -170,12 +172,16 @@ def _actions(policy, obs, workers, state, zero, warmup_steps, deterministic):  #
     return action, state
 
 
-def _begin(w: _Worker, video_episodes: Callable[[Any], bool] | None) -> Any:
+def _begin(
+    w: _Worker, video_episodes: Callable[[Any], bool] | None, on_begin: Callable[[Any], None] | None = None
+) -> Any:
     """Take the next episode of the worker's queue (None when it is empty)."""
     if not w.queue:
         return None
     w.episode, w.warm, w.steps = w.queue.pop(0), 0, 0
     w.frames = [] if video_episodes is not None and video_episodes(w.episode) else None
+    if on_begin is not None:
+        on_begin(w.episode)
     return w.episode
 
 

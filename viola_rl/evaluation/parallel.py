@@ -43,6 +43,7 @@ import functools
 import logging
 import os
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,7 @@ __all__ = [
     "deal_scenes",
     "evaluate_parallel",
     "run_episodes",
+    "scene_seed",
     "spin_wait_default",
     "stored_scenes",
     "task_horizon",
@@ -125,26 +127,29 @@ def worker_env_fn(
     variant: str,
     image_size: int,
     horizon: int,
-    queue: list[EpisodeSpec],
+    queue: list[EpisodeSpec] | None,
     proposal_module: torch.nn.Module | None = None,
     num_proposals: int | None = None,
     render_quality: str = "fast",
     **env_kwargs: Any,
 ) -> Callable:
-    """The env factory of the worker that plays ``queue`` (each reset takes its next scene). With
+    """The env factory of the worker that plays ``queue`` (each reset takes its next scene; with ``queue=None``
+    each reset must name its scene, ``initial_state`` and ``episode_index``). With
     ``proposal_module`` the worker also proposes the boxes of every frame (so the proposal network runs in the
     env workers, one frame each, instead of in the policy's process). ``env_kwargs`` go to
     :func:`viola_rl.envs.make_env` (e.g. ``fast_controller``)."""
     from viola_envs.initial_states import InitialStates
     from viola_rl.envs import make_env
 
-    scenes = InitialStates(
-        task,
-        variant,
-        np.stack([s.state for s in queue])[None],
-        np.array([[s.episode_index for s in queue]], dtype=np.int64),
-        np.zeros((1, len(queue)), dtype=np.int64),
-    )
+    scenes = None
+    if queue is not None:
+        scenes = InitialStates(
+            task,
+            variant,
+            np.stack([s.state for s in queue])[None],
+            np.array([[s.episode_index for s in queue]], dtype=np.int64),
+            np.zeros((1, len(queue)), dtype=np.int64),
+        )
     make = functools.partial(
         make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
         horizon=horizon, render_quality=render_quality, **env_kwargs,
@@ -268,6 +273,31 @@ def run_episodes(
 
 
 # ---------------------------------------------------------------------------- the evaluation
+def scene_seed(seed: int, variant: str, run: int, episode: int) -> int:
+    """The seed of one scene's action draws: a function of the scene alone, so the scene plays the same
+    wherever and whenever it is dealt (one local worker, any Ray actor, a resumed run)."""
+    return int(np.random.SeedSequence([int(seed), zlib.crc32(variant.encode()), int(run), int(episode)])
+               .generate_state(1)[0])  # fmt: skip
+
+
+def _play_local(
+    agent: Any, task: str, variant: str, todo: list[EpisodeSpec], h: int, *, num_workers: int, seed: int,
+    first_seed: int, props: tuple | None, quality: str, **play_kwargs: Any,
+) -> dict[str, float]:  # fmt: skip
+    """The local dispatcher: ``todo`` dealt round-robin to ``num_workers`` TorchRL env workers."""
+    queues = deal_scenes(todo, num_workers)
+    fns = [
+        worker_env_fn(task, variant, agent.policy_config.image_size, h + WARMUP_STEPS, q,
+                      *(props or (None, None)), render_quality=quality)
+        for q in queues
+    ]  # fmt: skip
+    if len(queues) == 1:  # one env: each scene's draws seeded from the scene (as on Ray)
+        play_kwargs["on_begin"] = lambda s: torch.manual_seed(scene_seed(seed, variant, s.run, s.episode))
+    else:  # workers in lock step share the draws of one generator
+        torch.manual_seed(first_seed)
+    return run_episodes(agent, fns, queues, horizon=h, **play_kwargs)
+
+
 def evaluate_parallel(
     agent: Any,
     task: str,
@@ -289,6 +319,9 @@ def evaluate_parallel(
     inference_threads: int | None = None,
     render_quality: str | None = None,
     allow_render_mismatch: bool = False,
+    ray: str | bool | None = None,
+    ray_gpus: float = 0.0,
+    ray_agent: Callable[[], Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``agent`` (a :class:`viola_rl.VIOLA`) on the stored scenes; resumable (see the module doc).
 
@@ -302,8 +335,13 @@ def evaluate_parallel(
     rather than in this process between env steps. Off by default: it is not reliably faster when the
     workers have no core to spare (``benchmarks/eval_throughput.py`` compares both), and it moves the proposal
     network off the policy's device.
-    ``inference_threads``: see :func:`run_episodes`. Returns
-    :func:`~viola_rl.evaluation.results.summarize` of the whole results file, plus
+    ``inference_threads``: see :func:`run_episodes`.
+
+    ``ray``: play on ``num_workers`` Ray actors instead of local env workers (True: a local Ray cluster or the
+    one ``RAY_ADDRESS`` names; a string: the cluster's address), see :mod:`viola_rl.evaluation.ray_eval`;
+    ``ray_gpus``: the GPU fraction each actor reserves; ``ray_agent``: a picklable zero-argument function that
+    builds the policy inside each actor (e.g. loads the model onto the actor's GPU; default: a copy of
+    ``agent``). Returns :func:`~viola_rl.evaluation.results.summarize` of the whole results file, plus
     ``timing`` per variant for what this call ran.
     """
     from tqdm.auto import tqdm
@@ -318,49 +356,58 @@ def evaluate_parallel(
     trained_quality = getattr(agent, "render_quality", None)
     quality = render_quality or trained_quality or "fast"
     check_render_quality(trained_quality, quality, allow=allow_render_mismatch)
-    for variant in variants:
-        todo = [
-            s for s in stored_scenes(task, variant, runs, episodes) if (variant, s.run, s.episode) not in done
-        ]
-        if not todo:
-            log.info("%s/%s: all episodes already in %s", task, variant, results.path)
-            continue
-        h = task_horizon(task, variant) if horizon is None else int(horizon)
-        queues = deal_scenes(todo, num_workers)
-        fns = [
-            worker_env_fn(
-                task,
-                variant,
-                agent.policy_config.image_size,
-                h + WARMUP_STEPS,
-                q,
-                *(props or (None, None)),
-                render_quality=quality,
-            )
-            for q in queues
-        ]
-        torch.manual_seed(seed + 1000 * list(variants).index(variant) + len(done))
+    pool = None
+    if ray not in (None, False):
+        from viola_rl.evaluation.ray_eval import ScenePool
 
-        def on_episode(spec: EpisodeSpec, rec: dict, variant: str = variant, h: int = h) -> None:
-            results.add(
-                {"task": task, "variant": variant, "run": spec.run, "split": split_of(spec.run),
-                 "episode": spec.episode,
-                 "episode_index": spec.episode_index, "horizon": h, "method": header["method"],
-                 "model_sha256": header["model_sha256"], "ablation": header["ablation"], **rec}
+        pool = ScenePool(
+            ray_agent or agent, task, agent.policy_config.image_size, num_workers, address=ray,
+            proposals=props, render_quality=quality, gpus=ray_gpus,
+        )  # fmt: skip
+    try:
+        for variant in variants:
+            todo = [
+                s
+                for s in stored_scenes(task, variant, runs, episodes)
+                if (variant, s.run, s.episode) not in done
+            ]
+            if not todo:
+                log.info("%s/%s: all episodes already in %s", task, variant, results.path)
+                continue
+            h = task_horizon(task, variant) if horizon is None else int(horizon)
+
+            def on_episode(spec: EpisodeSpec, rec: dict, variant: str = variant, h: int = h) -> None:
+                results.add(
+                    {"task": task, "variant": variant, "run": spec.run, "split": split_of(spec.run),
+                     "episode": spec.episode,
+                     "episode_index": spec.episode_index, "horizon": h, "method": header["method"],
+                     "model_sha256": header["model_sha256"], "ablation": header["ablation"], **rec}
+                )  # fmt: skip
+
+            def on_video(spec: EpisodeSpec, frames: list[np.ndarray], variant: str = variant) -> None:
+                write_video(frames, Path(video_dir) / f"{task}_{variant}_run{spec.run}_ep{spec.episode}.mp4")
+
+            with tqdm(total=len(todo), disable=not progress_bar, desc=f"{task}/{variant}", unit="ep") as bar:
+                kw = dict(
+                    on_episode=on_episode, on_video=on_video, progress=bar, deterministic=deterministic,
+                    video_episodes=(lambda s: s.episode in wanted) if video_dir and wanted else None,
+                )  # fmt: skip
+                if pool is not None:
+                    timing[variant] = pool.play(variant, todo, h, seed=seed, **kw)
+                else:
+                    first_seed = seed + 1000 * list(variants).index(variant) + len(done)
+                    timing[variant] = _play_local(
+                        agent, task, variant, todo, h, num_workers=num_workers, seed=seed,
+                        first_seed=first_seed, props=props, quality=quality,
+                        inference_threads=inference_threads, **kw,
+                    )  # fmt: skip
+            log.info(
+                "%s/%s: %.1f env steps/s with %d %s", task, variant, timing[variant]["steps_per_s"],
+                num_workers, "Ray actor(s)" if pool is not None else "worker(s)",
             )  # fmt: skip
-
-        def on_video(spec: EpisodeSpec, frames: list[np.ndarray], variant: str = variant) -> None:
-            write_video(frames, Path(video_dir) / f"{task}_{variant}_run{spec.run}_ep{spec.episode}.mp4")
-
-        with tqdm(total=len(todo), disable=not progress_bar, desc=f"{task}/{variant}", unit="ep") as bar:
-            timing[variant] = run_episodes(
-                agent, fns, queues, horizon=h, on_episode=on_episode, deterministic=deterministic,
-                video_episodes=(lambda s: s.episode in wanted) if video_dir and wanted else None,
-                on_video=on_video, progress=bar, inference_threads=inference_threads,
-            )  # fmt: skip
-        log.info(
-            "%s/%s: %.1f env steps/s with %d workers", task, variant, timing[variant]["steps_per_s"], len(fns)
-        )
+    finally:
+        if pool is not None:
+            pool.close()
     summary = summarize(results.episodes, results.header)
     atomic_write_json(results.path.with_suffix(".summary.json"), summary, indent=2, sort_keys=True)
     return {**summary, "timing": timing}
