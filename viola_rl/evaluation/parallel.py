@@ -30,22 +30,25 @@ finished ``(variant, run, episode)`` triples are skipped, so an interrupted eval
 stopped. The summary (:func:`~viola_rl.evaluation.results.summarize`) is computed from the file, so it covers
 resumed episodes too; it is also written next to it as ``<name>.summary.json``.
 
-What repeats and what does not: the scenes do, the sampled actions do not. The GMM samples come from torch's
-global generator, seeded once per call from ``seed``, the variant and the number of episodes already done, and
-the draws are shared by the workers that step together; a re-run or a resumed run therefore plays the same
-scenes with other draws, and two evaluations of one checkpoint disagree on some episode outcomes. Compare
-models on the same scenes with paired statistics (:mod:`viola_rl.evaluation.stats`), not episode by episode.
+What repeats and what does not: the scenes do; the sampled actions do with one worker. With one env worker
+(and on Ray, :mod:`viola_rl.evaluation.ray_eval`, where each actor plays one scene at a time) torch's global
+generator is seeded at each episode's start from the scene (:func:`~viola_rl.evaluation.scenes.scene_seed`),
+so a scene plays the same actions wherever and whenever it is played, a resumed run included. Workers that
+step together share one batched draw, so with several local workers the generator is seeded once per call
+(from ``seed``, the variant and the number of episodes already done) and a re-run or a resumed run plays the
+same scenes with other draws. Either way two checkpoints are compared on the same scenes with paired
+statistics (:mod:`viola_rl.evaluation.stats`), not episode by episode.
+
+With ``ray=`` the scenes go to Ray actors instead of local env workers (:mod:`viola_rl.evaluation.ray_eval`):
+only the dispatch differs; the episode loop, the results file and the summary are the ones above.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import time
-import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,8 +61,17 @@ from viola_rl.envs import check_render_quality
 from viola_rl.evaluation.engine import WARMUP_STEPS, play
 from viola_rl.evaluation.results import ResultsFile, results_header, summarize
 from viola_rl.evaluation.rollout import write_video
+from viola_rl.evaluation.scenes import (
+    EpisodeSpec,
+    deal_scenes,
+    observation,
+    scene_seed,
+    stored_scenes,
+    task_horizon,
+    worker_env_fn,
+    worker_proposals,
+)
 from viola_rl.evaluation.splits import split_of
-from viola_rl.keys import OBS_KEYS
 from viola_rl.processes import require_main_guard
 
 __all__ = [
@@ -76,107 +88,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-# ---------------------------------------------------------------------------- scenes and their workers
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """One episode to play: stored scene ``(run, episode)`` with its flat state and camera-pose index."""
-
-    run: int
-    episode: int
-    state: np.ndarray = field(repr=False)
-    episode_index: int
-
-
-def stored_scenes(
-    task: str, variant: str, runs: Sequence[int], episodes: int | Sequence[int]
-) -> list[EpisodeSpec]:
-    """The stored scenes of ``runs``: the first ``episodes`` of each run, or those scene ids."""
-    from viola_envs import initial_states
-
-    stored = initial_states.load(task, variant)
-    ids = range(episodes) if isinstance(episodes, int) else episodes
-    n_stored = stored.states.shape[1]
-    bad = [e for e in ids if not 0 <= e < n_stored]
-    if bad:
-        raise ValueError(f"episodes {bad} out of range: {task}/{variant} stores {n_stored} scenes per run")
-    return [
-        EpisodeSpec(r, int(e), stored.states[r, e], int(stored.episode_index[r, e]))
-        for r in runs
-        for e in ids
-    ]
-
-
-def deal_scenes(specs: Sequence[EpisodeSpec], n: int) -> list[list[EpisodeSpec]]:
-    """The scenes dealt round-robin to (at most) ``n`` workers, one queue each (no empty queue)."""
-    return [list(specs[i::n]) for i in range(min(n, len(specs)))]
-
-
-def _env_with_proposals(make: Callable, proposal_module: torch.nn.Module, k: int) -> Any:
-    """``make()`` with :class:`viola_rl.envs.ProposalTransform` running ``proposal_module`` on every frame."""
-    from torchrl.envs import TransformedEnv
-
-    from viola_rl.envs import ProposalTransform
-
-    return TransformedEnv(make(), ProposalTransform(proposal_module, k))
-
-
-def worker_env_fn(
-    task: str,
-    variant: str,
-    image_size: int,
-    horizon: int,
-    queue: list[EpisodeSpec] | None,
-    proposal_module: torch.nn.Module | None = None,
-    num_proposals: int | None = None,
-    render_quality: str = "fast",
-    **env_kwargs: Any,
-) -> Callable:
-    """The env factory of the worker that plays ``queue`` (each reset takes its next scene; with ``queue=None``
-    each reset must name its scene, ``initial_state`` and ``episode_index``). With
-    ``proposal_module`` the worker also proposes the boxes of every frame (so the proposal network runs in the
-    env workers, one frame each, instead of in the policy's process). ``env_kwargs`` go to
-    :func:`viola_rl.envs.make_env` (e.g. ``fast_controller``)."""
-    from viola_envs.initial_states import InitialStates
-    from viola_rl.envs import make_env
-
-    scenes = None
-    if queue is not None:
-        scenes = InitialStates(
-            task,
-            variant,
-            np.stack([s.state for s in queue])[None],
-            np.array([[s.episode_index for s in queue]], dtype=np.int64),
-            np.zeros((1, len(queue)), dtype=np.int64),
-        )
-    make = functools.partial(
-        make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
-        horizon=horizon, render_quality=render_quality, **env_kwargs,
-    )  # fmt: skip
-    if proposal_module is None:
-        return make
-    if num_proposals is None:
-        raise ValueError("worker_env_fn: proposal_module needs num_proposals (K)")
-    return functools.partial(_env_with_proposals, make, proposal_module, int(num_proposals))
-
-
-def worker_proposals(agent: Any) -> tuple[torch.nn.Module, int] | None:
-    """(proposal module, K) for the env workers to run, or None when ``agent`` reads no proposals.
-
-    The module is the agent's own (``get_proposal_module()``: the shipped RPN on upsampled frames unless the
-    agent was given another), so the boxes are the ones the agent would propose itself."""
-    base = getattr(agent, "bc", agent)
-    if not getattr(base, "uses_proposals", False) or not hasattr(base, "get_proposal_module"):
-        return None
-    return base.get_proposal_module(), int(base.policy_config.num_proposals)
-
-
-def task_horizon(task: str, variant: str) -> int:
-    """The evaluation horizon of TASKS.md for ``task`` / ``variant`` (policy steps)."""
-    from viola_envs.core import _task_class
-
-    return int(_task_class(task).HORIZONS[variant])
 
 
 # ---------------------------------------------------------------------------- the worker processes
@@ -204,10 +115,6 @@ def _make_batched_env(env_fns: list[Callable], threads: int, spin_wait: bool | N
     )  # fmt: skip
 
 
-def _obs(td: TensorDictBase) -> TensorDictBase:
-    return td.select(*OBS_KEYS, "proposals", strict=False).clone()
-
-
 class _WorkerEnvs:
     """The :class:`~viola_rl.evaluation.engine.EnvBatch` of a TorchRL batched env whose worker ``i`` walks its
     own scene list, one scene per reset (so :meth:`reset` only says which workers to reset)."""
@@ -219,11 +126,11 @@ class _WorkerEnvs:
 
     def reset(self, episodes: Sequence[Any | None]) -> None:
         if self.cur is None:
-            self.cur = _obs(self.env.reset())
+            self.cur = observation(self.env.reset())
             return
         mask = torch.tensor([e is not None for e in episodes])
         out = self.env.reset(TensorDict({"_reset": mask[:, None]}, batch_size=[self.n]))
-        self.cur[mask] = _obs(out[mask])
+        self.cur[mask] = observation(out[mask])
 
     def observation(self) -> TensorDictBase:
         return self.cur
@@ -234,7 +141,7 @@ class _WorkerEnvs:
         nxt = self.env.step(td).get("next")
         success = (nxt["success"] | nxt["terminated"]).reshape(self.n)
         failure, truncated = nxt["sim_failure"].reshape(self.n), nxt["truncated"].reshape(self.n)
-        self.cur[mask] = _obs(nxt[mask])
+        self.cur[mask] = observation(nxt[mask])
         return {
             i: (bool(success[i]), bool(failure[i]), bool(truncated[i]))
             for i in mask.nonzero().flatten().tolist()
@@ -273,13 +180,6 @@ def run_episodes(
 
 
 # ---------------------------------------------------------------------------- the evaluation
-def scene_seed(seed: int, variant: str, run: int, episode: int) -> int:
-    """The seed of one scene's action draws: a function of the scene alone, so the scene plays the same
-    wherever and whenever it is dealt (one local worker, any Ray actor, a resumed run)."""
-    return int(np.random.SeedSequence([int(seed), zlib.crc32(variant.encode()), int(run), int(episode)])
-               .generate_state(1)[0])  # fmt: skip
-
-
 def _play_local(
     agent: Any, task: str, variant: str, todo: list[EpisodeSpec], h: int, *, num_workers: int, seed: int,
     first_seed: int, props: tuple | None, quality: str, **play_kwargs: Any,

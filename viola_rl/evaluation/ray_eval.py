@@ -13,7 +13,7 @@ plays; only the dispatch differs). The driver deals the scenes one at a time to 
 so an interrupted evaluation resumes as the local one does. A scene whose actor dies mid-episode goes to a
 new actor and is played again from its start: it is recorded once, when it finishes.
 
-Each scene's action draws are seeded from the scene (:func:`~viola_rl.evaluation.parallel.scene_seed`), as
+Each scene's action draws are seeded from the scene (:func:`~viola_rl.evaluation.scenes.scene_seed`), as
 with one local env worker: for the same seed, a scene gives the same outcome, actions and frames on any actor
 and locally with ``num_workers=1`` (up to the run-to-run noise of software rendering).
 """
@@ -30,7 +30,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from viola_rl.distributed_ray import ActorPool, connect
 from viola_rl.evaluation.engine import WARMUP_STEPS, play
-from viola_rl.evaluation.parallel import EpisodeSpec, _obs, scene_seed, worker_env_fn
+from viola_rl.evaluation.scenes import EpisodeSpec, observation, scene_seed, worker_env_fn
 
 __all__ = ["SceneActor", "ScenePool"]
 
@@ -52,7 +52,7 @@ class _SceneEnv:
             {"initial_state": torch.tensor(np.asarray(spec.state), dtype=torch.float64),
              "episode_index": torch.tensor(spec.episode_index)}, batch_size=[],
         )  # fmt: skip
-        self.cur = _obs(self.env.reset(request)).unsqueeze(0)
+        self.cur = observation(self.env.reset(request)).unsqueeze(0)
 
     def observation(self) -> TensorDictBase:
         return self.cur
@@ -60,7 +60,7 @@ class _SceneEnv:
     def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
         td = self.cur[0].clone().set("action", torch.as_tensor(action[0], dtype=torch.float32))
         nxt = self.env.step(td).get("next")
-        self.cur = _obs(nxt).unsqueeze(0)
+        self.cur = observation(nxt).unsqueeze(0)
         success = bool(nxt["success"].any() | nxt["terminated"].any())
         return {0: (success, bool(nxt["sim_failure"].any()), bool(nxt["truncated"].any()))}
 
@@ -78,21 +78,26 @@ class SceneActor:
         self.task, self.image_size, self.proposals, self.quality = task, image_size, proposals, render_quality
         self.envs: dict[tuple[str, int], _SceneEnv] = {}
 
+    def prepare(self, variant: str, horizon: int) -> float:
+        """Build the env of ``variant`` / ``horizon`` policy steps unless built; the seconds it took."""
+        t0 = time.perf_counter()
+        if (variant, int(horizon)) not in self.envs:
+            make = worker_env_fn(
+                self.task, variant, self.image_size, horizon + WARMUP_STEPS, None,
+                *(self.proposals or (None, None)), render_quality=self.quality,
+            )  # fmt: skip
+            self.envs[(variant, int(horizon))] = _SceneEnv(make())
+        return time.perf_counter() - t0
+
     def play(
         self, variant: str, spec: EpisodeSpec, horizon: int, seed: int, deterministic: bool, video: bool
     ) -> dict[str, Any]:
         """Play ``spec`` for at most ``horizon`` policy steps, its draws seeded with ``seed``: the episode
         ``record``, its agentview ``frames`` (when ``video``), ``env_steps``, ``seconds`` (the episode) and
-        ``build_s`` (the env's construction, when this call built it)."""
+        ``build_s`` (the env's construction, when this call built it: an actor that replaced a dead one)."""
         t0 = time.perf_counter()
         key = (variant, int(horizon))
-        if key not in self.envs:
-            make = worker_env_fn(
-                self.task, variant, self.image_size, horizon + WARMUP_STEPS, None,
-                *(self.proposals or (None, None)), render_quality=self.quality,
-            )  # fmt: skip
-            self.envs[key] = _SceneEnv(make())
-        build_s = time.perf_counter() - t0
+        build_s = self.prepare(variant, horizon)
         out: dict[str, Any] = {"frames": None}
         timing = play(
             self.policy, self.envs[key], [[spec]], horizon=horizon, deterministic=deterministic,
@@ -119,7 +124,7 @@ class ScenePool:
         self, agent: Any, task: str, image_size: int, size: int, *, address: str | bool | None = None,
         proposals: tuple | None = None, render_quality: str = "fast", gpus: float = 0.0, cpus: float = 1.0,
     ) -> None:  # fmt: skip
-        ray = connect(None if address is True else address)
+        self.ray = ray = connect(None if address is True else address)
         remote = ray.remote(SceneActor).options(num_cpus=cpus, num_gpus=gpus, max_restarts=0)
         agent_ref = ray.put(agent)  # sent once; new actors (replacements too) read it from the object store
         t0 = time.perf_counter()
@@ -145,9 +150,11 @@ class ScenePool:
     ) -> dict[str, float]:
         """Play every scene of ``todo`` on the actors; ``on_episode`` / ``on_video`` run here, in the driver,
         once per scene as its result arrives. Returns ``play``-like timing (``env_steps``, ``seconds``,
-        ``steps_per_s``) plus what the dispatch cost: ``actor_s`` (episode seconds summed over actors),
+        ``steps_per_s``; the loop after every actor built its env in ``build_s``) plus what the dispatch cost: ``actor_s`` (episode seconds summed over actors),
         ``actor_build_s``, ``driver_s`` (driver time not spent waiting for a result), ``overhead_s`` (per
         call: sent to result back minus the actor's own time, summed) and ``replaced`` (actors that died)."""
+        t_build = time.perf_counter()
+        self.ray.get([a.prepare.remote(variant, horizon) for a in self.pool.actors()])
         stats0 = dict(self.pool.stats)
         t0 = time.perf_counter()
         scenes = {(s.run, s.episode): s for s in todo}
@@ -175,7 +182,7 @@ class ScenePool:
             "env_steps": steps, "seconds": seconds, "steps_per_s": steps / max(seconds, 1e-9),
             "episodes": len(todo), "actor_s": actor_s, "actor_build_s": build_s,
             "driver_s": seconds - st["wait_s"], "overhead_s": st["roundtrip_s"] - actor_s - build_s,
-            "replaced": st["replaced"],
+            "replaced": st["replaced"], "build_s": t0 - t_build, "actors_start_s": self.start_s,
         }  # fmt: skip
 
     def close(self) -> None:
