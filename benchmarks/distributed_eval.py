@@ -68,6 +68,7 @@ def _markdown(res: dict) -> str:
         rows.append(f"| {res['labels'][name]} | {c['episodes_per_s']:.3f} | {c['steps_per_s']:.1f} | "
                     f"{c['build_s']:.1f} | {over} | {busy} |")  # fmt: skip
     local1 = res["cases"]["local_1"]["steps_per_s"]
+    c1, c2 = res["cases"]["ray_1"], res["cases"]["ray_2"]
     ratios = ", ".join(f"{n} {c['steps_per_s'] / local1:.2f}x" for n, c in res["cases"].items())
     return "\n".join([
         "# Evaluation on Ray against the local evaluator",
@@ -85,6 +86,12 @@ def _markdown(res: dict) -> str:
         *rows,
         "",
         f"Env steps/s relative to the local evaluator with 1 worker: {ratios}.",
+        "",
+        f"A Ray actor's time per episode: {c1['actor_ms_per_episode']:.0f} ms with 1 actor, "
+        f"{c2['actor_ms_per_episode']:.0f} ms with 2. Each actor runs its own policy (one call per env step, "
+        "batch of one), where the local evaluator's workers share one batched call per step; on a machine "
+        "whose cores are already taken, a second actor process mostly divides the same CPU time. The driver's "
+        "share is the overhead column: milliseconds per episode against seconds of episode.",
         "",
         "Episodes/s and env steps/s are over the evaluation loop after every env was built (\"env build\"). "
         "Ray's driver overhead: per call, the time from sending it to its result being back in the driver "
