@@ -43,6 +43,7 @@ Useful helpers for subclasses: ``self.table_top_z`` (world z of the table surfac
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -191,6 +192,8 @@ class ViolaTableEnv(ManipulationEnv):
         self.objects: dict[str, MujocoObject] = {}
         self.camera_pose_index: int | None = None
         self._render_sim_id: int | None = None
+        # the thread the GL context was made in (see _make_render_current)
+        self._render_thread: int | None = None
         self._geom_group: np.ndarray | None = None
         self._seg_lut: np.ndarray | None = None
         self._box_instances: list[str] = []
@@ -403,6 +406,7 @@ class ViolaTableEnv(ManipulationEnv):
         ctx.vopt.geomgroup[CULL_GROUP] = 0
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._render_sim_id = id(self.sim)
+        self._render_thread = threading.get_ident()
         self._geom_group = np.array(model.geom_group)
 
     def _outside_view(self, camera_id: int) -> np.ndarray:
@@ -437,9 +441,12 @@ class ViolaTableEnv(ManipulationEnv):
     def _make_render_current(self) -> None:
         """Make this env's GL context current before rendering. robosuite's ``MjRenderContext.render`` does not,
         so with two envs in one process (or after a second env was built and closed, e.g. by a state-size check)
-        the other context would be current and the frames would be garbage."""
+        the other context would be current and the frames would be garbage. A GL context is current in one
+        thread at a time, so an env rendering from another thread than before gets a new context there (e.g. in
+        a Ray actor with concurrency groups, as TorchRL's RayCollector makes them: built in the actor's main
+        thread, stepped in another; reusing the old context fails with EGL_BAD_ACCESS)."""
         ctx = self.sim._render_context_offscreen
-        if ctx is None:
+        if ctx is None or self._render_thread != threading.get_ident():
             self._render_sim_id = None
             self._setup_fast_render()
             ctx = self.sim._render_context_offscreen
