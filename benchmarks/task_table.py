@@ -50,6 +50,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from viola_rl.distributed_ray import add_ray_argument, check_ray  # noqa: E402
 from viola_rl.evaluation.protocol import Candidate, TuningGrid, choose, pooled_pairs, seed_cells  # noqa: E402
 from viola_rl.evaluation.splits import runs_of  # noqa: E402
 
@@ -335,7 +336,7 @@ class Table:
         evaluate_parallel(
             agent, self.task, [variant], runs=runs, episodes=self.args.episodes, results_path=f,
             num_workers=self.args.workers, model_path=path, progress_bar=not self.args.no_progress,
-            seed=seed,
+            seed=seed, ray=self.args.ray,
         )  # fmt: skip
 
     def item_done(self, item: Item) -> bool:
@@ -690,6 +691,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=TuningGrid.steps)
     p.add_argument("--snapshot-every", type=int, default=TuningGrid.snapshot_every)
     p.add_argument("--workers", type=int, default=2, help="env workers of an evaluation")
+    add_ray_argument(p, "evaluate on --workers Ray actors of the cluster at ADDRESS (alone: a local cluster)")
     p.add_argument("--train-jobs", type=int, default=2, help="parallel training processes (1 thread each)")
     p.add_argument("--threads", type=int, default=2, help="torch threads of a training run alone")
     p.add_argument("--max-items", type=int, default=None, help="stop after this many work items")
@@ -699,6 +701,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--plan", action="store_true", help="print the work items and what is done, then stop")
     args = p.parse_args(argv)
+    check_ray(args.ray, "task_table.py")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args.out = args.out or f"outputs/{args.task}_table"
     if args.dataset is None:

@@ -191,3 +191,44 @@ def test_ray_flag_without_ray_says_how_to_install(monkeypatch, tmp_path):
         message = str(e.value)
         assert "needs Ray" in message and 'pip install -e ".[distributed]"' in message
         assert "\n" not in message
+
+
+@pytest.mark.slow
+def test_online_ray_collector_syncs_the_policy_weights_each_round(ray_cluster, tmp_path):
+    """collector="ray": TorchRL's RayCollector, remote collectors acting with the weights of the last update."""
+    import torch
+
+    from tests.online.tiny import ONLINE, tiny_bc
+    from viola_rl.agents.online import OnlineFinetuner
+    from viola_rl.data.synthetic import write_synthetic
+
+    demos = write_synthetic(tmp_path / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **{**ONLINE, "collector": "ray", "num_workers": 2})
+    policy = ft.make_policy(explore=True)
+    collector = ft._make_collector(policy, 16)
+    name = "encoder.net.action_token"
+
+    def remote_weight(i: int) -> torch.Tensor:
+        return ray_cluster.get(collector.remote_collectors[i].cascade_execute.remote("policy.state_dict"))[
+            name
+        ]
+
+    try:
+        batch = next(iter(collector))
+        assert batch.shape == (2, 4)  # one slice of frames_per_batch=8 from each remote collector
+        with torch.no_grad():
+            dict(policy.named_parameters())[name].add_(1.0)  # what an update does to the local policy
+        local = dict(policy.named_parameters())[name].detach().clone()
+        assert not torch.allclose(remote_weight(0), local)  # the remote copies still act with the old weights
+        collector.update_policy_weights_()
+        next(iter(collector))  # the update lands before the remote collectors' next batch
+        for i in range(2):
+            assert torch.allclose(remote_weight(i), local), i
+    finally:
+        collector.shutdown()
+    updates = []
+    ft.learn(16, progress_bar=False, callback=lambda agent, m: updates.append(agent.updates))
+    assert ft.frames == 16 and updates == [
+        4,
+        8,
+    ]  # 2 batches of 8 frames from the 2 actors, UTD 0.5 after each

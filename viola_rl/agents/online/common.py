@@ -75,7 +75,8 @@ def make_collector(
     proposals: tuple[nn.Module, int] | None = None,
 ):
     """A TorchRL collector of ``config.num_workers`` envs of :func:`make_collector_env` (worker ``w`` seeded
-    ``seed + w``): the in-process ``Collector`` for one worker, else a ``MultiSyncCollector``. ``proposals``
+    ``seed + w``): the in-process ``Collector`` for one worker, else a ``MultiSyncCollector``; with
+    ``config.collector == "ray"`` TorchRL's ``RayCollector`` (:mod:`.ray_collector`). ``proposals``
     (the policy's proposal module, K): every env proposes the boxes of its frames (the policy reads
     ``proposals``); None for a policy that reads none."""
     from torchrl.collectors import Collector, MultiSyncCollector
@@ -87,6 +88,10 @@ def make_collector(
                           PROPRIO_KEYS, render_quality, module, k)
         for w in range(cfg.num_workers)
     ]  # fmt: skip
+    if cfg.collector == "ray":
+        from viola_rl.agents.online.ray_collector import make_ray_collector
+
+        return make_ray_collector(fns, policy, cfg.frames_per_batch, total_frames, cfg.ray_address)
     if cfg.num_workers == 1:
         return Collector(fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames)
     from torchrl.weight_update import SharedMemWeightSyncScheme

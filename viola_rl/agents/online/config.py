@@ -31,7 +31,13 @@ class OnlineConfig:
     horizon: int | None = None
     """Episode length while collecting (None: the task's evaluation horizon)."""
     num_workers: int = 2
-    """Collector processes (1: in-process ``Collector``)."""
+    """Collector processes (1: in-process ``Collector``); with ``collector="ray"``, Ray actors."""
+    collector: Literal["local", "ray"] = "local"
+    """``"local"``: TorchRL's ``Collector`` / ``MultiSyncCollector`` on this machine; ``"ray"``: its
+    ``RayCollector`` on a Ray cluster (``pip install -e ".[distributed]"``), weights synced each round
+    (:mod:`viola_rl.agents.online.ray_collector`)."""
+    ray_address: str | None = None
+    """With ``collector="ray"``: the cluster's address (None: a local cluster, or the one ``RAY_ADDRESS`` names)."""
     frames_per_batch: int = 100
     """Env steps per collector batch (over all workers); updates run after each batch."""
     utd: float = 0.5
@@ -126,6 +132,7 @@ class OnlineConfig:
     def _check_choices(self) -> None:
         for name, allowed in (
             ("method", METHODS),
+            ("collector", ("local", "ray")),
             ("awr_target", ("mc", "td")),
             ("bootstrap", ("ibrl", "ibrl_soft", "td3")),
             ("il_proposal", ("sample", "mode")),
