@@ -254,17 +254,8 @@ def _next_needed(ok: set[int], failed: set[int], pending: set[int], n: int, max_
 
 
 def _check_config(parts: Path, cfg: dict[str, Any]) -> None:
-    keys = (
-        "task",
-        "variant",
-        "seed",
-        "noise",
-        "image_size",
-        "controller",
-        "drop_first",
-        "color_aug",
-        "render_quality",
-    )
+    keys = ("task", "variant", "seed", "noise", "image_size", "controller", "drop_first", "color_aug",
+            "render_quality")  # fmt: skip
     mine = {k: cfg[k] for k in keys}
     cfg_file = parts / "collect.json"
     if cfg_file.exists():

@@ -256,14 +256,7 @@ def evaluate_parallel(
     trained_quality = getattr(agent, "render_quality", None)
     quality = render_quality or trained_quality or "fast"
     check_render_quality(trained_quality, quality, allow=allow_render_mismatch)
-    pool = None
-    if ray not in (None, False):
-        from viola_rl.evaluation.ray_eval import ScenePool
-
-        pool = ScenePool(
-            ray_agent or agent, task, agent.policy_config.image_size, num_workers, address=ray,
-            proposals=props, render_quality=quality, gpus=ray_gpus,
-        )  # fmt: skip
+    pool = None  # the Ray actors, started with the first variant that has scenes left
     try:
         for variant in variants:
             todo = [
@@ -292,7 +285,14 @@ def evaluate_parallel(
                     on_episode=on_episode, on_video=on_video, progress=bar, deterministic=deterministic,
                     video_episodes=(lambda s: s.episode in wanted) if video_dir and wanted else None,
                 )  # fmt: skip
-                if pool is not None:
+                if ray not in (None, False):
+                    if pool is None:
+                        from viola_rl.evaluation.ray_eval import ScenePool
+
+                        pool = ScenePool(
+                            ray_agent or agent, task, agent.policy_config.image_size, num_workers,
+                            address=ray, proposals=props, render_quality=quality, gpus=ray_gpus,
+                        )  # fmt: skip
                     timing[variant] = pool.play(variant, todo, h, seed=seed, **kw)
                 else:
                     first_seed = seed + 1000 * list(variants).index(variant) + len(done)
@@ -303,7 +303,7 @@ def evaluate_parallel(
                     )  # fmt: skip
             log.info(
                 "%s/%s: %.1f env steps/s with %d %s", task, variant, timing[variant]["steps_per_s"],
-                num_workers, "Ray actor(s)" if pool is not None else "worker(s)",
+                num_workers, "worker(s)" if pool is None else "Ray actor(s)",
             )  # fmt: skip
     finally:
         if pool is not None:
