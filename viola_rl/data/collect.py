@@ -297,10 +297,10 @@ def _run_pool(
     stats.resumed_demos = len(ok)
     pending: set[int] = set()
     env_args = None
+    pool = _make_pool(cfg, workers, ray)  # first: a script without a main guard is told before any output
     bar = tqdm(
         total=stats.n_demos, initial=min(len(ok), stats.n_demos), unit="demo", desc=f"collect {cfg['task']}"
     )
-    pool = _make_pool(cfg, workers, ray)
     try:
         while not _finished(ok, failed, stats.n_demos):
             while pool.free > 0:
