@@ -16,12 +16,21 @@ What makes N ranks at batch B/N follow one process at batch B (:class:`viola_rl.
 
 Random augmentation and dropout draw from each rank's own global RNG, so they match one process in
 distribution, not sample for sample.
+
+Resuming a torchrun run's ``last.pt`` (which holds the world size and every rank's RNG states):
+
+* with the same number of ranks continues exactly (the same weights as a run that was never stopped);
+* with another number of ranks (or in a plain process) restores weights, optimiser, schedule, step, curve and
+  the selected best exactly; the shared sampling generator continues where it was between torchrun jobs (the
+  same global batches follow, since they do not depend on N), while each rank's augmentation and dropout
+  streams start again from :func:`rank_seed` ``(seed, rank, step)``.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -37,6 +46,7 @@ __all__ = [
     "all_gather_objects",
     "all_reduce_sum",
     "convert_batchnorm",
+    "data_parallel",
     "env_context",
     "init_process_group",
     "per_rank_batch",
@@ -178,3 +188,28 @@ def convert_batchnorm(module: nn.Module) -> int:
             child.__class__ = DistributedBatchNorm2d
             count += 1
     return count
+
+
+def data_parallel(
+    module: nn.Module, device: torch.device, probe_loss: Callable[[], torch.Tensor]
+) -> nn.Module:
+    """``module`` inside ``DistributedDataParallel`` (rank 0's weights and buffers broadcast to all).
+
+    ``probe_loss()`` computes one loss of ``module`` (run here once in eval mode, no update): the trainable
+    parameters it gives no gradient turn on DDP's unused-parameter search, which costs a graph walk per step,
+    only where there are some."""
+    from torch.nn.parallel import DistributedDataParallel
+
+    named = [(n, p) for n, p in module.named_parameters() if p.requires_grad]
+    was_training = module.training
+    module.eval()
+    try:
+        grads = torch.autograd.grad(probe_loss(), [p for _, p in named], allow_unused=True)
+    finally:
+        module.train(was_training)
+    unused = [n for (n, _), g in zip(named, grads) if g is None]
+    if unused:
+        log.warning("%d parameter(s) get no gradient (%s ...): DDP looks for them every step", len(unused),
+                    ", ".join(unused[:3]))  # fmt: skip
+    device_ids = [device.index] if device.type == "cuda" else None
+    return DistributedDataParallel(module, device_ids=device_ids, find_unused_parameters=bool(unused))

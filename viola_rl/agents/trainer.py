@@ -15,16 +15,9 @@ Checkpoints (``torch.load(path, weights_only=True)`` loads them):
 Both are written atomically (:func:`viola_rl.atomic.atomic_torch_save`: temporary file in the same folder, then
 ``os.replace``).
 
-Under torchrun (:mod:`viola_rl.distributed`) the loss module runs inside ``DistributedDataParallel`` (its
-BatchNorms synchronised when there are several ranks), the training and selection losses are those of the
-global batch, and rank 0 alone writes checkpoints and logs. ``last.pt`` then also holds the world size and
-every rank's RNG states. Resuming it:
-
-* with the same number of ranks continues exactly (the same weights as a run that was never stopped);
-* with another number of ranks (or in a plain process) restores weights, optimiser, schedule, step, curve and
-  the selected best exactly; the shared sampling generator continues where it was between torchrun jobs (the
-  same global batches follow, since they do not depend on N), while each rank's augmentation and dropout
-  streams start again from ``viola_rl.distributed.rank_seed(seed, rank, step)``.
+Under torchrun the loss module runs inside ``DistributedDataParallel``, rank 0 alone writes checkpoints and
+logs, and ``last.pt`` also holds every rank's RNG states; what a resume with the same or another number of
+ranks restores: :mod:`viola_rl.distributed`.
 """
 
 from __future__ import annotations
@@ -51,6 +44,7 @@ from viola_rl.distributed import (
     all_gather_objects,
     all_reduce_sum,
     convert_batchnorm,
+    data_parallel,
     init_process_group,
     rank_seed,
 )
@@ -180,36 +174,17 @@ class Trainer:
         return torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda _: 1.0)
 
     def _data_parallel(self) -> nn.Module:
-        """The loss module inside ``DistributedDataParallel`` (rank 0's weights and buffers broadcast to all;
-        unused-parameter detection only where a probe finds parameters without a gradient)."""
-        from torch.nn.parallel import DistributedDataParallel
+        """The loss module inside DDP; which parameters get no gradient is probed once on a fixed batch in
+        eval mode (nothing is updated, every RNG is put back)."""
 
-        unused = self._unused_parameters()
-        if unused:
-            log.warning("%d parameter(s) get no gradient (%s ...): DDP looks for them every step", len(unused),
-                        ", ".join(unused[:3]))  # fmt: skip
-        ddp = DistributedDataParallel(
-            self.loss_module,
-            device_ids=[self.device.index] if self.device.type == "cuda" else None,
-            find_unused_parameters=bool(unused),
-        )
-        return torch.compile(ddp) if self.config.compile else ddp
-
-    def _unused_parameters(self) -> list[str]:
-        """Trainable parameters the loss gives no gradient, probed once on a fixed batch in eval mode
-        (nothing is updated and every RNG is put back)."""
-        named = [(n, p) for n, p in self.loss_module.named_parameters() if p.requires_grad]
-        was_training = self.loss_module.training
-        self.loss_module.eval()
-        try:
+        def probe_loss() -> torch.Tensor:
             with seeded(self.config.seed + 3, self.generators):
                 batch = self.sample().to(self.device)
                 with self._autocast():
-                    loss, _ = _sum_losses(self.loss_module(batch))
-                grads = torch.autograd.grad(loss, [p for _, p in named], allow_unused=True)
-        finally:
-            self.loss_module.train(was_training)
-        return [n for (n, _), g in zip(named, grads) if g is None]
+                    return _sum_losses(self.loss_module(batch))[0]
+
+        ddp = data_parallel(self.loss_module, self.device, probe_loss)
+        return torch.compile(ddp) if self.config.compile else ddp
 
     def _weight(self, batch: TensorDictBase) -> float:
         """How much this batch counts in a mean over batches: its real steps under ``mask_key``, else 1."""
