@@ -11,6 +11,8 @@ import os
 import sys
 from collections.abc import Sequence
 
+from viola_rl.atomic import OutputError, OutputLockedError
+
 # subcommand -> (module, function, one-line help, an example line for its --help). Two-word commands are
 # written "group sub".
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
@@ -100,8 +102,12 @@ GLOBAL_FLAGS = {
     "--verbose": "show robosuite's import-time notices (VIOLA_RL_VERBOSE=1)",
     "--debug": "show the full traceback of an error instead of its one-line message",
 }
-#: errors a user can make at the command line (a wrong name, a missing or wrong file): one line, no traceback
-USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+#: errors a user can make at the command line (a wrong name, a missing or wrong file), and an output that cannot be
+#: written (disk full, read-only, locked by another run): one line, no traceback
+USER_ERRORS = (
+    ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, OutputError,
+    OutputLockedError,
+)  # fmt: skip
 
 
 def _usage() -> str:

@@ -5,7 +5,12 @@ incrementally. :class:`DemoWriter` writes every finished demonstration as its ow
 ``<path>.parts/`` (:func:`~viola_rl.data.hdf5.write_shard`: a temporary name, then ``os.replace``), and
 :meth:`DemoWriter.finalize` assembles the main file from the shards into ``<path>.tmp`` and
 ``os.replace``s it into place. A SIGKILL at any moment leaves either no main file or a complete one;
-resuming counts the shards.
+resuming counts the shards. A full disk or a read-only folder raises :class:`~viola_rl.atomic.OutputError`
+(one line naming the file) and leaves no partial file under the final name.
+
+One writer per dataset: the writer holds :class:`~viola_rl.atomic.OutputLock` on ``<path>.lock`` from its
+creation to the end of :meth:`DemoWriter.finalize`, so a second collector aimed at the same file is refused
+with a message naming the first, instead of both assembling (and deleting) the same shards.
 
 Assembly is also where the ``mask/train`` / ``mask/valid`` splits are decided and where training demos
 get their one colour-jitter draw (see :meth:`DemoWriter.finalize`).
@@ -24,6 +29,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from viola_rl.atomic import OutputLock, as_output_error, atomic_path, remove_stale_temporaries
 from viola_rl.data.hdf5 import DatasetError, open_dataset, write_shard
 
 log = logging.getLogger(__name__)
@@ -52,12 +58,17 @@ class DemoWriter:
         self.parts_dir = Path(f"{self.path}.parts")
         self.env_args = dict(env_args) if env_args is not None else None
         self.compression = compression
-        self.parts_dir.mkdir(parents=True, exist_ok=True)
+        self.lock = OutputLock(self.path, "another writer of this dataset (a collector?)").acquire()
+        try:
+            self.parts_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise (as_output_error(e, self.parts_dir) or e) from e
         for leftover in self.parts_dir.glob("*.tmp"):  # a shard being written when a process died
             leftover.unlink()
-        tmp_main = Path(f"{self.path}.tmp")
+        tmp_main = Path(f"{self.path}.tmp")  # the assembly's temporary name of earlier versions
         if tmp_main.exists():
             tmp_main.unlink()
+        remove_stale_temporaries(self.path)
 
     def keys(self) -> list[str]:
         """Keys of the completed shards, sorted."""
@@ -72,7 +83,17 @@ class DemoWriter:
         ``key`` orders the shards in the final file (default: the next free ``part_<n>``).
         """
         key = key if key is not None else f"part_{len(self):08d}"
-        return write_shard(self.parts_dir, key, demo, env_args=self.env_args, compression=self.compression)
+        try:
+            return write_shard(
+                self.parts_dir, key, demo, env_args=self.env_args, compression=self.compression
+            )
+        except Exception as e:  # h5py reports a failed write as OSError or RuntimeError
+            for leftover in self.parts_dir.glob(f"{key}.tmp"):
+                leftover.unlink()
+            err = as_output_error(e, self.parts_dir / f"{key}.hdf5")
+            if err is None:
+                raise
+            raise err from e
 
     def finalize(
         self,
@@ -94,31 +115,31 @@ class DemoWriter:
         keys = list(keys) if keys is not None else self.keys()
         if not keys:
             raise DatasetError(f"no demonstrations in {self.parts_dir} to assemble")
-        tmp = Path(f"{self.path}.tmp")
         env_args = self.env_args
         names: list[str] = []
         total = 0
-        with h5py.File(tmp, "w") as dst:
-            data = dst.create_group("data")
-            for i, key in enumerate(keys):
-                name = f"demo_{i}"
-                with open_dataset(self.parts_dir / f"{key}.hdf5") as src:
-                    src.copy(src["demo"], data, name=name)
-                    if env_args is None and "env_args" in src.attrs:
-                        env_args = json.loads(src.attrs["env_args"])
-                if color_aug and not _held_out(i, valid_every):
-                    _jitter_demo(data[name], seed=seed, index=i, image_keys=image_keys)
-                total += int(data[name].attrs["num_samples"])
-                names.append(name)
-            data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps(env_args or {})
-            valid = [n for i, n in enumerate(names) if _held_out(i, valid_every)]
-            train = [n for i, n in enumerate(names) if not _held_out(i, valid_every)]
-            dst.create_dataset("mask/train", data=np.array(train, dtype="S"))
-            dst.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
-        os.replace(tmp, self.path)
+        with atomic_path(self.path) as tmp:  # a failed or killed assembly leaves no file under the final name
+            with h5py.File(tmp, "w") as dst:
+                data = dst.create_group("data")
+                for i, key in enumerate(keys):
+                    name = f"demo_{i}"
+                    with open_dataset(self.parts_dir / f"{key}.hdf5") as src:
+                        src.copy(src["demo"], data, name=name)
+                        if env_args is None and "env_args" in src.attrs:
+                            env_args = json.loads(src.attrs["env_args"])
+                    if color_aug and not _held_out(i, valid_every):
+                        _jitter_demo(data[name], seed=seed, index=i, image_keys=image_keys)
+                    total += int(data[name].attrs["num_samples"])
+                    names.append(name)
+                data.attrs["total"] = total
+                data.attrs["env_args"] = json.dumps(env_args or {})
+                valid = [n for i, n in enumerate(names) if _held_out(i, valid_every)]
+                train = [n for i, n in enumerate(names) if not _held_out(i, valid_every)]
+                dst.create_dataset("mask/train", data=np.array(train, dtype="S"))
+                dst.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
         if not keep_parts:
             shutil.rmtree(self.parts_dir, ignore_errors=True)
+        self.lock.release()
         log.info("wrote %s: %d demos, %d samples", self.path, len(names), total)
         return self.path
 

@@ -7,6 +7,13 @@ torn last line (a run killed mid-write) and drops episodes another model appende
 ``(variant, run, episode)`` triples (:meth:`ResultsFile.done`) are what an interrupted evaluation resumes after
 (:func:`viola_rl.evaluation.parallel.evaluate_parallel`). The summary (success mean +- std over runs, per
 variant) is computed from the episodes, so it covers resumed ones too.
+
+One writer at a time: writing (:meth:`ResultsFile.start`, :meth:`ResultsFile.add`) takes the advisory lock
+``<file>.lock`` (:class:`viola_rl.atomic.OutputLock`) for the life of the object, so a second evaluation aimed at
+the same file is refused with a message naming the first instead of interleaving its lines; readers never
+block, and a reader cuts a torn last line only when no writer holds the lock (else it may be a line being
+written). A full disk or a read-only folder raises :class:`viola_rl.atomic.OutputError` (one line) and the
+file is cut back to its last complete line.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from viola_rl.atomic import atomic_path
+from viola_rl.atomic import OutputLock, OutputLockedError, as_output_error, atomic_path
 
 __all__ = [
     "ABLATION_FLAGS",
@@ -108,9 +115,11 @@ class ResultsFile:
         self.path = Path(path)
         self.header: dict | None = None
         self.episodes: list[dict] = []
+        self._lock = OutputLock(self.path, "another evaluation")
         self._read()
 
     def _read(self) -> None:
+        self.header, self.episodes = None, []
         if not self.path.exists():
             return
         data = self.path.read_bytes()
@@ -140,23 +149,35 @@ class ResultsFile:
                 self.path, n, sha[:12], self.header["model_sha256"][:12],
             )  # fmt: skip
         if good < len(data):
-            log.warning(
-                "%s: cutting a torn last line (%d bytes) left by an interrupted run",
-                self.path,
-                len(data) - good,
-            )
+            self._cut_torn_line(good, len(data) - good)
+
+    def _cut_torn_line(self, good: int, torn: int) -> None:
+        lock = self._lock if self._lock.held else OutputLock(self.path)
+        try:
+            lock.acquire()
+        except OutputLockedError:  # a live evaluation holds the file: its last line may be in the writing
+            log.info("%s: last line incomplete (%d bytes); another evaluation is writing it", self.path, torn)
+            return
+        try:
+            log.warning("%s: cutting a torn last line (%d bytes) left by an interrupted run", self.path, torn)
             with open(self.path, "r+b") as f:
                 f.truncate(good)
                 f.flush()
                 os.fsync(f.fileno())
+        finally:
+            if lock is not self._lock:
+                lock.release()
 
     def done(self) -> set[tuple[str, int, int]]:
         return {(r["variant"], int(r["run"]), int(r["episode"])) for r in self.episodes}
 
     def start(self, header: dict) -> None:
-        """Write the header, or check that the file belongs to the same model and task."""
+        """Take the file's lock (:class:`~viola_rl.atomic.OutputLockedError` while another evaluation writes it),
+        then write the header, or check that the file belongs to the same model and task."""
+        if not self._lock.held:
+            self._lock.acquire()
+            self._read()  # what was appended before the lock was ours
         if self.header is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             self.header = {"type": "header", **header}
             self._append(self.header)
             return
@@ -179,10 +200,24 @@ class ResultsFile:
         self.episodes.append(rec)
 
     def _append(self, record: dict) -> None:
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        self._lock.acquire()
+        line = (json.dumps(record, sort_keys=True) + "\n").encode()
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise (as_output_error(e, self.path) or e) from e
+        try:
+            size = os.fstat(fd).st_size
+            try:
+                view = memoryview(line)
+                while view:  # unbuffered: nothing is left in a buffer to be flushed (torn) at close
+                    view = view[os.write(fd, view) :]
+                os.fsync(fd)
+            except OSError as e:
+                os.ftruncate(fd, size)  # no torn line left behind (a full disk can still shrink a file)
+                raise (as_output_error(e, self.path) or e) from e
+        finally:
+            os.close(fd)
 
 
 def results_header(

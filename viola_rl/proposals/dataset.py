@@ -1,17 +1,24 @@
 """Add proposals to every demo of a robomimic HDF5 dataset (``viola-rl propose --dataset PATH``).
 
 Writes ``data/demo_i/obs/proposals`` (T, K, 4) float32 XYXY pixels and ``obs/proposal_scores`` (T, K)
-float32, computed in batches from ``obs/agentview_image`` (T, H, W, 3) uint8. Resumable: a demo whose
-``proposals`` dataset already carries the same ``source`` and ``k`` attributes is skipped. Each demo is written
-under temporary names first and renamed into place only when complete, with its attributes (the completion
-mark) set last, and the file is flushed after every demo, so an interrupted run leaves no half-written
-``proposals`` dataset behind. The ``data`` group records ``proposal_source`` and ``proposal_k``.
+float32, computed in batches from ``obs/agentview_image`` (T, H, W, 3) uint8. The ``data`` group records
+``proposal_source`` and ``proposal_k``; a demo whose ``proposals`` already carry the same ``source`` and ``k``
+attributes is skipped.
+
+Crash safety: an HDF5 file open for writing can be left unreadable by a process killed mid-write, so the
+dataset is never modified in place. Each demo's proposals go to an atomic shard ``<path>.proposals.parts/
+<demo>.npz`` as they are computed (a rerun after a kill reuses them); once all are there, a copy of the dataset
+gets every demo's proposals and is ``os.replace``d onto ``path`` (:func:`viola_rl.atomic.atomic_path`, so the
+disk needs room for a second copy for a moment). At any kill point ``path`` is the old dataset or the complete
+new one. A rerun with nothing to do opens the file read-only and writes nothing. The run holds the dataset's
+:class:`~viola_rl.atomic.OutputLock`, so a second writer of the same file is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from pathlib import Path
 
@@ -21,6 +28,7 @@ import torch
 from tqdm import tqdm
 
 from viola_rl.args import add_common, command_parser
+from viola_rl.atomic import OutputLock, atomic_path, remove_stale_temporaries
 from viola_rl.keys import PROPOSAL_SCORES, PROPOSALS
 from viola_rl.proposals.base import DEFAULT_K, ProposalModel
 
@@ -56,17 +64,26 @@ def propose_images(
 
 
 def _write_demo(obs: h5py.Group, boxes: np.ndarray, scores: np.ndarray, source: str, k: int) -> None:
-    for key in (BOXES_KEY + "__tmp", SCORES_KEY + "__tmp"):
+    for key, arr in ((SCORES_KEY, scores), (BOXES_KEY, boxes)):
         if key in obs:
             del obs[key]
-    obs.create_dataset(SCORES_KEY + "__tmp", data=scores.astype(np.float32))
-    obs.create_dataset(BOXES_KEY + "__tmp", data=boxes.astype(np.float32))
-    for key in (SCORES_KEY, BOXES_KEY):
-        if key in obs:
-            del obs[key]
-        obs.move(key + "__tmp", key)
-    obs[SCORES_KEY].attrs.update(source=source, k=k)
-    obs[BOXES_KEY].attrs.update(source=source, k=k)  # written last: marks the demo as complete
+        obs.create_dataset(key, data=arr.astype(np.float32))
+        obs[key].attrs.update(source=source, k=k)
+
+
+def parts_dir(path: str | Path) -> Path:
+    """Where :func:`propose_dataset` keeps the per-demo proposals of an unfinished run of ``path``."""
+    return Path(f"{path}.proposals.parts")
+
+
+def _load_part(part: Path, source: str, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A shard's (boxes, scores) when it holds this ``source`` and ``k`` (shards are written atomically)."""
+    if not part.is_file():
+        return None
+    with np.load(part) as d:
+        if str(d["source"]) != source or int(d["k"]) != k:
+            return None
+        return d["boxes"], d["scores"]
 
 
 def propose_dataset(
@@ -78,30 +95,48 @@ def propose_dataset(
     image_key: str = "agentview_image",
     progress: bool = True,
 ) -> dict[str, int]:
-    """Add proposals to every demo of the robomimic HDF5 file at ``path``; returns counts written/skipped."""
+    """Add proposals to every demo of the robomimic HDF5 file at ``path``; returns counts written/skipped
+    (see the module docstring for how an interrupted run resumes)."""
+    path = Path(path)
     model.configure(k=k)
-    written = skipped = 0
-    with h5py.File(path, "r+") as f:
-        if "data" not in f:
-            raise ValueError(f"{path} is not a robomimic dataset (no 'data' group)")
-        data = f["data"]
-        demos = _demo_names(data)
-        bar = tqdm(demos, desc="propose", unit="demo", disable=not progress)
-        for name in bar:
-            obs = data[name]["obs"]
-            if image_key not in obs:
-                raise KeyError(f"{path}: {name}/obs has no {image_key!r} (keys: {sorted(obs.keys())})")
-            if has_proposals(obs, source, k):
-                skipped += 1
-                continue
-            images = obs[image_key][()]
-            boxes, scores = propose_images(model, images, batch_size)
-            _write_demo(obs, boxes, scores, source, k)
-            f.flush()
-            written += 1
-            bar.set_postfix(frames=images.shape[0])
-        data.attrs["proposal_source"] = source
-        data.attrs["proposal_k"] = k
+    parts = parts_dir(path)
+    with OutputLock(path, "another writer of this dataset (viola-rl propose?)"):
+        remove_stale_temporaries(path)
+        with h5py.File(path, "r") as f:  # read-only: the dataset changes only by the replace below
+            if "data" not in f:
+                raise ValueError(f"{path} is not a robomimic dataset (no 'data' group)")
+            data = f["data"]
+            demos = _demo_names(data)
+            for name in demos:
+                if image_key not in data[name]["obs"]:
+                    obs_keys = sorted(data[name]["obs"].keys())
+                    raise KeyError(f"{path}: {name}/obs has no {image_key!r} (keys: {obs_keys})")
+            todo = [n for n in demos if not has_proposals(data[n]["obs"], source, k)]
+            stale_attrs = (
+                data.attrs.get("proposal_source") != source or int(data.attrs.get("proposal_k", -1)) != k
+            )
+            bar = tqdm(todo, desc="propose", unit="demo", disable=not progress)
+            for name in bar:
+                part = parts / f"{name}.npz"
+                if _load_part(part, source, k) is not None:
+                    continue  # computed by a run that was interrupted before the dataset was replaced
+                images = data[name]["obs"][image_key][()]
+                boxes, scores = propose_images(model, images, batch_size)
+                with atomic_path(part) as tmp:
+                    np.savez(tmp, boxes=boxes.astype(np.float32), scores=scores.astype(np.float32),
+                             source=np.str_(source), k=np.int64(k))  # fmt: skip
+                bar.set_postfix(frames=images.shape[0])
+        if todo or stale_attrs:
+            with atomic_path(path) as tmp:
+                shutil.copyfile(path, tmp)
+                with h5py.File(tmp, "r+") as f:
+                    for name in todo:
+                        boxes, scores = _load_part(parts / f"{name}.npz", source, k)
+                        _write_demo(f["data"][name]["obs"], boxes, scores, source, k)
+                    f["data"].attrs["proposal_source"] = source
+                    f["data"].attrs["proposal_k"] = k
+        shutil.rmtree(parts, ignore_errors=True)
+    written, skipped = len(todo), len(demos) - len(todo)
     logger.info("%s: proposals written for %d demos, %d already present", path, written, skipped)
     return dict(written=written, skipped=skipped)
 
@@ -126,17 +161,37 @@ def _image_size(path: str | Path, image_key: str) -> int:
         return int(first["obs"][image_key].shape[2])
 
 
+def source_from_args(args: argparse.Namespace) -> str:
+    """The source string the proposals of these arguments get (it names the weights' content hash)."""
+    if args.checkpoint:
+        return f"torchvision:{args.arch}:{_file_digest(Path(args.checkpoint))}"
+    return sim_rpn_source(args.weights)
+
+
 def model_from_args(args: argparse.Namespace, image_size: int) -> tuple[ProposalModel, str]:
     """The proposal model and its source string (which names the weights' content hash). The sim RPN sees
     ``image_size`` frames as the agent does at inference (upsampled to its training size when smaller)."""
     if args.checkpoint:
         from viola_rl.proposals.torchvision_ckpt import load_torchvision_checkpoint
 
-        path = Path(args.checkpoint)
-        return load_torchvision_checkpoint(path, args.arch), f"torchvision:{args.arch}:{_file_digest(path)}"
+        return load_torchvision_checkpoint(Path(args.checkpoint), args.arch), source_from_args(args)
     from viola_rl.proposals.rpn import pretrained_proposals
 
-    return pretrained_proposals(image_size, args.k, path=args.weights), sim_rpn_source(args.weights)
+    return pretrained_proposals(image_size, args.k, path=args.weights), source_from_args(args)
+
+
+def is_proposed(path: str | Path, source: str, k: int) -> bool:
+    """Whether every demo of ``path`` (opened read-only) already has proposals of ``source`` and ``k``."""
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            return False
+        data = f["data"]
+        done = all(has_proposals(data[n]["obs"], source, k) for n in _demo_names(data))
+        return (
+            done
+            and data.attrs.get("proposal_source") == source
+            and int(data.attrs.get("proposal_k", -1)) == k
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,6 +219,9 @@ def main(argv: list[str] | None = None) -> int:
         raise FileNotFoundError(f"dataset not found: {args.dataset}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
+    if is_proposed(args.dataset, source_from_args(args), args.k):  # before the model is built: a quick no-op
+        logger.info("%s: every demo has these proposals already; nothing to do", args.dataset)
+        return 0
     model, source = model_from_args(args, _image_size(args.dataset, args.image_key))
     propose_dataset(
         args.dataset, model, source, args.k, args.batch_size, args.image_key, not args.no_progress

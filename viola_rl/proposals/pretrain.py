@@ -6,7 +6,12 @@ Two resumable stages under ``--out`` (default ``runs/rpn_pretrain``):
    frames whose objects are mostly small / fixture-like (``scenes_small/``, ``small_object_frac``);
 2. train :class:`~viola_rl.proposals.rpn.SimRPN` for ``--steps`` steps (AdamW, cosine schedule, bf16 autocast where the CPU has bf16 hardware,
    horizontal flips + colour jitter), checkpointing to ``ckpt.pt`` every ``--ckpt-every`` steps.
-At the end the weights (plain state dict) and a JSON card are written to ``--weights``.
+At the end the weights (plain state dict) and a JSON card are written to ``--weights``, then ``done.json``
+(the command and the weights' digest): the same command again finds it and does nothing.
+
+Resuming is exact: the checkpoint holds the model, optimiser, schedule, the batch generator and torch's global
+RNG (the RPN's anchor sampler draws from it), so a run killed at any point and rerun ends with the weights of an
+uninterrupted run, bit for bit (same machine and thread count).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from viola_rl.agents.rng import get_rng_state, set_rng_state
 from viola_rl.args import add_common, command_parser
 from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.hardware import autocast_dtype
@@ -141,7 +147,10 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
-        gen.set_state(ck["gen"])
+        if "rng" in ck:
+            set_rng_state(ck["rng"], [gen])
+        else:  # checkpoints from before the global RNG was kept
+            gen.set_state(ck["gen"])
         step = int(ck["step"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
     model.train()
@@ -171,6 +180,7 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
                     opt=opt.state_dict(),
                     sched=sched.state_dict(),
                     gen=gen.get_state(),
+                    rng=get_rng_state([gen]),
                     step=step,
                 ),
                 ckpt_path,
@@ -336,6 +346,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     if args.export_only:
         return export_checkpoint(out / "ckpt.pt", args)
+    done_path = out / "done.json"
+    if _finished(done_path, args):
+        logger.info("%s: this command already finished (%s); nothing to do", out, args.weights)
+        return 0
     t0 = time.time()
     timing_path = out / "wall_time.json"
     prior = json.loads(timing_path.read_text())["wall_s"] if timing_path.exists() else 0.0
@@ -354,10 +368,28 @@ def main(argv: list[str] | None = None) -> int:
     args.init_info = init_from(model, Path(args.init)) if args.init else None
     train(model, data, args, out / "ckpt.pt")
     wall = prior + time.time() - t0
-    timing_path.write_text(json.dumps({"wall_s": wall}))
+    atomic_write_json(timing_path, {"wall_s": wall}, indent=None)
     model.eval()
     write_weights(model, args, wall, args.frames, args.small_frames)
+    atomic_write_json(
+        done_path, {"argv": args.argv, "weights": str(args.weights), "sha256": _sha(args.weights)}
+    )
     return 0
+
+
+def _sha(path: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _finished(done_path: Path, args: argparse.Namespace) -> bool:
+    """Whether ``done.json`` says this very command finished and its weights file is still the one it wrote."""
+    if not done_path.is_file():
+        return False
+    done = json.loads(done_path.read_text())
+    weights = Path(args.weights)
+    return done.get("argv") == args.argv and weights.is_file() and done.get("sha256") == _sha(weights)
 
 
 if __name__ == "__main__":
