@@ -91,8 +91,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         exp_name=args.exp_name,
         **hp,
     )
-    model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
+    steps_run: list[int] = []
+    model.learn(
+        args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume,
+        callback=lambda trainer, metrics: steps_run.append(trainer.step),
+    )  # fmt: skip
     out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
+    if args.resume and not steps_run and out.is_file():  # the run had finished: its model file is this one
+        print(f"{out} is up to date: the run had finished (step {model.trainer.step}); nothing written")
+        return 0
     model.save(out)
     print(
         f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step {model.trainer.best_step})"

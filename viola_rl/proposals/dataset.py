@@ -98,9 +98,9 @@ def propose_dataset(
     """Add proposals to every demo of the robomimic HDF5 file at ``path``; returns counts written/skipped
     (see the module docstring for how an interrupted run resumes)."""
     path = Path(path)
-    model.configure(k=k)
     parts = parts_dir(path)
     with OutputLock(path, "another writer of this dataset (viola-rl propose?)"):
+        model.configure(k=k)
         remove_stale_temporaries(path)
         with h5py.File(path, "r") as f:  # read-only: the dataset changes only by the replace below
             if "data" not in f:
