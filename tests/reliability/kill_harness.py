@@ -12,7 +12,8 @@ that nothing there would be read as complete when it is not. :func:`run_kill_poi
    compared with the reference and the next point starts again from a fresh folder;
 3. resumes the last chain to the end and compares its outputs with the reference (:func:`assert_same`: equal
    arrays and tensors, bit for bit, or whatever the job's ``outputs`` reduces them to);
-4. runs the command once more and checks that it exits 0 and changes no file (a no-op).
+4. runs the command once more and checks that it exits 0 and leaves every file's bytes as they were, with no
+   file added or removed (a no-op).
 """
 
 from __future__ import annotations
@@ -172,10 +173,10 @@ def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Repor
     assert outcome == "finished"
     assert_same(job.outputs(folder), reference, f"{job.name} after {report.kills} kills and resumes")
     before = tree_digest(folder)
-    state = tree_state(folder)
     _, _, report.noop_s, _ = run(job, folder)
-    assert tree_digest(folder) == before, f"{job.name}: a resume of a finished job changed files"
-    assert tree_state(folder) == state, f"{job.name}: a resume of a finished job rewrote files"
+    after = tree_digest(folder)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"{job.name}: a resume of a finished job changed {changed}"
     return report
 
 

@@ -10,6 +10,7 @@ several processes of 3-10 s each (an uninterrupted reference, the killed runs, t
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -167,8 +168,97 @@ PRETRAIN = Job(
     check_partial=_pretrain_check,
 )
 
+# ---------------------------------------------------------------------------- eval and finetune (real env)
+_CACHE: dict[str, Path] = {}
+
+
+def _model_file(kind: str) -> Path:
+    """A tiny untrained model file, built once per session in this process and copied into each folder."""
+    if kind not in _CACHE:
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(prefix=f"kill_{kind}_"))
+        if kind == "eval":
+            from tests.evaluation._helpers import make_agent
+
+            agent = make_agent(None, folder)
+        else:
+            from tests.online.tiny import tiny_bc
+
+            agent = tiny_bc()
+        _CACHE[kind] = agent.save(folder / "model.pt")
+    return _CACHE[kind]
+
+
+def _eval_setup(folder: Path) -> None:
+    shutil.copy(_model_file("eval"), folder / "model.pt")
+
+
+def _episodes(folder: Path) -> list[tuple]:
+    from viola_rl.evaluation.results import ResultsFile
+
+    eps = ResultsFile(folder / "res.jsonl").episodes
+    return [(r["variant"], int(r["run"]), int(r["episode"]), int(r["length"])) for r in eps]
+
+
+def _eval_check(folder: Path, reference: dict) -> None:
+    check_readable(folder)
+    if (folder / "res.jsonl").exists():
+        got = _episodes(folder)
+        assert len(got) == len(set(got)) and set(got) <= set(reference["episodes"]), got
+
+
+EVAL = Job(
+    name="eval",
+    setup=_eval_setup,
+    command=lambda folder: _viola(
+        "eval model.pt --task sorting --runs 0 --episodes 4 --workers 1 --horizon 3 --results res.jsonl "
+        "--no-progress --inference-threads 1"
+    ),
+    # episodes are played with sampled actions in env workers: the same episode set and counts, each once
+    outputs=lambda folder: {"episodes": sorted(_episodes(folder))},
+    check_partial=_eval_check,
+    timeout_s=600,
+)
+
+
+def _finetune_setup(folder: Path) -> None:
+    shutil.copy(_model_file("finetune"), folder / "model.pt")
+    write_synthetic(folder / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
+
+
+def _finetune_outputs(folder: Path) -> dict:
+    state = torch_file(folder / "ft/online.pt")
+    counters = {k: state["counters"][k] for k in ("frames", "updates", "episodes")}
+    return {
+        "counters": counters,
+        "buffers": sorted(p.name for p in (folder / "ft" / state["buffers"]).iterdir()),
+    }
+
+
+def _finetune_check(folder: Path, reference: dict) -> None:
+    check_readable(folder)
+    if (folder / "ft/online.pt").exists():  # a checkpoint is always whole: its buffers are the ones it names
+        state = torch_file(folder / "ft/online.pt")
+        assert (folder / "ft" / state["buffers"]).is_dir(), state["buffers"]
+        assert state["counters"]["frames"] <= reference["counters"]["frames"]
+
+
+FINETUNE = Job(
+    name="finetune",
+    setup=_finetune_setup,
+    command=lambda folder: _viola(
+        "finetune model.pt --dataset demos.hdf5 --frames 24 --checkpoint-every 8 --out ft --workers 1 "
+        "--frames-per-batch 8 --batch-size 16 --horizon 10 --utd 0.5"
+    ),
+    # env steps in a collector process: the same counts (frames, updates, episodes), not bit-equal weights
+    outputs=_finetune_outputs,
+    check_partial=_finetune_check,
+    timeout_s=600,
+)
+
 QUICK_JOBS = {"collect": COLLECT, "propose": PROPOSE}
-SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN}
+SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune": FINETUNE}
 
 
 def _run(job: Job, tmp_path: Path, n: int, seed: int) -> None:

@@ -29,7 +29,6 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
-from viola_rl.agents.rng import get_rng_state, set_rng_state
 from viola_rl.args import add_common, command_parser
 from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.hardware import autocast_dtype
@@ -147,10 +146,9 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
-        if "rng" in ck:
-            set_rng_state(ck["rng"], [gen])
-        else:  # checkpoints from before the global RNG was kept
-            gen.set_state(ck["gen"])
+        gen.set_state(ck["gen"])
+        if "torch_rng" in ck:  # checkpoints from before it was kept resume with a fresh global RNG
+            torch.set_rng_state(ck["torch_rng"])
         step = int(ck["step"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
     model.train()
@@ -180,7 +178,7 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
                     opt=opt.state_dict(),
                     sched=sched.state_dict(),
                     gen=gen.get_state(),
-                    rng=get_rng_state([gen]),
+                    torch_rng=torch.get_rng_state(),  # the anchor sampler's (torchvision draws from it)
                     step=step,
                 ),
                 ckpt_path,

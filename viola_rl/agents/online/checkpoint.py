@@ -11,6 +11,12 @@ Format 2 (``"viola_rl.online/2"``)::
     counters, curve, rng
     legacy_weights  None, or the inert tensors of a format-1 checkpoint (see :func:`upgrade`)
 
+Crash safety of :func:`save`: the buffers are written completely into a fresh hidden folder with a marker
+(``counters.json``: the frames, updates and episodes they belong to), then ``online.pt`` is replaced
+atomically (the commit point), and only then are older buffer folders removed and the new one renamed to
+``buffers``. :func:`load_buffers` reads the folder whose marker matches ``online.pt``'s counters, so a kill at
+any point leaves an ``online.pt`` and the buffers of the same moment.
+
 Format 1 (``"viola_rl.online/1"``) had ``loss`` (IBRL's actor, twin critics and their targets) for EVERY
 method, and ``awr_loss`` (None unless AWR), in place of ``networks`` and ``legacy_weights``. Everything is a
 tensor, number, string, list or dict, so ``torch.load(weights_only=True)`` reads both.
@@ -28,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from viola_rl.agents.rng import get_rng_state, set_rng_state
-from viola_rl.atomic import atomic_torch_save
+from viola_rl.atomic import atomic_torch_save, atomic_write_json
 
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
@@ -39,6 +45,8 @@ FORMAT = "viola_rl.online/2"
 FORMAT_V1 = "viola_rl.online/1"
 #: the replay buffers saved under ``buffers/``: demos, all online episodes, successful online episodes
 BUFFER_NAMES = ("demos", "online", "success")
+#: the marker in a buffer folder: the counters of the state it belongs to
+MARKER = "counters.json"
 
 
 def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, Any]:
@@ -116,24 +124,48 @@ def restore(ft: OnlineFinetuner, state: dict[str, Any]) -> None:
     set_rng_state(state["rng"])
 
 
+def _counters(state: dict[str, Any]) -> dict[str, int]:
+    return {k: int(state["counters"][k]) for k in ("frames", "updates", "episodes")}
+
+
 def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = True) -> Path:
-    """Write ``path/`` = ``bc.pt`` (the BC agent), ``online.pt``, ``config.json`` and ``buffers/`` (replaced
-    whole: written beside, then swapped in)."""
+    """Write ``path/`` = ``bc.pt`` (the BC agent), ``online.pt``, ``config.json`` and ``buffers/`` (crash-safe:
+    see the module docstring)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     ft.bc.save(path / "bc.pt")
+    state = ft.state_dict()
+    new = None
     if include_buffer:
-        tmp = Path(tempfile.mkdtemp(prefix=".buffers.", dir=path))
+        new = Path(tempfile.mkdtemp(prefix=".buffers.", dir=path))
         for name, rb in zip(BUFFER_NAMES, ft.data.buffers()):
             if len(rb):
-                rb.dumps(tmp / name)
-        old = path / "buffers"
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(tmp, old)
-    atomic_torch_save(ft.state_dict(), path / "online.pt")
-    (path / "config.json").write_text(json.dumps(ft.config.to_dict(), indent=2))
+                rb.dumps(new / name)
+        atomic_write_json(new / MARKER, _counters(state))
+    atomic_torch_save(state, path / "online.pt")  # the commit point
+    if new is not None:
+        for old in _buffer_folders(path):
+            if old != new:
+                shutil.rmtree(old)
+        os.replace(new, path / "buffers")
+    atomic_write_json(path / "config.json", ft.config.to_dict(), indent=2)
     return path
+
+
+def _buffer_folders(path: Path) -> list[Path]:
+    return sorted(p for p in [path / "buffers", *path.glob(".buffers.*")] if p.is_dir())
+
+
+def buffers_folder(path: str | os.PathLike, state: dict[str, Any]) -> Path:
+    """The buffer folder of ``path`` that goes with ``state`` (``online.pt``): the one whose marker holds its
+    counters (a save killed after its commit point left it under its temporary name), else ``buffers``."""
+    path = Path(path)
+    want = _counters(state)
+    for folder in _buffer_folders(path):
+        marker = folder / MARKER
+        if marker.is_file() and json.loads(marker.read_text()) == want:
+            return folder
+    return path / "buffers"
 
 
 def read(path: str | os.PathLike) -> dict[str, Any]:
@@ -143,8 +175,10 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_buffers(ft: OnlineFinetuner, path: str | os.PathLike, demo_capacity: int) -> None:
-    """Rebuild ``ft``'s buffers (the demo buffer sized ``demo_capacity``) and fill them from ``path/buffers``."""
+    """Rebuild ``ft``'s buffers (the demo buffer sized ``demo_capacity``) and fill them from the buffer folder
+    that goes with ``path/online.pt`` (:func:`buffers_folder`)."""
     ft.data.reset(demo_capacity)
+    folder = buffers_folder(path, read(path))
     for name, rb in zip(BUFFER_NAMES, ft.data.buffers()):
-        if (Path(path) / "buffers" / name).exists():
-            rb.loads(Path(path) / "buffers" / name)
+        if (folder / name).exists():
+            rb.loads(folder / name)

@@ -132,12 +132,18 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
     names = {f.name for f in dataclasses.fields(OnlineConfig)}
     overrides = {name: value for name, value in vars(args).items() if name in names and value is not None}
     src = Path(args.model)
+    if src.is_file() and (Path(args.out) / "online.pt").is_file():  # the same command again: continue --out
+        logging.getLogger(__name__).info("continuing the fine-tuning checkpointed in %s", args.out)
+        src = Path(args.out)
     if src.is_dir():
         ft = OnlineFinetuner.load(src, **overrides)
     elif not src.is_file():
         raise FileNotFoundError(f"no model file or fine-tuning folder at {src}")
     else:
         ft = OnlineFinetuner(VIOLA.load(src), args.task, dataset=args.dataset, **overrides)
+    if src.is_dir() and ft.frames >= args.frames:
+        logging.getLogger(__name__).info("%s already holds %d frames; nothing to do", src, ft.frames)
+        return 0
     ft.learn(args.frames, checkpoint_dir=args.out, checkpoint_every=args.checkpoint_every)
     ft.save(args.out)
     logging.getLogger(__name__).info("saved %s after %d frames", args.out, ft.frames)

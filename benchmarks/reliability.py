@@ -1,0 +1,162 @@
+"""Every fault-injection case of ``tests/reliability`` and its outcome (issue 28's report).
+
+    python benchmarks/reliability.py                      # all cases, slow ones included (tens of minutes)
+    python benchmarks/reliability.py --pytest-args "-k 'not twenty'"
+
+Runs ``pytest tests/reliability -m "slow or not slow"`` with a JUnit XML report, then writes
+``results/reliability.json`` and ``results/reliability.md``: each case (test id and the first line of its
+docstring), its outcome (passed / failed / skipped, with the reason) and its time, grouped by kind (kill -9,
+disk, concurrency, malformed input), with the commit and the CPU. The kill cases also record what their
+harness printed (kill points, kills, the uninterrupted run's time, the no-op rerun's time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # the test modules are imported (for their docstrings) as the package `tests`
+    sys.path.insert(0, str(REPO))
+
+from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from viola_rl.hardware import machine_info  # noqa: E402
+
+#: test module name prefix -> kind
+KINDS = {
+    "test_kill": "kill -9",
+    "test_disk": "disk",
+    "test_concurrency": "concurrency",
+    "test_malformed": "malformed input",
+}
+
+
+def kind_of(module: str) -> str:
+    name = module.rsplit(".", 1)[-1]
+    return next((kind for prefix, kind in KINDS.items() if name.startswith(prefix)), "other")
+
+
+def doc_line(module: str, name: str) -> str:
+    """First line of the test function's docstring (empty when it has none or does not import)."""
+    try:
+        func = getattr(importlib.import_module(module), name.split("[", 1)[0])
+    except (ImportError, AttributeError):
+        return ""
+    doc = (func.__doc__ or "").strip()
+    return doc.splitlines()[0].strip() if doc else ""
+
+
+def parse_junit(path: Path) -> list[dict[str, Any]]:
+    cases = []
+    for tc in ET.parse(path).getroot().iter("testcase"):
+        module, name = tc.get("classname", ""), tc.get("name", "")
+        outcome, why = "passed", ""
+        for tag in ("failure", "error", "skipped"):
+            el = tc.find(tag)
+            if el is not None:
+                outcome = {"failure": "failed", "error": "failed", "skipped": "skipped"}[tag]
+                why = (el.get("message") or (el.text or "")).strip().splitlines()[0][:300] if (
+                    el.get("message") or el.text
+                ) else tag  # fmt: skip
+                break
+        out = tc.findtext("system-out") or ""
+        reports = re.findall(r"^(.+?: Report\(.*\))$", out, flags=re.M)
+        cases.append({
+            "id": f"{module.replace('.', '/')}.py::{name}",
+            "kind": kind_of(module),
+            "doc": doc_line(module, name),
+            "outcome": outcome,
+            "why": why,
+            "time_s": round(float(tc.get("time", 0.0)), 2),
+            "harness": reports[-1] if reports else None,
+        })  # fmt: skip
+    return cases
+
+
+def _md(report: dict[str, Any]) -> str:
+    m = report["machine"]
+    lines = [
+        "# Reliability: fault injection (kill -9, disk, concurrency, malformed input)",
+        "",
+        f"Command: `{report['command']}` ({report['wall_s']:.0f} s)  ",
+        f"Commit: `{m['git_commit']}`; CPU: {m['cpu']} ({m['cpu_count']} cores, load average "
+        f"{m['load_average']})  ",
+        f"Outcomes: {', '.join(f'{k} {v}' for k, v in report['totals'].items())}",
+        "",
+    ]
+    for kind in [*KINDS.values(), "other"]:
+        cases = [c for c in report["cases"] if c["kind"] == kind]
+        if not cases:
+            continue
+        lines += [
+            f"## {kind} ({len(cases)} cases)",
+            "",
+            "| case | what it checks | outcome | time (s) |",
+            "|---|---|---|---|",
+        ]
+        for c in cases:
+            outcome = c["outcome"] + (f": {c['why']}" if c["why"] else "")
+            lines.append(
+                f"| `{c['id'].split('::', 1)[1]}` | {c['doc']} | {outcome.replace('|', '/')} | {c['time_s']} |"
+            )
+        runs = [c for c in cases if c["harness"]]
+        if runs:
+            lines += ["", "Kill harness reports (points are (progress events, delay s, outcome)):", ""]
+            lines += [f"- `{c['id'].split('::', 1)[1]}`: {c['harness']}" for c in runs]
+        lines.append("")
+    if any(c["kind"] == "malformed input" for c in report["cases"]) is False:
+        lines += [
+            "(No malformed-input cases ran: tests/reliability/test_malformed_inputs.py is not in this checkout.)",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default=str(REPO / "results"), help="folder of reliability.json / reliability.md")
+    p.add_argument("--pytest-args", default="", help="extra pytest arguments, e.g. \"-k 'not twenty'\"")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        junit = Path(tmp) / "reliability.xml"
+        cmd = [sys.executable, "-m", "pytest", "tests/reliability", "-m", "slow or not slow", f"--junitxml={junit}",
+               "-o", "junit_logging=system-out", "-q", "-p", "no:cacheprovider", *shlex.split(args.pytest_args)]  # fmt: skip
+        t0 = time.time()
+        rc = subprocess.run(cmd, cwd=REPO).returncode
+        wall = time.time() - t0
+        if not junit.exists():
+            print(f"pytest wrote no report (exit {rc})", file=sys.stderr)
+            return 1
+        cases = parse_junit(junit)
+    m = machine_info()
+    totals: dict[str, int] = {}
+    for c in cases:
+        totals[c["outcome"]] = totals.get(c["outcome"], 0) + 1
+    report = {
+        "command": "pytest " + " ".join(shlex.quote(a) for a in cmd[3:] if not a.startswith("--junitxml")),
+        "pytest_exit": rc,
+        "wall_s": round(wall, 1),
+        "totals": totals,
+        "machine": {
+            k: m[k] for k in ("cpu", "cpu_count", "cpu_has_bf16", "load_average", "git_commit", "torch")
+        },
+        "cases": cases,
+    }
+    out = Path(args.out)
+    atomic_write_json(out / "reliability.json", report, indent=1)
+    atomic_write_text(out / "reliability.md", _md(report))
+    print(f"wrote {out / 'reliability.md'}: {totals}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
