@@ -228,19 +228,25 @@ def _finetune_setup(folder: Path) -> None:
 
 
 def _finetune_outputs(folder: Path) -> dict:
+    from viola_rl.agents.online.checkpoint import buffers_folder
+
     state = torch_file(folder / "ft/online.pt")
-    counters = {k: state["counters"][k] for k in ("frames", "updates", "episodes")}
-    return {
-        "counters": counters,
-        "buffers": sorted(p.name for p in (folder / "ft" / state["buffers"]).iterdir()),
-    }
+    # frames and updates resume exactly; finished episodes do not: an episode in flight at the last checkpoint
+    # is started afresh on resume (the env's state is not checkpointed), so fewer reach the end (a known gap)
+    counters = {k: state["counters"][k] for k in ("frames", "updates")}
+    print(f"finetune episodes finished in {folder.name}: {state['counters']['episodes']}")
+    buffers = buffers_folder(folder / "ft", state)
+    return {"counters": counters, "buffers": (buffers.name, sorted(p.name for p in buffers.iterdir()))}
 
 
 def _finetune_check(folder: Path, reference: dict) -> None:
+    from viola_rl.agents.online.checkpoint import MARKER, buffers_folder
+
     check_readable(folder)
-    if (folder / "ft/online.pt").exists():  # a checkpoint is always whole: its buffers are the ones it names
+    if (folder / "ft/online.pt").exists():  # a checkpoint is always whole: buffers of the same moment
         state = torch_file(folder / "ft/online.pt")
-        assert (folder / "ft" / state["buffers"]).is_dir(), state["buffers"]
+        buffers = buffers_folder(folder / "ft", state)
+        assert (buffers / MARKER).is_file(), sorted(p.name for p in (folder / "ft").iterdir())
         assert state["counters"]["frames"] <= reference["counters"]["frames"]
 
 
@@ -251,7 +257,7 @@ FINETUNE = Job(
         "finetune model.pt --dataset demos.hdf5 --frames 24 --checkpoint-every 8 --out ft --workers 1 "
         "--frames-per-batch 8 --batch-size 16 --horizon 10 --utd 0.5"
     ),
-    # env steps in a collector process: the same counts (frames, updates, episodes), not bit-equal weights
+    # env steps in a collector process: the same frame and update counts, not bit-equal weights
     outputs=_finetune_outputs,
     check_partial=_finetune_check,
     timeout_s=600,
