@@ -69,7 +69,7 @@ def parse_junit(path: Path) -> list[dict[str, Any]]:
                 ) else tag  # fmt: skip
                 break
         out = tc.findtext("system-out") or ""
-        reports = re.findall(r"^(.+?: Report\(.*\))$", out, flags=re.M)
+        reports = re.findall(r"^(.+?: Report\(.*\)|finetune episodes finished .*)$", out, flags=re.M)
         cases.append({
             "id": f"{module.replace('.', '/')}.py::{name}",
             "kind": kind_of(module),
@@ -77,7 +77,7 @@ def parse_junit(path: Path) -> list[dict[str, Any]]:
             "outcome": outcome,
             "why": why,
             "time_s": round(float(tc.get("time", 0.0)), 2),
-            "harness": reports[-1] if reports else None,
+            "harness": "; ".join(reports[-3:]) if reports else None,
         })  # fmt: skip
     return cases
 

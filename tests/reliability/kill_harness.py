@@ -9,7 +9,8 @@ that nothing there would be read as complete when it is not. :func:`run_kill_poi
 2. for each seeded kill point, ``(events k, delay d)``: starts the job, waits for ``k`` progress events and
    ``d`` more seconds, then SIGKILLs its whole process group (workers included), and checks the folder
    (:attr:`Job.check_partial`). A run that finishes before its kill point ends the chain: its outputs are
-   compared with the reference and the next point starts again from a fresh folder;
+   compared with the reference and the point is tried again in a fresh folder (where it kills, unless it lies
+   past the job's end);
 3. resumes the last chain to the end and compares its outputs with the reference (:func:`assert_same`: equal
    arrays and tensors, bit for bit, or whatever the job's ``outputs`` reduces them to);
 4. runs the command once more and checks that it exits 0 and leaves every file's bytes as they were, with no
@@ -159,16 +160,17 @@ def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Repor
     points = kill_points(seed, n_points, report.reference_events, min(gap, 1.0))
     folder = fresh(job, base, f"chain{report.chains}")
     for k, d in points:
-        outcome, seen, dt, _ = run(job, folder, (k, d))
+        for _attempt in range(2):  # a chain that ends before the point: check it, retry in a fresh folder
+            outcome, seen, dt, _ = run(job, folder, (k, d))
+            if outcome == "killed":
+                report.kills += 1
+                job.check_partial(folder, reference)
+                break
+            report.finished_early += 1
+            assert_same(job.outputs(folder), reference, f"{job.name} after resumes ({folder.name})")
+            report.chains += 1
+            folder = fresh(job, base, f"chain{report.chains}")
         report.points.append((k, round(d, 3), outcome))
-        if outcome == "killed":
-            report.kills += 1
-            job.check_partial(folder, reference)
-            continue
-        report.finished_early += 1
-        assert_same(job.outputs(folder), reference, f"{job.name} after resumes ({folder.name})")
-        report.chains += 1
-        folder = fresh(job, base, f"chain{report.chains}")
     outcome, *_ = run(job, folder)
     assert outcome == "finished"
     assert_same(job.outputs(folder), reference, f"{job.name} after {report.kills} kills and resumes")

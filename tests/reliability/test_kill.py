@@ -269,7 +269,7 @@ SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune":
 
 def _run(job: Job, tmp_path: Path, n: int, seed: int) -> None:
     report = run_kill_points(job, tmp_path, n, seed=seed)
-    assert report.kills >= max(1, n // 2), (
+    assert report.kills >= max(1, n - 2), (
         f"{job.name}: only {report.kills} of {n} points killed a run: {report}"
     )
     print(f"{job.name}: {report}")
@@ -285,12 +285,12 @@ def test_kill_two_points_then_resume_equals_uninterrupted(name: str, tmp_path: P
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SLOW_JOBS))
 def test_kill_two_points_slow_jobs(name: str, tmp_path: Path) -> None:
-    """kill -9 of a model-training job at 2 seeded points, resumed: checkpoints and weights bit-equal, rerun no-op."""
+    """kill -9 of a slow job at 2 seeded points, resumed: outputs as uninterrupted (see the job), rerun no-op."""
     _run(SLOW_JOBS[name], tmp_path, 2, seed=1)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted({**QUICK_JOBS, **SLOW_JOBS}))
 def test_kill_twenty_points(name: str, tmp_path: Path) -> None:
-    """kill -9 at 20 seeded points over the job's life, resumed after each: outputs bit-equal, rerun no-op."""
+    """kill -9 at 20 seeded points over the job's life, resumed after each: outputs as uninterrupted, rerun no-op."""
     _run({**QUICK_JOBS, **SLOW_JOBS}[name], tmp_path, SLOW_POINTS, seed=0)
