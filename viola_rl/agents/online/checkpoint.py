@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from viola_rl.agents.rng import get_rng_state, set_rng_state
-from viola_rl.atomic import atomic_torch_save, atomic_write_json
+from viola_rl.atomic import atomic_torch_save, atomic_write_json, remove_stale_temporaries
 
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
@@ -133,6 +133,8 @@ def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = Tr
     see the module docstring)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
+    for name in ("bc.pt", "online.pt", "config.json"):  # temporary files of a save that was killed
+        remove_stale_temporaries(path / name)
     ft.bc.save(path / "bc.pt")
     state = ft.state_dict()
     new = None
