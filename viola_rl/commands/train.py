@@ -104,10 +104,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if ctx is not None and args.exp_name is None:  # one run folder for the job: rank 0's default name
         model.exp_name = _shared_name(model.exp_name, model.device)
+    steps_run: list[int] = []
     try:
-        model.learn(args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume)
+        model.learn(
+            args.total_steps, args.epochs, progress_bar=not args.no_progress, resume=args.resume,
+            callback=lambda trainer, metrics: steps_run.append(trainer.step),
+        )  # fmt: skip
+        out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
+        if args.resume and not steps_run and out.is_file():  # the run had finished: this is its model file
+            print(f"{out} is up to date: the run had finished (step {model.trainer.step}); nothing written")
+            return 0
         if ctx is None or ctx.is_main:
-            out = Path(args.out) if args.out else model.log_dir / model.exp_name / "model.pt"
             model.save(out)
             print(
                 f"saved {out} (best selection loss {model.trainer.best_loss:.4f} at step "
