@@ -82,6 +82,16 @@ def _validate(task: str, variant: str) -> None:
         raise ValueError(f"unknown variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
 
 
+def restart_controllers(env) -> None:  # noqa: ANN001  (any robosuite env)
+    """Restart ``env``'s controllers at the loaded state (see `TaskEnv._restart_controllers`)."""
+    data = env.sim.data
+    data.qacc_warmstart[:] = 0
+    for robot in env.robots:
+        for controller in robot.composite_controller.part_controllers.values():
+            if hasattr(controller, "update_initial_joints") and hasattr(controller, "qpos_index"):
+                controller.update_initial_joints(np.array(data.qpos[controller.qpos_index]))
+
+
 class TaskEnv:
     """One viola_envs task over a robosuite environment, with a numpy dict interface.
 
@@ -196,12 +206,7 @@ class TaskEnv:
         the goals of the scene the reset drew (a random one when no seed is given), so the same stored scene
         would play out differently from one call to the next. The solver's warm start is cleared too, as a
         reset clears it."""
-        data = self.env.sim.data
-        data.qacc_warmstart[:] = 0
-        for robot in self.env.robots:
-            for controller in robot.composite_controller.part_controllers.values():
-                if hasattr(controller, "update_initial_joints") and hasattr(controller, "qpos_index"):
-                    controller.update_initial_joints(np.array(data.qpos[controller.qpos_index]))
+        restart_controllers(self.env)
 
     def _begin(self) -> dict[str, np.ndarray]:
         self._step = 0

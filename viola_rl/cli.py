@@ -68,6 +68,30 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "evaluate a policy on fixed initial states (parallel, resumable)",
         "viola-rl eval runs/viola.pt --variants canonical --split test --episodes 25",
     ),
+    "eval-env": (
+        "viola_rl.commands.eval_env",
+        "main",
+        "evaluate a policy in the robosuite env its dataset names (fixed seeds or the file's states)",
+        "viola-rl eval-env runs/lift.pt --seeds 0-49 --workers 2",
+    ),
+    "collect-robosuite": (
+        "viola_rl.data.episodes",
+        "main",
+        "scripted demos of robosuite's own envs (Lift, OSC_POSE) in robomimic's layout",
+        "viola-rl collect-robosuite --env Lift --demos 50 --dataset data/lift.hdf5 --image-size 84",
+    ),
+    "teleop": (
+        "viola_rl.commands.teleop",
+        "main",
+        "human teleoperation (keyboard or SpaceMouse) into a robomimic HDF5",
+        "viola-rl teleop Lift data/lift.hdf5 --device keyboard --demos 5",
+    ),
+    "playback": (
+        "viola_rl.commands.teleop",
+        "playback_main",
+        "render a demo of a robomimic HDF5 to MP4",
+        "viola-rl playback data/lift.hdf5 --demo demo_0 --out demo_0.mp4",
+    ),
     "open-loop": (
         "viola_rl.commands.open_loop",
         "main",

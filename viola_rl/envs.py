@@ -54,11 +54,19 @@ from torchrl.envs import EnvBase
 
 from viola_envs.core import IMAGE_KEYS, TaskEnv, make_task
 from viola_envs.core import PROPRIO_KEYS as TASK_PROPRIO_KEYS
+from viola_rl.keys import ObsKeys
 from viola_rl.proposals.transform import ProposalTransform  # noqa: F401  (the env's transform, one home)
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_PROPRIO_KEYS", "IMAGE_KEYS", "ProposalTransform", "ViolaEnv", "make_env"]
+__all__ = [
+    "DEFAULT_PROPRIO_KEYS",
+    "IMAGE_KEYS",
+    "ProposalTransform",
+    "ViolaEnv",
+    "make_env",
+    "make_env_from_args",
+]
 
 #: the proprioception the TorchRL env delivers unless told otherwise (the policies read the first two)
 DEFAULT_PROPRIO_KEYS: tuple[str, ...] = TASK_PROPRIO_KEYS[:4]
@@ -126,8 +134,13 @@ class ViolaEnv(EnvBase):
         seed: int | None = None,
         initial_states: Any = None,
         warmup_steps: int = 0,
+        obs_keys: ObsKeys | None = None,
+        image_size: int | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
+        if obs_keys is not None and image_size is None:
+            raise ValueError("ViolaEnv(obs_keys=...) needs image_size, the policy's frame size")
+        self.obs_keys, self.image_size = obs_keys, image_size
         if int(warmup_steps) < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps!r}")
         self.warmup_steps = int(warmup_steps)
@@ -155,8 +168,24 @@ class ViolaEnv(EnvBase):
     def image_keys(self) -> tuple[str, ...]:
         return tuple(k for k in IMAGE_KEYS if k in self.observation_spec.keys())
 
+    def _mapped(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """A foreign env's observation as the policy's inputs (``obs_keys``), at ``image_size``."""
+        from viola_rl.data.inputs import policy_inputs
+
+        missing = [k for k in self.obs_keys.file_keys() if k not in obs]
+        if missing:
+            raise KeyError(
+                f"env {self._task.task!r} has no observation {missing} that obs_keys={self.obs_keys} names; "
+                f"it has {sorted(obs)}"
+            )
+        arrays = {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in self.obs_keys.file_keys()}
+        return policy_inputs(arrays, self.obs_keys, int(self.image_size))
+
     # ------------------------------------------------------------------ specs
     def _make_specs(self, obs: dict[str, np.ndarray]) -> None:
+        if self.obs_keys is not None:
+            self._make_mapped_specs(self._mapped(obs))
+            return
         missing = [k for k in self.proprio_keys if k not in obs]
         if missing:
             raise KeyError(
@@ -175,6 +204,18 @@ class ViolaEnv(EnvBase):
             spec["gt_boxes_valid"] = Categorical(
                 2, shape=obs["gt_boxes_valid"].shape, dtype=torch.bool, device=self.device
             )
+        self._finish_specs(spec)
+
+    def _make_mapped_specs(self, mapped: dict[str, torch.Tensor]) -> None:
+        spec: dict[str, Any] = {}
+        for key, value in mapped.items():
+            if value.dtype == torch.uint8:
+                spec[key] = Bounded(0, 255, shape=value.shape, dtype=torch.uint8, device=self.device)
+            else:
+                spec[key] = Unbounded(shape=value.shape, dtype=torch.float32, device=self.device)
+        self._finish_specs(spec)
+
+    def _finish_specs(self, spec: dict[str, Any]) -> None:
         for key in ("success", "sim_failure"):
             spec[key] = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(spec, shape=())
@@ -192,6 +233,8 @@ class ViolaEnv(EnvBase):
 
     # ------------------------------------------------------------------ conversions
     def _read_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        if self.obs_keys is not None:
+            return self._mapped(obs)
         out: dict[str, torch.Tensor] = {}
         for key in self.image_keys:
             out[key] = torch.from_numpy(np.ascontiguousarray(obs[key].transpose(2, 0, 1)))
@@ -340,3 +383,39 @@ def make_env(
         initial_states=initial_states,
         warmup_steps=warmup_steps,
     )
+
+
+def make_env_from_args(
+    env_args: dict[str, Any],
+    *,
+    obs_keys: ObsKeys | None = None,
+    image_size: int,
+    horizon: int | None = None,
+    device: torch.device | str = "cpu",
+    seed: int | None = None,
+    initial_states: Any = None,
+    warmup_steps: int = 0,
+    **env_kwargs: Any,
+) -> ViolaEnv:
+    """The TorchRL env of the simulator a dataset's ``env_args`` (robomimic's ``env_meta``) name.
+
+    One of the project's tasks (``env_kwargs["task"]`` set) is built by :func:`make_env`; any other name is a
+    robosuite env (``robosuite.make``, :mod:`viola_envs.foreign`), whose observations are mapped onto the
+    policy's inputs by ``obs_keys`` (default: robosuite's names) and resized to ``image_size``. ``horizon``
+    counts policy steps; ``warmup_steps`` are added to it. ``env_kwargs`` replace entries of the file's."""
+    kwargs = dict(env_args.get("env_kwargs") or {})
+    if kwargs.get("task") is not None:
+        return make_env(
+            kwargs["task"], kwargs.get("variant", "canonical"), image_size=image_size,
+            controller=kwargs.get("controller", "OSC_POSITION"), proprio_keys=TASK_PROPRIO_KEYS[:2],
+            device=device, seed=seed, initial_states=initial_states, warmup_steps=warmup_steps,
+            horizon=horizon, render_quality=kwargs.get("render_quality", "fast"),
+        )  # fmt: skip
+    from viola_envs.foreign import make_robosuite_task
+
+    total = None if horizon is None else int(horizon) + int(warmup_steps)
+    task = make_robosuite_task(env_args, horizon=total, **env_kwargs)
+    return ViolaEnv(
+        task, obs_keys=obs_keys or ObsKeys(), image_size=image_size, device=device, seed=seed,
+        initial_states=initial_states, warmup_steps=warmup_steps,
+    )  # fmt: skip

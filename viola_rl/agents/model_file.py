@@ -4,7 +4,8 @@
 One ``torch.save`` dict of plain tensors and containers (``torch.load(weights_only=True)`` reads it), tagged
 ``"format": FORMAT``: ``policy`` (the state dict on the CPU), ``policy_config`` and ``train_config`` (as plain
 dicts, enough to rebuild the network), ``task``, ``dataset`` (its path), ``proposal_source`` and
-``render_quality`` (what acting must match), ``cnn_autocast_at_runtime`` (see
+``render_quality`` (what acting must match), ``obs_keys`` and ``env_args`` (the dataset's input keys and the env
+it names), ``cnn_autocast_at_runtime`` (see
 :func:`viola_rl.hardware.saved_policy_config`) and ``best`` (the selected training step and its loss, or None).
 Files written before a key existed still load: the readers here and in :mod:`viola_rl.hardware` /
 :mod:`viola_rl.proposals.rpn` fall back for each missing one.
@@ -54,6 +55,8 @@ def write_model_file(
     proposal_source: str | None,
     render_quality: str | None,
     best: Mapping[str, Any] | None,
+    obs_keys: Mapping[str, Any] | None = None,
+    env_args: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a model file to ``path`` atomically; returns the path."""
     payload = {
@@ -68,6 +71,9 @@ def write_model_file(
         # policy_config's cnn_autocast follows cnn_autocast_for (None = decided from the hardware at run time)
         "cnn_autocast_at_runtime": True,
         "best": None if best is None else dict(best),
+        # which file keys are the policy's inputs, and the env the dataset names (foreign datasets)
+        "obs_keys": None if obs_keys is None else dict(obs_keys),
+        "env_args": None if env_args is None else dict(env_args),
     }
     return atomic_torch_save(payload, path)
 

@@ -55,8 +55,9 @@ def make_policy_config(
     without one), else the env's action size, else OSC_POSITION's. ``random_erasing`` records what the
     trainer applies: the setting (default on) for VIOLA and VIOLA-Patch, off for BC / BC-RNN.
 
-    Raises ``ValueError`` when the dataset (``dataset`` names it in the message) has another image size, or
-    fewer proposals per frame than a VIOLA policy needs."""
+    A dataset's frames of another size than ``image_size`` are resized to it when windows are loaded.
+    Raises ``ValueError`` when the dataset (``dataset`` names it in the message) has fewer proposals per frame
+    than a VIOLA policy needs (K is set per run: ``num_proposals``)."""
     kwargs: dict[str, Any] = {**cfg.model, **model_hp}
     # BC-RNN trains on windows as long as the chunks it acts in (robomimic: seq_length = rnn.horizon); one
     # number, the window length T, unless rnn_horizon is set on purpose
@@ -66,19 +67,14 @@ def make_policy_config(
     kwargs["random_erasing"] = erasing and cfg.policy in ("viola", "patch")
     kwargs.setdefault("cnn_autocast", cnn_autocast_for(cfg.precision))
     for key in ("action_dim", "joint_dim", "gripper_dim"):
-        if key in info:
+        if info.get(key) is not None:
             kwargs.setdefault(key, info[key])
     if "action_dim" not in kwargs and env is not None:
         kwargs["action_dim"] = int(getattr(env, "task_env", env).action_dim)
     if "action_dim" not in kwargs:
         kwargs["action_dim"] = 4  # OSC_POSITION, the authors' controller
-    size = kwargs.setdefault("image_size", _DEFAULTS.image_size)
+    kwargs.setdefault("image_size", _DEFAULTS.image_size)  # other frame sizes: resized (viola_rl.data.inputs)
     k = kwargs.setdefault("num_proposals", _DEFAULTS.num_proposals)
-    if info and info["image_size"] != size:
-        raise ValueError(
-            f"dataset {dataset} has {info['image_size']} px images but image_size="
-            f"{size}; collect at that size or pass image_size={info['image_size']}"
-        )
     k_data = info.get("num_proposals")
     if cfg.policy == "viola" and info and (k_data is None or k_data < k):
         raise ValueError(

@@ -14,7 +14,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -22,6 +21,7 @@ from viola_rl.agents.model_file import policy_config_dict
 from viola_rl.agents.observations import IMAGE_KEYS, PROPRIO_KEYS
 from viola_rl.agents.presets import TrainConfig
 from viola_rl.agents.trainer import Trainer
+from viola_rl.keys import ObsKeys
 from viola_rl.modules import PolicyConfig, ProprioNorm
 
 __all__ = ["demo_windows", "fill_proprio_norms", "make_trainer", "training_names"]
@@ -33,27 +33,49 @@ def training_names(info: Mapping[str, Any], num_demos: int | None) -> list[str]:
     return names[:num_demos] if num_demos else names
 
 
-def fill_proprio_norms(policy: nn.Module, dataset: str | os.PathLike, names: Sequence[str]) -> None:
-    """Fill every :class:`ProprioNorm` of ``policy`` with the proprio mean / std over the demos ``names``."""
-    from viola_rl.data.hdf5 import obs_stats
+def fill_proprio_norms(
+    policy: nn.Module, dataset: str | os.PathLike, names: Sequence[str], obs_keys: ObsKeys | None = None
+) -> None:
+    """Fill every :class:`ProprioNorm` of ``policy`` with the proprio mean / std over the demos ``names``
+    (the arm and gripper inputs ``obs_keys`` name; default: the project's keys)."""
+    from viola_rl.data.inputs import proprio_stats
 
-    stats = obs_stats(dataset, PROPRIO_KEYS, names)
-    (jm, js), (gm, gs) = (stats[k] for k in PROPRIO_KEYS)
-    values = {"joint_mean": jm, "joint_std": js, "gripper_mean": gm, "gripper_std": gs}
+    values = proprio_stats(dataset, obs_keys or ObsKeys(), names)
     for module in policy.modules():
         if isinstance(module, ProprioNorm):
-            module.set_stats({k: torch.from_numpy(v) for k, v in values.items()})
+            module.set_stats(values)
 
 
 def demo_windows(
-    dataset: str | os.PathLike, names: Sequence[str], *, seq_len: int, batch_size: int, proposals: bool
+    dataset: str | os.PathLike,
+    names: Sequence[str],
+    *,
+    seq_len: int,
+    batch_size: int,
+    proposals: bool,
+    obs_keys: ObsKeys | None = None,
+    image_size: int | None = None,
+    file_image_sizes: Mapping[str, Sequence[int]] | None = None,
 ):
-    """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked."""
+    """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked.
+
+    A file with other keys than the policy's (``obs_keys``) or other image sizes (``file_image_sizes`` per
+    camera key vs ``image_size``) is loaded through :func:`viola_rl.data.inputs.load_policy_inputs`: renamed,
+    concatenated, resized, boxes scaled."""
     from viola_rl.data.sampler import SequenceDataset
 
-    keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
+    keys = obs_keys or ObsKeys()
+    sizes = {tuple(s) for s in (file_image_sizes or {}).values()}
+    same = keys.is_default() and (image_size is None or sizes <= {(image_size, image_size)})
     # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
-    return SequenceDataset(dataset, keys, split=list(names), seq_len=seq_len, batch_size=batch_size)
+    if same:
+        source: Any = dataset
+        obs = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
+    else:
+        from viola_rl.data.inputs import load_policy_inputs
+
+        source, obs = load_policy_inputs(dataset, names, keys, int(image_size), proposals=proposals), None
+    return SequenceDataset(source, obs, split=list(names), seq_len=seq_len, batch_size=batch_size)
 
 
 def make_trainer(

@@ -43,6 +43,7 @@ from viola_rl.agents.settings import make_policy_config, split_hyperparameters
 from viola_rl.agents.trainer import Trainer
 from viola_rl.agents.training import demo_windows, fill_proprio_norms, make_trainer, training_names
 from viola_rl.hardware import saved_policy_config
+from viola_rl.keys import ObsKeys
 from viola_rl.modules import (
     GMM,
     BCRNNNet,
@@ -80,6 +81,8 @@ class VIOLA:
         proposal_module: maps ``agentview_image`` (N, 3, H, W) to ``proposals`` when observations lack
             them; default: the shipped sim-pretrained RPN weights the training demos were proposed with (the
             dataset's ``proposal_source``, kept in the checkpoint), loaded on first need.
+        obs_keys: which of the dataset's keys are the policy's cameras, arm and gripper inputs
+            (:class:`viola_rl.keys.ObsKeys` or its dict; default: detected from the file).
         logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or None; logs go to ``log_dir/exp_name``.
         **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``batch_size``, ...) or
             :class:`viola_rl.modules.PolicyConfig` field (``image_size``, ``history``, ``num_layers``, ...).
@@ -95,6 +98,7 @@ class VIOLA:
         logger: str | None = "csv",
         log_dir: str | os.PathLike = "runs",
         exp_name: str | None = None,
+        obs_keys: ObsKeys | dict | None = None,
         **hyperparameters: Any,
     ) -> None:
         self.env = None if isinstance(env_or_task, str) else env_or_task
@@ -102,7 +106,12 @@ class VIOLA:
         self.dataset = None if dataset is None else Path(dataset)
         train_hp, model_hp = split_hyperparameters(hyperparameters)
         self.config = get_preset(preset, task=self.task, **train_hp)
-        self.info = read_dataset_info(self.dataset) if self.dataset is not None else {}
+        keys = obs_keys if isinstance(obs_keys, ObsKeys) or obs_keys is None else ObsKeys.from_dict(obs_keys)
+        self.info = read_dataset_info(self.dataset, keys) if self.dataset is not None else {}
+        #: which of the dataset's keys are the policy's inputs (robosuite / project names by default)
+        self.obs_keys: ObsKeys = self.info.get("obs_keys") or keys or ObsKeys()
+        #: the env the dataset names (robomimic's env_meta), for evaluating in it
+        self.env_args: dict | None = self.info.get("env_args") or None
         self.task = self.task or self.info.get("task")
         self.policy_config = make_policy_config(
             self.config, model_hp, self.info, env=self.env, dataset=self.dataset
@@ -140,7 +149,7 @@ class VIOLA:
 
     def _set_proprio_stats(self) -> None:
         """Fill every :class:`ProprioNorm` of the policy from the training demos (saved with the weights)."""
-        fill_proprio_norms(self.policy, self.dataset, self._training_names())
+        fill_proprio_norms(self.policy, self.dataset, self._training_names(), self.obs_keys)
 
     @property
     def uses_proposals(self) -> bool:
@@ -161,6 +170,9 @@ class VIOLA:
             seq_len=self.window_length,
             batch_size=self.config.batch_size,
             proposals=self.uses_proposals,
+            obs_keys=self.obs_keys,
+            image_size=self.policy_config.image_size,
+            file_image_sizes=self.info.get("image_sizes"),
         )
 
     def _training_data(self):
@@ -326,6 +338,8 @@ class VIOLA:
             proposal_source=self.proposal_source,
             render_quality=self.render_quality,
             best=best,
+            obs_keys=self.obs_keys.to_dict(),
+            env_args=self.env_args,
         )
 
     @classmethod
@@ -351,6 +365,8 @@ class VIOLA:
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
         agent.proposal_source = saved_proposal_source(data)
         agent.render_quality = saved_render_quality(data)
+        agent.obs_keys = ObsKeys.from_dict(data.get("obs_keys"))
+        agent.env_args = data.get("env_args")
         return agent
 
     def load_weights(self, path: str | os.PathLike) -> dict[str, Any]:

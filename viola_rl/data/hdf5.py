@@ -3,7 +3,8 @@
 Layout (as robomimic documents it)::
 
     data                      attrs: total (int, number of samples), env_args (JSON string)
-    data/demo_<i>             attrs: num_samples (int), model_file (MJCF XML string)
+    data/demo_<i>             attrs: num_samples (int), model_file (MJCF XML string), optional source
+                              (who made it: "scripted:<expert>" or "human:<device>")
     data/demo_<i>/obs/<key>   images (T, H, W, 3) uint8; proprio (T, D) float64 (robosuite's dtype)
     data/demo_<i>/next_obs/<key>   optional, same shapes
     data/demo_<i>/actions     (T, A) float32
@@ -136,12 +137,16 @@ def _as_demo_arrays(demo: Mapping[str, Any]) -> dict[str, Any]:
         if arr.shape[0] != t:
             raise DatasetError(f"demo entry {name} has {arr.shape[0]} steps but actions has {t}")
     out["model_file"] = str(demo.get("model_file", ""))
+    # extra demo attributes, e.g. ``source``: who made the demo ("scripted:<expert>", "human:keyboard")
+    out["attrs"] = {str(k): v for k, v in (demo.get("attrs") or {}).items()}
     return out
 
 
 def _write_demo_group(grp: h5py.Group, demo: Mapping[str, Any], compression: str | None) -> None:
     grp.attrs["num_samples"] = int(demo["actions"].shape[0])
     grp.attrs["model_file"] = demo["model_file"]
+    for key, value in demo.get("attrs", {}).items():
+        grp.attrs[key] = value
     for k in ("actions", "rewards", "dones", "states"):
         if k in demo:
             grp.create_dataset(k, data=demo[k])
