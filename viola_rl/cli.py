@@ -90,7 +90,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "viola_rl.commands.teleop",
         "playback_main",
         "render a demo of a robomimic HDF5 to MP4",
-        "viola-rl playback data/lift.hdf5 --demo demo_0 --out demo_0.mp4",
+        "viola-rl playback --dataset data/lift.hdf5 --demo demo_0 --out demo_0.mp4",
     ),
     "open-loop": (
         "viola_rl.commands.open_loop",

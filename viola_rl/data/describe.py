@@ -190,7 +190,7 @@ def _check_env(d: DatasetDescription, check_env: bool) -> None:
     except ValueError as e:
         d.problems.append(str(e))
         return
-    if check_env and d.action_dim is not None:
+    if check_env and d.action_dim is not None and not d.problems:  # (building the env takes seconds)
         try:
             d.env_action_dim = env_action_dim(d.env_args)
         except ValueError as e:
@@ -211,7 +211,8 @@ def describe(
     check_env: bool = True,
 ) -> DatasetDescription:
     """Describe the demos ``names`` (default: all) of ``path`` (see the module docstring). ``check_env`` builds
-    the robosuite env the file names (no cameras, a few seconds) to compare action sizes."""
+    the robosuite env the file names (no cameras, a few seconds) to compare action sizes, when nothing else is
+    wrong."""
     with open_dataset(path) as f:
         all_names = demo_names(f)
         names = list(names) if names is not None else all_names
