@@ -10,7 +10,7 @@ Stages (each skipped when its output exists, so an interrupted run resumes):
 4. evaluate: ``--episodes`` fixed seeds (0 ... N-1) in robosuite's Lift through the TorchRL env and the
    resumable evaluator -> ``outputs/lift_viola/eval.jsonl``.
 
-    nice -n 5 python benchmarks/lift_viola.py --demos 30 --steps 600 --episodes 50
+    nice -n 5 python benchmarks/lift_viola.py --demos 30 --steps 500 --episodes 50
 
 Writes results/lift_viola.json and .md (atomically): success over the seeds, seconds per stage (summed over
 resumed runs), the machine, and the commit.
@@ -66,11 +66,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--image-size", type=int, default=84, help="collected frame size (robomimic's 84 px)")
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--steps", type=int, default=600, help="training steps")
-    p.add_argument("--k", type=int, default=10, help="proposals per frame (K, set per run)")
+    p.add_argument("--preset", default="quick", help="training preset (its network; every demo is used)")
+    p.add_argument("--steps", type=int, default=500, help="training steps")
+    p.add_argument("--batch-size", type=int, default=8, help="windows per step")
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate")
+    p.add_argument("--k", type=int, default=6, help="proposals per frame (K, set per run)")
     p.add_argument("--episodes", type=int, default=50, help="fixed seeds 0..N-1 to evaluate on")
-    p.add_argument("--horizon", type=int, default=100, help="policy steps per evaluation episode")
+    p.add_argument("--horizon", type=int, default=60, help="policy steps per evaluation episode")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default="outputs/lift_viola")
@@ -105,7 +107,8 @@ def main() -> None:
         from viola_rl.agents.viola import VIOLA
 
         model = VIOLA(None, data, args.preset, log_dir=out / "runs", exp_name="lift", num_proposals=args.k,
-                      total_steps=args.steps)  # fmt: skip
+                      total_steps=args.steps, batch_size=args.batch_size, lr=args.lr, num_demos=None,
+                      lr_schedule="cosine", checkpoint_every=100, checkpoint_batches=4)  # fmt: skip
         model.learn(progress_bar=False, resume=True)
         model.save(model_path)
 
@@ -148,6 +151,8 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "history": cfg.history,
         "preset": args.preset,
         "train_steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
         "episodes": n,
         "horizon": args.horizon,
         "success_rate": s["success_mean"],
@@ -156,8 +161,9 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "commit": _commit(),
         "machine": machine_info(),
         "command": (
-            f"python benchmarks/lift_viola.py --demos {args.demos} --steps {args.steps} "
-            f"--episodes {args.episodes} --horizon {args.horizon} --k {args.k}"
+            f"python benchmarks/lift_viola.py --demos {args.demos} --preset {args.preset} --steps {args.steps} "
+            f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
+            f"--horizon {args.horizon}"
         ),  # fmt: skip
     }
     atomic_write_json(f"{args.results}.json", record, indent=2, sort_keys=True)
@@ -171,7 +177,8 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         f'- Data: {record["demos"]} scripted demos ({record["demo_steps"]} steps) of `robosuite.make("Lift")`'
         f" with OSC_POSE (7-D actions), {args.image_size} px agentview + eye-in-hand, robomimic layout.",
         f"- Policy: VIOLA, `{args.preset}` preset ({cfg.image_size} px: the {args.image_size} px frames resized),"
-        f" K = {cfg.num_proposals} sim-RPN proposals, history {cfg.history}, {args.steps} training steps.",
+        f" K = {cfg.num_proposals} sim-RPN proposals, history {cfg.history}, {args.steps} training steps of"
+        f" batch {args.batch_size}, lr {args.lr} (cosine), every demo.",
         f"- Evaluation: {n} fixed seeds (0-{n - 1}), {args.horizon} policy steps after a 5-step warm-up, in"
         " robosuite's Lift through the TorchRL env and the resumable evaluator.",
         "",

@@ -53,6 +53,10 @@ def _train_parser() -> argparse.ArgumentParser:
               "help": "training seed: initialisation, data order and augmentation (default: the preset's, 7)"},
     )  # fmt: skip
     p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
+    p.add_argument("--k", type=int, default=None, help="proposals per frame K (default: the preset's)")
+    from viola_rl.data.describe import add_obs_key_flags
+
+    add_obs_key_flags(p)
     add_common(p, "progress")
     return p
 
@@ -81,6 +85,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         hp["lr"] = args.lr
     if args.device:
         hp["device"] = args.device
+    if args.k is not None:
+        hp["num_proposals"] = args.k
+    from viola_rl.data.describe import obs_keys_from_args
+
+    hp["obs_keys"] = obs_keys_from_args(args, args.dataset)
     logger = None if args.logger == "none" else args.logger
     model = VIOLA(
         args.task,

@@ -27,7 +27,15 @@ import numpy as np
 from viola_rl.data.hdf5 import DatasetError, demo_names, open_dataset
 from viola_rl.keys import AGENTVIEW, EYE_IN_HAND, GRIPPER_QPOS, JOINT_POS, ObsKeys
 
-__all__ = ["DatasetDescription", "describe", "detect_obs_keys", "env_action_dim", "require_trainable"]
+__all__ = [
+    "DatasetDescription",
+    "add_obs_key_flags",
+    "describe",
+    "detect_obs_keys",
+    "env_action_dim",
+    "obs_keys_from_args",
+    "require_trainable",
+]
 
 #: names tried, in order, for each part when the caller does not say (robosuite / robomimic, then the
 #: VIOLA authors' real-robot files)
@@ -223,16 +231,10 @@ def describe(
             obs_keys = detect_obs_keys(first["obs"]) if "obs" in first else ObsKeys()
         d = DatasetDescription(str(path), obs_keys, demos=list(names))
         raw = f["data"].attrs.get("env_args")
-        try:
+        try:  # a file without (valid) env_args trains; validation.info reports it, evaluation needs it
             d.env_args = json.loads(raw) if raw else {}
         except (TypeError, ValueError):
-            d.problems.append(
-                f"{path}: data attr env_args is not valid JSON; store robomimic's env_meta as JSON"
-            )
-        if not raw:
-            d.problems.append(
-                f"{path}: data has no attr env_args; store robomimic's env_meta (env_name, env_kwargs) as JSON"
-            )
+            d.env_args = {}
         for name in names:
             _check_demo(f["data"][name], name, d)
     _check_env(d, check_env)
@@ -247,3 +249,35 @@ def require_trainable(d: DatasetDescription) -> DatasetDescription:
             f"{d.path} cannot be trained on: " + "; ".join(shown) + " (`viola-rl dataset info` lists all)"
         )
     return d
+
+
+def add_obs_key_flags(parser: Any) -> None:
+    """``--camera-keys``, ``--arm-keys``, ``--gripper-keys``: which of a file's keys are the policy's inputs."""
+    parser.add_argument(
+        "--camera-keys",
+        nargs=2,
+        default=None,
+        metavar=("WORKSPACE", "WRIST"),
+        help="the file's workspace and wrist camera keys (default: detected from the file)",
+    )
+    parser.add_argument(
+        "--arm-keys",
+        nargs="+",
+        default=None,
+        metavar="KEY",
+        help="low-dim keys concatenated into the arm token (default: robot0_joint_pos)",
+    )
+    parser.add_argument("--gripper-keys", nargs="+", default=None, metavar="KEY",
+                        help="low-dim keys concatenated into the gripper token (default: robot0_gripper_qpos)")  # fmt: skip
+
+
+def obs_keys_from_args(args: Any, path: str | os.PathLike) -> ObsKeys | None:
+    """The :class:`ObsKeys` the flags of :func:`add_obs_key_flags` give (the rest detected from ``path``), or
+    None when no flag is given."""
+    if args.camera_keys is None and args.arm_keys is None and args.gripper_keys is None:
+        return None
+    with open_dataset(path) as f:
+        names = demo_names(f)
+        found = detect_obs_keys(f["data"][names[0]]["obs"]) if names else ObsKeys()
+    workspace, wrist = args.camera_keys or found.cameras
+    return ObsKeys(workspace, wrist, args.arm_keys or found.arm, args.gripper_keys or found.gripper)

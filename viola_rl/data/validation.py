@@ -111,7 +111,7 @@ def validate(
     return problems
 
 
-def info(path: str | os.PathLike) -> str:
+def info(path: str | os.PathLike, obs_keys: Any = None) -> str:
     """A human-readable summary: demos, samples, keys with shapes and dtypes, action range, problems."""
     s = _summarise(path)
     lines = [f"dataset: {path}", f"demos: {len(s.demos)}   samples: {s.samples}"]
@@ -135,9 +135,20 @@ def info(path: str | os.PathLike) -> str:
     if s.action_min is not None:
         lines.append("action min: " + np.array2string(s.action_min, precision=3))
         lines.append("action max: " + np.array2string(s.action_max, precision=3))
-    lines.append(f"problems: {len(s.problems)}")
-    lines += [f"  - {p}" for p in s.problems]
+    problems = s.problems + _training_problems(path, lines, obs_keys)
+    lines.append(f"problems: {len(problems)}")
+    lines += [f"  - {p}" for p in problems]
     return "\n".join(lines)
+
+
+def _training_problems(path: str | os.PathLike, lines: list[str], obs_keys: Any) -> list[str]:
+    """What would stop training (:mod:`viola_rl.data.describe`); its summary of the policy's inputs goes to
+    ``lines``."""
+    from viola_rl.data.describe import describe
+
+    d = describe(path, obs_keys)
+    lines += d.lines()
+    return d.problems
 
 
 def info_main(argv: Sequence[str] | None = None) -> int:
@@ -155,11 +166,14 @@ def info_main(argv: Sequence[str] | None = None) -> int:
         parser, "dataset",
         dataset={"required": True, "nargs": "+", "help": "robomimic-layout HDF5 file(s) to summarise"},
     )  # fmt: skip
+    from viola_rl.data.describe import add_obs_key_flags, obs_keys_from_args
+
+    add_obs_key_flags(parser)
     args = parser.parse_args(argv)
     status = 0
     for p in args.dataset:
         try:
-            text = info(p)
+            text = info(p, obs_keys_from_args(args, p))
         except DatasetError as e:
             sys.stdout.write(f"{e}\n")
             status = 1
