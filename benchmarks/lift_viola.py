@@ -187,8 +187,12 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         f"| {100 * record['success_rate']:.0f} % ({round(record['success_rate'] * n)}/{n}) | "
         f"{record['mean_length']:.1f} | " + " | ".join(f"{v:.0f}" for v in record["seconds"].values()) + " |",
         "",
-        "Lift is easy; the point is that a dataset and env this project did not write work end to end. Times are",
-        "wall-clock on a CPU shared with another training job, so they are upper bounds.",
+        "Lift is easy; the point is that a dataset and env this project did not write work end to end. The",
+        f"training budget ({args.steps} steps of batch {args.batch_size}, the `{args.preset}` preset's small"
+        " network) was sized to fit the time left on a CPU shared with other jobs (load average"
+        f" {m.get('load_average', '?')} at the end): the success rate measures that budget, not what VIOLA can"
+        " reach on Lift. Times are wall-clock under that load (upper bounds); collect and propose include the"
+        " robosuite env builds. Evaluation samples the GMM (the paper's protocol).",
     ]
     atomic_write_text(f"{args.results}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -154,7 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--arch", default="fasterrcnn_resnet50_fpn", help="torchvision architecture of --checkpoint"
     )
-    p.add_argument("--image-key", default="agentview_image", help="obs key of the frames to propose on")
+    p.add_argument(
+        "--image-key", default=None,
+        help="obs key of the frames to propose on (default: the file's workspace camera, agentview_image if present)",
+    )  # fmt: skip
     return p
 
 
@@ -164,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
         raise FileNotFoundError(f"dataset not found: {args.dataset}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
+    if args.image_key is None:
+        from viola_rl.data.describe import detect_obs_keys
+
+        with h5py.File(args.dataset, "r") as f:
+            args.image_key = detect_obs_keys(next(iter(f["data"].values()))["obs"]).workspace
     model, source = model_from_args(args, _image_size(args.dataset, args.image_key))
     propose_dataset(
         args.dataset, model, source, args.k, args.batch_size, args.image_key, not args.no_progress
