@@ -18,7 +18,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -28,6 +27,7 @@ from viola_rl.agents.presets import TrainConfig
 from viola_rl.agents.runtime import resolve_device
 from viola_rl.agents.trainer import Trainer
 from viola_rl.distributed import env_context, per_rank_batch
+from viola_rl.keys import ObsKeys
 from viola_rl.modules import PolicyConfig, ProprioNorm
 
 __all__ = ["demo_windows", "fill_proprio_norms", "make_trainer", "training_names"]
@@ -39,35 +39,57 @@ def training_names(info: Mapping[str, Any], num_demos: int | None) -> list[str]:
     return names[:num_demos] if num_demos else names
 
 
-def fill_proprio_norms(policy: nn.Module, dataset: str | os.PathLike, names: Sequence[str]) -> None:
-    """Fill every :class:`ProprioNorm` of ``policy`` with the proprio mean / std over the demos ``names``."""
-    from viola_rl.data.hdf5 import obs_stats
+def fill_proprio_norms(
+    policy: nn.Module, dataset: str | os.PathLike, names: Sequence[str], obs_keys: ObsKeys | None = None
+) -> None:
+    """Fill every :class:`ProprioNorm` of ``policy`` with the proprio mean / std over the demos ``names``
+    (the arm and gripper inputs ``obs_keys`` name; default: the project's keys)."""
+    from viola_rl.data.inputs import proprio_stats
 
-    stats = obs_stats(dataset, PROPRIO_KEYS, names)
-    (jm, js), (gm, gs) = (stats[k] for k in PROPRIO_KEYS)
-    values = {"joint_mean": jm, "joint_std": js, "gripper_mean": gm, "gripper_std": gs}
+    values = proprio_stats(dataset, obs_keys or ObsKeys(), names)
     for module in policy.modules():
         if isinstance(module, ProprioNorm):
-            module.set_stats({k: torch.from_numpy(v) for k, v in values.items()})
+            module.set_stats(values)
 
 
 def demo_windows(
-    dataset: str | os.PathLike, names: Sequence[str], *, seq_len: int, batch_size: int, proposals: bool
+    dataset: str | os.PathLike,
+    names: Sequence[str],
+    *,
+    seq_len: int,
+    batch_size: int,
+    proposals: bool,
+    obs_keys: ObsKeys | None = None,
+    image_size: int | None = None,
+    file_image_sizes: Mapping[str, Sequence[int]] | None = None,
 ):
     """A sampler of (batch_size, seq_len) windows of the demos ``names``, with ``proposals`` when asked; in a
-    torchrun job, this rank's share of a global batch of ``batch_size`` windows."""
+    torchrun job, this rank's share of a global batch of ``batch_size`` windows.
+
+    A file with other keys than the policy's (``obs_keys``) or other image sizes (``file_image_sizes`` per
+    camera key vs ``image_size``) is loaded through :func:`viola_rl.data.inputs.load_policy_inputs`: renamed,
+    concatenated, resized, boxes scaled."""
     from viola_rl.data.sampler import SequenceDataset
 
-    keys = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
+    keys = obs_keys or ObsKeys()
+    sizes = {tuple(s) for s in (file_image_sizes or {}).values()}
+    same = keys.is_default() and (image_size is None or sizes <= {(image_size, image_size)})
+    if same:
+        source: Any = dataset
+        obs = [*IMAGE_KEYS, *PROPRIO_KEYS] + (["proposals"] if proposals else [])
+    else:
+        from viola_rl.data.inputs import load_policy_inputs
+
+        source, obs = load_policy_inputs(dataset, names, keys, int(image_size), proposals=proposals), None
     ctx = env_context()
     if ctx is None:
         # seed=None: the sampler draws from torch's global RNG, which the trainer checkpoints and restores
-        return SequenceDataset(dataset, keys, split=list(names), seq_len=seq_len, batch_size=batch_size)
+        return SequenceDataset(source, obs, split=list(names), seq_len=seq_len, batch_size=batch_size)
     # every rank draws the global batch from its own generator, in the same state on every rank (seeded
     # from the config by make_trainer, checkpointed by the trainer), and keeps its rows
     return SequenceDataset(
-        dataset,
-        keys,
+        source,
+        obs,
         split=list(names),
         seq_len=seq_len,
         batch_size=per_rank_batch(batch_size, ctx.world_size),

@@ -225,7 +225,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--arch", default="fasterrcnn_resnet50_fpn", help="torchvision architecture of --checkpoint"
     )
-    p.add_argument("--image-key", default="agentview_image", help="obs key of the frames to propose on")
+    p.add_argument(
+        "--image-key", default=None,
+        help="obs key of the frames to propose on (default: the file's workspace camera, agentview_image if present)",
+    )  # fmt: skip
     return p
 
 
@@ -235,6 +238,15 @@ def main(argv: list[str] | None = None) -> int:
         raise FileNotFoundError(f"dataset not found: {args.dataset}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
+    if args.image_key is None:
+        from viola_rl.data.describe import detect_obs_keys
+        from viola_rl.data.hdf5 import demo_names, open_dataset
+
+        with open_dataset(args.dataset, "r") as f:
+            names = demo_names(f)
+            args.image_key = (
+                detect_obs_keys(f["data"][names[0]]["obs"]).workspace if names else "agentview_image"
+            )
     if is_proposed(args.dataset, source_from_args(args), args.k):  # before the model is built: a quick no-op
         logger.info("%s: every demo has these proposals already; nothing to do", args.dataset)
         return 0
