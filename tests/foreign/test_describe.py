@@ -28,7 +28,7 @@ def test_foreign_keys_detected_and_described(tmp_path):
     ("kwargs", "expected"),
     [
         (dict(drop=("eef_quat",)), ["missing ['eef_quat']", "--arm-keys"]),
-        (dict(image_dtype=np.float32), ["frontview_image: images must be uint8", "float32"]),
+        (dict(image_dtype=np.float32), ["frontview_image is float32", "images must be uint8"]),
         (dict(sizes={1: 24}), ["24x24 images, but demo_0 has 20x20", "resize every demo"]),
         (dict(env_name="Lifft"), ["robosuite has no environment 'Lifft'", "Lift", "fix env_args"]),
     ],

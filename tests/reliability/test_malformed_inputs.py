@@ -157,7 +157,7 @@ CASES = [
     case("hdf5-missing-obs-key-VIOLA",
          "demos without robot0_gripper_qpos -> VIOLA raises DatasetError (was a KeyError)",
          on(edited(*(delete(f"data/demo_{i}/obs/robot0_gripper_qpos") for i in (0, 1))), agent),
-         DatasetError, ["robot0_gripper_qpos"], "collect the dataset with"),
+         DatasetError, ["robot0_gripper_qpos"], "--gripper-keys"),
     case("hdf5-missing-actions-load_demos",
          "a demo without actions -> load_demos raises DatasetError naming the demo",
          on(edited(delete("data/demo_1/actions")), load_demos), DatasetError, ["data/demo_1", "'actions'"],

@@ -15,7 +15,6 @@ elsewhere must name a robosuite env, and their action size is checked against th
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from viola_rl.data.hdf5 import DatasetError, demo_names, open_dataset
+from viola_rl.data.hdf5 import DatasetError, demo_names, obs_problem, open_dataset, read_env_args
 from viola_rl.keys import AGENTVIEW, EYE_IN_HAND, GRIPPER_QPOS, JOINT_POS, ObsKeys
 
 __all__ = [
@@ -116,11 +115,9 @@ def env_action_dim(env_args: dict[str, Any]) -> int:
 
 
 def _check_camera(ds: h5py.Dataset, where: str, d: DatasetDescription, key: str) -> None:
-    if ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[-1] != 3:
-        d.problems.append(
-            f"{where}: images must be uint8 (T, H, W, 3), got {ds.dtype} {tuple(ds.shape)}; "
-            "store RGB frames as uint8 HWC (robomimic's layout)"
-        )
+    problem = obs_problem(key, ds.shape, ds.dtype, image=True)  # the layout's one image check
+    if problem is not None:
+        d.problems.append(f"{where.rsplit('/obs/', 1)[0]}/{problem}" if "/obs/" in where else problem)
         return
     size = (int(ds.shape[1]), int(ds.shape[2]))
     first = d.image_sizes.setdefault(key, size)
@@ -230,11 +227,10 @@ def describe(
         if obs_keys is None:
             obs_keys = detect_obs_keys(first["obs"]) if "obs" in first else ObsKeys()
         d = DatasetDescription(str(path), obs_keys, demos=list(names))
-        raw = f["data"].attrs.get("env_args")
-        try:  # a file without (valid) env_args trains; validation.info reports it, evaluation needs it
-            d.env_args = json.loads(raw) if raw else {}
-        except (TypeError, ValueError):
-            d.env_args = {}
+        try:  # robomimic's layout has it; evaluation builds the env it names
+            d.env_args = read_env_args(f)
+        except DatasetError as e:
+            d.problems.append(str(e).removeprefix(f"{f.filename}: "))
         for name in names:
             _check_demo(f["data"][name], name, d)
     _check_env(d, check_env)

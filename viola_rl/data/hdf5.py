@@ -130,13 +130,13 @@ def demo_names(f: h5py.File, split: str | Sequence[str] | None = None) -> list[s
 
 
 # --------------------------------------------------------------------------- checks
-def obs_problem(key: str, shape: Sequence[int], dtype: Any) -> str | None:
+def obs_problem(key: str, shape: Sequence[int], dtype: Any, *, image: bool | None = None) -> str | None:
     """What is wrong with an ``obs/<key>`` dataset of this shape and dtype (with what to do), or None.
 
-    Images (``*_image`` keys) must be ``(T, H, W, 3)`` uint8, as robomimic stores them; ``proposals`` must be
-    ``(T, K, 4)`` boxes."""
+    Images (``*_image`` keys, or any key with ``image=True``) must be ``(T, H, W, 3)`` uint8, as robomimic
+    stores them; ``proposals`` must be ``(T, K, 4)`` boxes."""
     shape, dtype = tuple(int(n) for n in shape), np.dtype(dtype)
-    if key.endswith("_image"):
+    if key.endswith("_image") if image is None else image:
         if len(shape) == 4 and shape[-1] != 3 and shape[1] == 3:
             return (
                 f"obs/{key} is channels-first {shape}; robomimic images are channels-last (T, H, W, 3): "

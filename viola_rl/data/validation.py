@@ -160,7 +160,8 @@ def info(path: str | os.PathLike, obs_keys: Any = None) -> str:
     if s.action_min is not None:
         lines.append("action min: " + np.array2string(s.action_min, precision=3))
         lines.append("action max: " + np.array2string(s.action_max, precision=3))
-    problems = s.problems + _training_problems(path, lines, obs_keys)
+    problems = list(s.problems)  # the layout's, then what else would stop training (each listed once)
+    problems += [p for p in _training_problems(path, lines, obs_keys) if p not in problems]
     lines.append(f"problems: {len(problems)}")
     lines += [f"  - {p}" for p in problems]
     return "\n".join(lines)
