@@ -1,7 +1,10 @@
 """The wheel ships every package of the source tree (a non-editable ``pip install .`` imports everything)."""
 
-import tomllib
 from pathlib import Path
+
+import pytest
+
+tomllib = pytest.importorskip("tomllib")  # Python 3.11+ (3.10 has no TOML reader in the standard library)
 
 ROOT = Path(__file__).resolve().parents[1]
 
