@@ -37,7 +37,9 @@ def test_the_actor_acts_in_eval_mode_and_trains_in_train_mode(finetuner, demos):
         assert modes and not any(modes), "the RL actor acted with dropout on"
         return action
 
-    assert not ft.actor.training  # a fresh agent is in acting mode: a collector built now acts without dropout
+    assert (
+        not ft.actor.training
+    )  # a fresh agent is in acting mode: a collector built now acts without dropout
     first = act()
     modes.clear()
     ft.warm_start()
