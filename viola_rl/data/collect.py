@@ -1,12 +1,10 @@
 """Collect scripted-expert demonstrations into a robomimic-layout HDF5 file (``viola-rl collect``).
 
-How: worker processes (spawn) each own one env built WITHOUT cameras; each attempt ``k`` resets with a
-seed derived from ``(seed, k)``, runs ``drop_first`` zero-motion steps with the gripper open (as the
-evaluation does after reset; those steps are not stored, as the paper dropped the first 5 steps,
-docs/tasks.md), then the expert until success or the horizon, recording states, proprio and actions.
-Failed attempts are only counted. For a success the images are rendered afterwards by restoring each
-recorded state (``render="after"``: no rendering is wasted on failures), or during the episode
-(``render="online"``).
+How: worker processes (spawn, or Ray actors) each own one env built WITHOUT cameras; attempt ``k`` resets
+with a seed from ``(seed, k)``, runs ``drop_first`` unstored zero-motion steps, gripper open (as evaluation
+does after reset; the paper dropped the first 5, docs/tasks.md), then the expert until success or the
+horizon, recording states, proprio and actions. Failures are only counted. A success's images are rendered
+afterwards from its recorded states (``render="after"``: none wasted on failures) or during the episode.
 
 Crash safety and resumption: each kept demo is an atomic shard in ``<path>.parts/`` (see
 :mod:`viola_rl.data.writer`), each failure an empty ``.fail`` marker; the demos kept are the first
