@@ -5,6 +5,7 @@ file (tests/reliability). Outputs are guarded by :class:`viola_rl.atomic.OutputL
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -58,6 +59,17 @@ def _start(args: list[str], cwd: Path) -> subprocess.Popen:
         text=True,
         start_new_session=True,
     )
+
+
+@contextlib.contextmanager
+def _paused(proc: subprocess.Popen):
+    """``proc``'s process group stopped (SIGSTOP) while the block runs: it keeps its lock, and cannot finish
+    before the second writer tries, however slowly that one starts on a loaded machine."""
+    os.killpg(proc.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.killpg(proc.pid, signal.SIGCONT)
 
 
 def _wait_for(cond, timeout: float = 60.0, proc: subprocess.Popen | None = None) -> None:
@@ -160,7 +172,8 @@ def test_two_collectors_into_one_dataset(tmp_path: Path) -> None:
     first = _start(cmd, tmp_path)
     lock = tmp_path / "demos.hdf5.lock"
     _wait_for(lambda: lock.exists() and lock.read_text().startswith("pid"), proc=first)
-    second = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
+    with _paused(first):
+        second = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
     assert second.returncode == 1, second.stderr[-2000:]
     errors = [line for line in second.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and f"pid {first.pid}" in errors[0] and "Traceback" not in second.stderr
@@ -181,7 +194,8 @@ def test_two_evaluations_into_one_results_file(tmp_path: Path) -> None:
            "3", "--workers", "1", "--horizon", "3", "--results", str(res), "--no-progress"]  # fmt: skip
     first = _start(cmd, tmp_path)
     _wait_for(lambda: res.exists() and res.read_bytes().endswith(b"\n"), timeout=240, proc=first)
-    second = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
+    with _paused(first):
+        second = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
     assert second.returncode == 1, second.stderr[-2000:]
     errors = [line for line in second.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and "another evaluation" in errors[0] and f"pid {first.pid}" in errors[0], errors
