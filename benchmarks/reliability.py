@@ -2,11 +2,13 @@
 
     python benchmarks/reliability.py                      # all cases, slow ones included (tens of minutes)
     python benchmarks/reliability.py --pytest-args "-k 'not twenty'"
+    python benchmarks/reliability.py --update --pytest-args "-k two_evaluations"
 
 Runs ``pytest tests/reliability -m "slow or not slow"`` with a JUnit XML report, then writes
 ``results/reliability.json`` and ``results/reliability.md``: each case (test id and the first line of its
 docstring), its outcome (passed / failed / skipped, with the reason) and its time, grouped by kind (kill -9,
-disk, concurrency, malformed input), with the commit and the CPU. The kill cases also record what their
+disk, concurrency, malformed input), with the commit and the CPU. ``--update`` re-runs only the selected cases
+and keeps the other cases of the existing report; every case records the commit and run it came from. The kill cases also record what their
 harness printed (kill points, kills, the uninterrupted run's time, the no-op rerun's time).
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import re
 import shlex
 import subprocess
@@ -87,12 +90,17 @@ def _md(report: dict[str, Any]) -> str:
     lines = [
         "# Reliability: fault injection (kill -9, disk, concurrency, malformed input)",
         "",
-        f"Command: `{report['command']}` ({report['wall_s']:.0f} s)  ",
-        f"Commit: `{m['git_commit']}`; CPU: {m['cpu']} ({m['cpu_count']} cores, load average "
-        f"{m['load_average']})  ",
+        f"CPU: {m['cpu']} ({m['cpu_count']} cores)  ",
         f"Outcomes: {', '.join(f'{k} {v}' for k, v in report['totals'].items())}",
         "",
+        "| run | command | commit | wall (s) | load average at the end |",
+        "|---|---|---|---|---|",
     ]
+    for i, run in enumerate(report["runs"]):
+        lines.append(
+            f"| {i} | `{run['command']}` | `{run['commit'][:10]}` | {run['wall_s']:.0f} | {run['load_average']} |"
+        )
+    lines.append("")
     for kind in [*KINDS.values(), "other"]:
         cases = [c for c in report["cases"] if c["kind"] == kind]
         if not cases:
@@ -100,13 +108,14 @@ def _md(report: dict[str, Any]) -> str:
         lines += [
             f"## {kind} ({len(cases)} cases)",
             "",
-            "| case | what it checks | outcome | time (s) |",
-            "|---|---|---|---|",
+            "| case | what it checks | outcome | time (s) | run |",
+            "|---|---|---|---|---|",
         ]
         for c in cases:
             outcome = c["outcome"] + (f": {c['why']}" if c["why"] else "")
             lines.append(
-                f"| `{c['id'].split('::', 1)[1]}` | {c['doc']} | {outcome.replace('|', '/')} | {c['time_s']} |"
+                f"| `{c['id'].split('::', 1)[1]}` | {c['doc']} | {outcome.replace('|', '/')} | {c['time_s']} | "
+                f"{c.get('run', 0)} |"
             )
         runs = [c for c in cases if c["harness"]]
         if runs:
@@ -125,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(REPO / "results"), help="folder of reliability.json / reliability.md")
     p.add_argument("--pytest-args", default="", help="extra pytest arguments, e.g. \"-k 'not twenty'\"")
+    p.add_argument("--update", action="store_true",
+                   help="keep the existing report's cases that this run does not select (each keeps its run)")  # fmt: skip
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         junit = Path(tmp) / "reliability.xml"
@@ -138,20 +149,39 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         cases = parse_junit(junit)
     m = machine_info()
+    out = Path(args.out)
+    run = {
+        "command": "pytest " + " ".join(shlex.quote(a) for a in cmd[3:] if not a.startswith("--junitxml")),
+        "pytest_exit": rc,
+        "wall_s": round(wall, 1),
+        "commit": m["git_commit"],
+        "load_average": m["load_average"],
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    runs, kept = [run], []
+    previous = out / "reliability.json"
+    if args.update and previous.is_file():
+        old = json.loads(previous.read_text())
+        if "runs" not in old:  # a report of one run, written before reports kept their runs
+            m_old = old.get("machine", {})
+            old["runs"] = [{"command": old.get("command", ""), "pytest_exit": old.get("pytest_exit"),
+                            "wall_s": old.get("wall_s", 0.0), "commit": m_old.get("git_commit", "unknown"),
+                            "load_average": m_old.get("load_average"), "date": ""}]  # fmt: skip
+        runs = [*old["runs"], run]
+        fresh = {c["id"] for c in cases}
+        kept = [c for c in old.get("cases", []) if c["id"] not in fresh]
+    for c in cases:
+        c["run"] = len(runs) - 1
+    cases = kept + cases
     totals: dict[str, int] = {}
     for c in cases:
         totals[c["outcome"]] = totals.get(c["outcome"], 0) + 1
     report = {
-        "command": "pytest " + " ".join(shlex.quote(a) for a in cmd[3:] if not a.startswith("--junitxml")),
-        "pytest_exit": rc,
-        "wall_s": round(wall, 1),
+        "runs": runs,
         "totals": totals,
-        "machine": {
-            k: m[k] for k in ("cpu", "cpu_count", "cpu_has_bf16", "load_average", "git_commit", "torch")
-        },
-        "cases": cases,
+        "machine": {k: m[k] for k in ("cpu", "cpu_count", "cpu_has_bf16", "torch")},
+        "cases": sorted(cases, key=lambda c: c["id"]),
     }
-    out = Path(args.out)
     atomic_write_json(out / "reliability.json", report, indent=1)
     atomic_write_text(out / "reliability.md", _md(report))
     print(f"wrote {out / 'reliability.md'}: {totals}")
