@@ -145,9 +145,10 @@ def fresh(job: Job, base: Path, name: str) -> Path:
 
 
 def kill_points(seed: int, n: int, events: int, gap_s: float) -> list[tuple[int, float]]:
-    """``n`` seeded points: ``k`` uniform over ``0..events-1`` (0: during start-up) and a delay up to ``gap_s``."""
+    """``n`` seeded points: ``k`` uniform over ``0..events-2`` (0: during start-up; after the last change but
+    one, a job is finishing and exits before a kill lands) and a delay up to ``gap_s``."""
     rng = random.Random(seed)
-    return [(rng.randint(0, max(events - 1, 0)), rng.uniform(0.0, gap_s)) for _ in range(n)]
+    return [(rng.randint(0, max(events - 2, 0)), rng.uniform(0.0, gap_s)) for _ in range(n)]
 
 
 def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Report:
@@ -160,8 +161,9 @@ def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Repor
     points = kill_points(seed, n_points, report.reference_events, min(gap, 1.0))
     folder = fresh(job, base, f"chain{report.chains}")
     for k, d in points:
-        for _attempt in range(2):  # a chain that ends before the point: check it, retry in a fresh folder
-            outcome, seen, dt, _ = run(job, folder, (k, d))
+        # a chain that ends before the point: check it, retry in a fresh folder (without the delay)
+        for attempt in range(2):
+            outcome, seen, dt, _ = run(job, folder, (k, d if attempt == 0 else 0.0))
             if outcome == "killed":
                 report.kills += 1
                 job.check_partial(folder, reference)
