@@ -20,8 +20,8 @@ with P training runs of S steps at t_step seconds per step on one machine, E epi
 average (the horizon, an upper bound: successes end sooner), r_eval env steps per second per machine with the
 policy acting (the local evaluator's rate), and o the Ray driver's share of an episode's time. Training
 parallelises over runs first: with more machines than runs, DDP (``torchrun``) splits one run over k machines,
-at ``t_step / (k * e)`` per step with e an assumed per-machine efficiency (``--ddp-efficiency``; the
-2-rank measurement of ``results/distributed_train.md`` is too contaminated to give it).
+at ``t_step / (k * e)`` per step with e the per-rank efficiency (``--ddp-efficiency``; default 0.66, two
+1-thread ranks against one on one machine, ``results/distributed_train.md``).
 """
 
 from __future__ import annotations
@@ -126,7 +126,8 @@ def markdown(out: dict, commit: str) -> str:
         f"t_alone = {r['t_step_alone']:.2f} s per step for a run alone ({r['t_step_source']})",
         f"- r_eval = {r['r_eval']:.1f} env steps/s with the policy acting ({r['r_eval_source']})",
         f"- o = {r['ray_overhead']:.4f} of an episode's time in the Ray driver ({r['ray_overhead_source']})",
-        f"- DDP efficiency per extra machine e = {out['ddp_efficiency']} (assumed where runs < machines)",
+        f"- DDP efficiency per rank e = {out['ddp_efficiency']} (2 ranks vs 1 on one machine, "
+        "results/distributed_train.md; used where machines outnumber runs)",
         "",
         "T(N) = ceil(P / N) * S * t_step + E * H_mean / (N * r_eval * (1 - o)) (module docstring).",
         "",
@@ -155,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lrs", type=int, default=2, help="learning rates in each method's tuning grid")
     p.add_argument("--scenes", type=int, default=100, help="test scenes per cell (2 runs x 50)")
     p.add_argument("--machines", type=int, nargs="+", default=[1, 4, 16, 64, 256])
-    p.add_argument("--ddp-efficiency", type=float, default=0.8, help="speed-up per machine of DDP over k > 1")
+    p.add_argument("--ddp-efficiency", type=float, default=0.66,
+                   help="speed-up per machine of DDP over k > 1 (default: 2 ranks vs 1, results/distributed_train.md)")  # fmt: skip
     p.add_argument("--out", default=str(REPO / "results"))
     args = p.parse_args(argv)
     out = project(args, measured_rates())
