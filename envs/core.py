@@ -9,6 +9,7 @@ import copy
 import importlib
 import logging
 import os
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
@@ -90,6 +91,34 @@ def restart_controllers(env) -> None:  # noqa: ANN001  (any robosuite env)
         for controller in robot.composite_controller.part_controllers.values():
             if hasattr(controller, "update_initial_joints") and hasattr(controller, "qpos_index"):
                 controller.update_initial_joints(np.array(data.qpos[controller.qpos_index]))
+
+
+def check_action(action: Any, action_dim: int, controller: str) -> np.ndarray:
+    """``action`` as a float64 array clipped to [-1, 1], or a clear error (any robosuite env's actions)."""
+    fix = f"pass a ({action_dim},) float array in [-1, 1] (env.action_dim values for {controller})"
+    try:
+        a = np.asarray(action)
+    except ValueError as e:  # ragged nested sequences
+        raise ValueError(f"action {action!r:.80} is not an array ({e}); {fix}") from e
+    if a.dtype.kind not in "fiu":  # bool, complex, strings, objects (None) are no actions
+        raise TypeError(f"action has dtype {a.dtype} ({action!r:.60}); {fix}")
+    if a.shape != (action_dim,):
+        raise ValueError(
+            f"action has shape {a.shape}, expected ({action_dim},) for controller {controller}; {fix}"
+        )
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN or inf: {a}; {fix}")
+    return np.clip(a, -1.0, 1.0)
+
+
+def check_flat_state(env, state: Any, what: str) -> np.ndarray:  # noqa: ANN001  (any robosuite env)
+    """``state`` as the float64 flat MuJoCo state (time, qpos, qvel) of ``env``'s model, or a ValueError."""
+    state = np.asarray(state, dtype=np.float64)
+    expected = 1 + env.sim.model.nq + env.sim.model.nv
+    if state.shape != (expected,):
+        raise ValueError(f"state has shape {state.shape}, expected ({expected},) for {what}")
+    return state
 
 
 class TaskEnv:
@@ -184,10 +213,7 @@ class TaskEnv:
 
     def reset_to(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """Load a flat MuJoCo state (time, qpos, qvel) and return the observation there."""
-        state = np.asarray(state, dtype=np.float64)
-        expected = 1 + self.env.sim.model.nq + self.env.sim.model.nv
-        if state.shape != (expected,):
-            raise ValueError(f"state has shape {state.shape}, expected ({expected},) for task {self.task!r}")
+        state = check_flat_state(self.env, state, f"task {self.task!r}")
         if not self._ever_reset:
             # robosuite initialises parts of the scene that are not in the flat state (e.g. visual settings)
             # in its first reset: a freshly built env would render a loaded state slightly differently
@@ -215,22 +241,7 @@ class TaskEnv:
         return self._get_obs()
 
     def _check_action(self, action) -> np.ndarray:
-        fix = f"pass a ({self.action_dim},) float array in [-1, 1] (env.action_dim values for {self.controller})"
-        try:
-            a = np.asarray(action)
-        except ValueError as e:  # ragged nested sequences
-            raise ValueError(f"action {action!r:.80} is not an array ({e}); {fix}") from e
-        if a.dtype.kind not in "fiu":  # bool, complex, strings, objects (None) are no actions
-            raise TypeError(f"action has dtype {a.dtype} ({action!r:.60}); {fix}")
-        if a.shape != (self.action_dim,):
-            raise ValueError(
-                f"action has shape {a.shape}, expected ({self.action_dim},) for controller {self.controller}; "
-                f"{fix}"
-            )
-        a = a.astype(np.float64)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN or inf: {a}; {fix}")
-        return np.clip(a, -1.0, 1.0)
+        return check_action(action, self.action_dim, self.controller)
 
     def step(self, action) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
         """Apply one control step. Returns (obs, reward, terminated, truncated, info)."""

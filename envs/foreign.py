@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .core import _SIM_ERRORS, controller_config, restart_controllers
+from .core import _SIM_ERRORS, check_action, check_flat_state, controller_config, restart_controllers
 from .gl_order import load_triton_before_gl
 
 logger = logging.getLogger(__name__)
@@ -153,13 +153,8 @@ class RobosuiteTask:
 
     def reset_to(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """Load a flat MuJoCo state (time, qpos, qvel), as robomimic's ``states`` store it."""
-        state = np.asarray(state, dtype=np.float64)
-        expected = 1 + self.env.sim.model.nq + self.env.sim.model.nv
-        if state.shape != (expected,):
-            raise ValueError(
-                f"state has shape {state.shape}, expected ({expected},) for robosuite env {self.task!r}; "
-                "the file's states come from another env or robot"
-            )
+        what = f"robosuite env {self.task!r}; the file's states come from another env or robot"
+        state = check_flat_state(self.env, state, what)
         if not self._ever_reset:
             self.reset(seed=0)
         self.env.sim.set_state_from_flattened(state)
@@ -176,15 +171,10 @@ class RobosuiteTask:
         """One control step: (obs, reward, terminated = success, truncated = horizon or failure, info)."""
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (self.action_dim,) or not np.all(np.isfinite(a)):
-            raise ValueError(
-                f"action must be ({self.action_dim},) finite values for {self.task} ({self.controller}), "
-                f"got shape {a.shape}"
-            )
+        a = check_action(action, self.action_dim, self.controller)
         failure = False
         try:
-            self._raw = self.env.step(np.clip(a, -1.0, 1.0))[0]
+            self._raw = self.env.step(a)[0]
         except _SIM_ERRORS as err:
             logger.warning("%s: simulation failure at step %d: %s", self.task, self._step, err)
             failure = True
