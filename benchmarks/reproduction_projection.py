@@ -12,16 +12,16 @@ three variants), on 4 variants for the methods and 2 (Canonical, Placement) for 
 The formula (every quantity is in the JSON next to the result):
 
     T(N) = T_train(N) + T_eval(N)
-    T_train(N) = ceil(P / N) * S * t_step                    (P independent runs dealt to N machines, two
-                                                             per machine; N >= P: S * t_alone / (k * e))
+    T_train(N) = ceil(P / N) * S * t_step                    (P independent runs dealt to N machines;
+                                                             N >= P: S * t_step / (k * e))
     T_eval(N)  = E * H_mean / (N * r_eval * (1 - o))           (episodes dealt to N machines by Ray)
 
 with P training runs of S steps at t_step seconds per step on one machine, E episodes of H_mean env steps on
 average (the horizon, an upper bound: successes end sooner), r_eval env steps per second per machine with the
 policy acting (the local evaluator's rate), and o the Ray driver's share of an episode's time. Training
 parallelises over runs first: with more machines than runs, DDP (``torchrun``) splits one run over k machines,
-at ``t_step / (k * e)`` per step with e the per-rank efficiency (``--ddp-efficiency``; default 0.66, two
-1-thread ranks against one on one machine, ``results/distributed_train.md``).
+at ``t_step / (k * e)`` per step with e the per-rank efficiency. t_step (one run alone on a machine, all its
+cores) and e (two 1-thread ranks against one) come from ``results/distributed_train.json``.
 """
 
 from __future__ import annotations
@@ -57,14 +57,25 @@ def measured_rates() -> dict[str, float | str]:
             "results/eval_throughput.json has no 'viola' case: run benchmarks/eval_throughput.py"
         )
     r_eval = float(viola["steps_per_s"])
+    runs = {
+        (r["ranks"], r["threads_per_rank"]): r["median_step_s"]
+        for r in _json("distributed_train.json").get("runs", [])
+    }
+    if not {(1, 1), (2, 1)} <= runs.keys():
+        raise SystemExit(
+            "results/distributed_train.json lacks its 1- and 2-rank runs: run benchmarks/distributed_train.py"
+        )
+    alone = min(t for (ranks, _), t in runs.items() if ranks == 1)
+    efficiency = runs[(1, 1)] / (2 * runs[(2, 1)])
     dist = _json("distributed.json").get("cases", {})
     ray2 = dist.get("ray_2", {})
     overhead = float(ray2["overhead_ms_per_episode"]) / float(ray2["actor_ms_per_episode"]) if ray2 else 0.0
     return {
-        "t_step": 1.0 / 1.08,  # two 1-thread cpu-preset VIOLA runs side by side: 1.08 steps/s per machine
-        "t_step_alone": 1.24,  # one 2-thread run alone on a machine
-        "t_step_source": "benchmarks/task_table.py docstring: two 1-thread cpu-preset VIOLA runs on the 2-core "
-        "AMD EPYC made 1.08 steps/s together (machine time per step), one 2-thread run 1.24 s/step",
+        "cpu": str(_json("distributed_train.json").get("machine", {}).get("cpu", "unknown")),
+        "t_step": alone,
+        "t_step_source": "results/distributed_train.md: cpu preset, 1 rank x all threads, median s/step",
+        "ddp_efficiency": efficiency,
+        "ddp_efficiency_source": "results/distributed_train.md: t(1 rank x 1 thread) / (2 t(2 ranks x 1 thread))",
         "r_eval": r_eval,
         "r_eval_source": "results/eval_throughput.md: VIOLA (cpu size), evaluate_parallel's defaults, 2 workers",
         "ray_overhead": overhead,
@@ -85,8 +96,7 @@ def project(args: argparse.Namespace, rates: dict) -> dict:
     for n in args.machines:
         if n >= runs:  # every run on its own machines: DDP over k = n // runs machines per run
             k = n // runs
-            alone = float(rates["t_step_alone"])
-            train = args.steps * alone / (k * (args.ddp_efficiency if k > 1 else 1.0))
+            train = args.steps * t_step / (k * (float(rates["ddp_efficiency"]) if k > 1 else 1.0))
         else:
             k = 1
             train = math.ceil(runs / n) * args.steps * t_step
@@ -104,7 +114,6 @@ def project(args: argparse.Namespace, rates: dict) -> dict:
             scenes_per_cell=args.scenes,
         ),  # fmt: skip
         rates=rates,
-        ddp_efficiency=args.ddp_efficiency,
         rows=rows,
     )
 
@@ -121,13 +130,12 @@ def markdown(out: dict, commit: str) -> str:
         f"{w['episodes']} evaluation episodes ({w['scenes_per_cell']} test scenes per cell), at most "
         f"{w['env_steps_upper_bound']:.3g} env steps (every episode to its horizon).",
         "",
-        "Per-machine rates (one 2-core machine of this kind, no GPU):",
-        f"- t_step = {r['t_step']:.3f} s of machine time per training step, two runs per machine; "
-        f"t_alone = {r['t_step_alone']:.2f} s per step for a run alone ({r['t_step_source']})",
+        f"Per-machine rates (one machine of this kind, CPU {r['cpu']}, no GPU):",
+        f"- t_step = {r['t_step']:.3f} s per training step, one run per machine ({r['t_step_source']})",
         f"- r_eval = {r['r_eval']:.1f} env steps/s with the policy acting ({r['r_eval_source']})",
         f"- o = {r['ray_overhead']:.4f} of an episode's time in the Ray driver ({r['ray_overhead_source']})",
-        f"- DDP efficiency per rank e = {out['ddp_efficiency']} (2 ranks vs 1 on one machine, "
-        "results/distributed_train.md; used where machines outnumber runs)",
+        f"- DDP efficiency per rank e = {r['ddp_efficiency']:.2f} ({r['ddp_efficiency_source']}; used where "
+        "machines outnumber runs)",
         "",
         "T(N) = ceil(P / N) * S * t_step + E * H_mean / (N * r_eval * (1 - o)) (module docstring).",
         "",
@@ -156,8 +164,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lrs", type=int, default=2, help="learning rates in each method's tuning grid")
     p.add_argument("--scenes", type=int, default=100, help="test scenes per cell (2 runs x 50)")
     p.add_argument("--machines", type=int, nargs="+", default=[1, 4, 16, 64, 256])
-    p.add_argument("--ddp-efficiency", type=float, default=0.66,
-                   help="speed-up per machine of DDP over k > 1 (default: 2 ranks vs 1, results/distributed_train.md)")  # fmt: skip
     p.add_argument("--out", default=str(REPO / "results"))
     args = p.parse_args(argv)
     out = project(args, measured_rates())

@@ -30,6 +30,5 @@ def _demo_action_ranked_first(demos, **settings) -> float:
 def test_conservative_critic_ranks_demo_actions_above_perturbed_ones(demos):
     conservative = _demo_action_ranked_first(demos, cql_alpha=1.0, cql_calibrated=False)
     plain = _demo_action_ranked_first(demos, cql_alpha=0.0)
-    # measured on 2026-12-18 (AMD EPYC): 0.90 with the CQL term, 0.72 with TD alone
     assert conservative > 0.85, conservative
     assert conservative > plain + 0.1, (conservative, plain)
