@@ -1,6 +1,6 @@
 """The command line as users expect it: every option of every ``viola-rl`` command and example script has help,
 each command's example line parses, ``--help`` ends with it, robosuite's notices stay out unless ``--verbose``,
-the README's command table names the real commands, and a user error is one line.
+the command table (docs/cli.md) names the real commands, and a user error is one line.
 
 Nothing here runs a simulator or trains: a command's parser is taken from the function that builds it by
 stopping ``argparse`` at its first ``parse_args`` / ``parse_known_args`` call.
@@ -181,24 +181,25 @@ def test_an_unknown_task_is_refused_by_argparse(tmp_path, capsys):
     assert not (tmp_path / "d.hdf5").exists()
 
 
-# ------------------------------------------------------------------------------------ README
+# ------------------------------------------------------------------------------------ the command table
 def _readme_commands() -> list[str]:
-    """The command of every ``viola-rl ...`` in the first column of the README's command table."""
-    text = (REPO / "README.md").read_text()
-    section = text.split("## Command line", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in section.splitlines() if line.startswith("| `viola-rl")]
-    assert rows, "no command table under '## Command line' in README.md"
+    """The command of every ``viola-rl ...`` in the first column of the command table (docs/cli.md, which the
+    README links to)."""
+    assert "docs/cli.md" in (REPO / "README.md").read_text()
+    text = (REPO / "docs" / "cli.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| `viola-rl")]
+    assert rows, "no command table in docs/cli.md"
     names = []
     for row in rows:
         first = re.split(r"(?<!\\)\|", row)[1]
         for snippet in re.findall(r"`(viola-rl [^`]*)`", first):
             resolved = cli._resolve(snippet.split()[1:])
-            assert resolved is not None, f"README names no real command: {snippet!r}"
+            assert resolved is not None, f"docs/cli.md names no real command: {snippet!r}"
             names.append(resolved[0])
     return names
 
 
-def test_readme_table_matches_the_commands(capsys):
+def test_command_table_matches_the_commands(capsys):
     names = _readme_commands()
     assert sorted(set(names)) == sorted(cli.COMMANDS)
     assert cli.main(["--help"]) == 0
