@@ -64,10 +64,10 @@ def main() -> None:
     p.add_argument("--results", default="results/action_noise_sorting")
     args = p.parse_args()
 
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
     from viola_rl.evaluation.parallel import evaluate_parallel
 
-    agent = VIOLA.load(args.model)
+    agent = ImitationAgent.load(args.model)
     scenes = set(range(args.episodes))
     reference = _successes(Path(args.reference), scenes)
     if len(reference) != len(scenes):

@@ -302,11 +302,11 @@ class Table:
 
     def model(self, method: str, seed: int):
         """The (method, seed) model: its run's snapshot at the chosen step, saved once as a model file."""
-        from viola_rl.agents.viola import VIOLA
+        from viola_rl.agents.imitation import ImitationAgent
 
         path = self.model_path(method, seed)
         if path.exists():
-            return VIOLA.load(path), path
+            return ImitationAgent.load(path), path
         choice = self.choice(method)
         if choice is None:
             raise RuntimeError(f"{method} is not tuned yet")
@@ -314,11 +314,11 @@ class Table:
         run = self.run_dir(method, lr, seed)
         if not (run / "model.pt").exists():
             self.train_runs([(method, lr, seed)])
-        agent = VIOLA.load(run / "model.pt")
+        agent = ImitationAgent.load(run / "model.pt")
         agent.load_weights(run / "checkpoints" / f"step_{step:06d}.pt")
         path.parent.mkdir(parents=True, exist_ok=True)
         agent.save(path)
-        return VIOLA.load(path), path
+        return ImitationAgent.load(path), path
 
     # ---- evaluation
     def evaluate(self, method: str, seed: int, variant: str) -> None:

@@ -19,8 +19,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from viola_rl import hardware
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.runtime import resolve_precision
-from viola_rl.agents.viola import VIOLA
 from viola_rl.data.hdf5 import load_demos
 from viola_rl.data.synthetic import write_synthetic
 from viola_rl.hardware import cnn_autocast_for
@@ -242,7 +242,7 @@ def trained(dataset: Path, tmp: Path, has_bf16: bool) -> Path:
     """A quick-preset VIOLA trained a few steps under precision "auto" on a machine with / without bf16."""
     torch.set_num_threads(1)
     with bf16_hardware(has_bf16):
-        agent = VIOLA(
+        agent = ImitationAgent(
             None, dataset, "quick", log_dir=tmp, exp_name="run", logger=None, total_steps=4, lr=3e-3
         )
         assert agent.policy_config.cnn_autocast is None
@@ -270,7 +270,7 @@ def window(dataset: Path) -> TensorDict:
 
 def acting(
     path: Path, has_bf16: bool, dataset: Path, expect_bf16: bool | None = None, **load_kw
-) -> tuple[VIOLA, dict[str, torch.Tensor]]:
+) -> tuple[ImitationAgent, dict[str, torch.Tensor]]:
     """Load ``path`` on a machine with / without bf16 (``load_kw``: overrides); its action distribution over a
     fixed window and one predicted action, with the path every convolution took checked (bf16 where
     ``expect_bf16``, by default where the hardware has it)."""
@@ -279,7 +279,7 @@ def acting(
     frame = {k: demos[k][0] for k in ("agentview_image", "robot0_eye_in_hand_image", "proposals")}
     frame.update({k: demos[k][0] for k in ("robot0_joint_pos", "robot0_gripper_qpos")})
     with bf16_hardware(has_bf16):
-        agent = VIOLA.load(path, **load_kw)
+        agent = ImitationAgent.load(path, **load_kw)
         with conv_log() as seen:
             dist = agent.action_distribution(window(dataset))
         check(seen)
@@ -351,7 +351,7 @@ def test_old_checkpoints_with_cnn_autocast_true_act_in_the_hardware_precision(
 )
 def test_old_checkpoints_keep_what_was_chosen(bf16_checkpoint, tmp_path, precision, saved, expected):
     with bf16_hardware(False):
-        agent = VIOLA.load(legacy(bf16_checkpoint, tmp_path, precision, saved))
+        agent = ImitationAgent.load(legacy(bf16_checkpoint, tmp_path, precision, saved))
     assert agent.policy_config.cnn_autocast is expected
     assert all(r.autocast is expected for r in runners(agent.policy))
 
@@ -363,7 +363,7 @@ def test_new_checkpoints_keep_a_chosen_cnn_autocast(dataset, fp32_checkpoint, tm
     agent, _ = acting(tmp_path / "forced.pt", True, dataset)
     assert agent.policy_config.cnn_autocast is True
     with bf16_hardware(False):
-        agent = VIOLA.load(tmp_path / "forced.pt")
+        agent = ImitationAgent.load(tmp_path / "forced.pt")
         with conv_log() as seen:
             agent.action_distribution(window(dataset))
     assert_ran_bf16(seen)  # forced bf16, even without bf16 hardware

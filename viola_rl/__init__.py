@@ -2,9 +2,11 @@
 
 Public names are imported lazily so that ``import viola_rl`` stays cheap:
 
-- :class:`viola_rl.VIOLA` -- the stable-baselines-style agent (``learn``, ``predict``, ``save``, ``load``).
+- :class:`viola_rl.VIOLA` -- the stable-baselines-style agent (``learn``, ``predict``, ``save``, ``load``);
+  the other policy families: :class:`viola_rl.VIOLAPatch`, :class:`viola_rl.BC`, :class:`viola_rl.BCRNN`,
+  all :class:`viola_rl.ImitationAgent` (whose ``load`` returns whichever family a model file holds).
 - :func:`viola_rl.evaluate_policy` -- closed-loop success rate on fixed initial states.
-- :class:`viola_rl.OnlineFinetuner` -- IBRL online fine-tuning of a trained VIOLA policy (or filtered BC).
+- :class:`viola_rl.OnlineFinetuner` -- online fine-tuning of a trained VIOLA policy from its own roll-outs (AWR, filtered BC, IBRL).
 - :func:`viola_rl.make_env` -- a robosuite task as a TorchRL ``EnvBase``.
 
 The robosuite tasks themselves live in the ``viola_envs`` package (the repository's ``envs/`` folder).
@@ -27,6 +29,10 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "VIOLA": "viola_rl.agents.viola",
+    "VIOLAPatch": "viola_rl.agents.viola",
+    "BC": "viola_rl.agents.baselines",
+    "BCRNN": "viola_rl.agents.baselines",
+    "ImitationAgent": "viola_rl.agents.imitation",
     "OnlineFinetuner": "viola_rl.agents.online",
     "evaluate_policy": "viola_rl.evaluation.rollout",
     "make_env": "viola_rl.envs",

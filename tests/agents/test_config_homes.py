@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.presets import MOVED_TO_MODEL, PRESETS, TrainConfig, get_preset
 from viola_rl.agents.settings import make_policy_config, split_hyperparameters
-from viola_rl.agents.viola import VIOLA
 from viola_rl.data.synthetic import write_synthetic
 from viola_rl.modules import PolicyConfig
 
@@ -125,10 +125,10 @@ def test_saved_model_and_checkpoint_round_trip_in_both_layouts(tmp_path: Path):
     torch.set_num_threads(1)
     data = write_synthetic(tmp_path / "d.hdf5", [6, 7], image_size=32, num_proposals=4, action_dim=4, seed=0)
     kw = dict(logger=None, log_dir=tmp_path, history=2, random_erasing=False, channels_last=False)
-    agent = VIOLA(None, data, "quick", exp_name="run", total_steps=1, **kw)
+    agent = ImitationAgent(None, data, "quick", exp_name="run", total_steps=1, **kw)
     agent.learn(progress_bar=False)
     path = agent.save(tmp_path / "model.pt")
-    loaded = VIOLA.load(path)
+    loaded = ImitationAgent.load(path)
     assert loaded.policy_config == agent.policy_config and loaded.config == agent.config
     assert network_settings(loaded.policy_config) == {
         "image_size": 32, "num_proposals": 4, "history": 2, "random_erasing": False, "channels_last": False,
@@ -146,7 +146,7 @@ def test_saved_model_and_checkpoint_round_trip_in_both_layouts(tmp_path: Path):
     payload = torch.load(path, weights_only=True)
     payload["train_config"] = old_layout(payload["train_config"])
     torch.save(payload, tmp_path / "old.pt")
-    old = VIOLA.load(tmp_path / "old.pt")
+    old = ImitationAgent.load(tmp_path / "old.pt")
     assert old.policy_config == agent.policy_config and _weights_equal(old.policy, agent.policy)
     assert old.config.replace(model={}) == agent.config.replace(model={})
 
@@ -155,6 +155,6 @@ def test_saved_model_and_checkpoint_round_trip_in_both_layouts(tmp_path: Path):
     state = torch.load(last, weights_only=True)
     state["config"] = old_layout(state["config"])
     torch.save(state, tmp_path / "old_last.pt")
-    again = VIOLA(None, data, "quick", exp_name="again", **kw)
+    again = ImitationAgent(None, data, "quick", exp_name="again", **kw)
     again.learn(total_steps=2, progress_bar=False, resume=tmp_path / "old_last.pt")
     assert again.trainer.step == 2

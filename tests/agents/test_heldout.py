@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.data.synthetic import write_synthetic
 
 SIZE, K = 32, 4
@@ -35,10 +35,10 @@ def dataset(tmp_path_factory) -> Path:
     return path
 
 
-def make_agent(dataset: Path, tmp: Path, **kw) -> VIOLA:
+def make_agent(dataset: Path, tmp: Path, **kw) -> ImitationAgent:
     torch.set_num_threads(1)
     kw.setdefault("total_steps", 12)
-    return VIOLA(None, dataset, "quick", log_dir=tmp, exp_name="run", logger="csv", **kw)
+    return ImitationAgent(None, dataset, "quick", log_dir=tmp, exp_name="run", logger="csv", **kw)
 
 
 def test_heldout_loss_is_measured_on_the_valid_demos_only(dataset, tmp_path):
@@ -77,7 +77,7 @@ def test_snapshots_hold_the_weights_of_their_step_and_load_into_a_model(dataset,
     stopped.learn(callback=stop_at_8, progress_bar=False)
     model = tmp_path / "model.pt"
     agent.save(model)
-    loaded = VIOLA.load(model)
+    loaded = ImitationAgent.load(model)
     info = loaded.load_weights(ckpts / "step_000008.pt")
     assert info["step"] == 8
     assert info["loss"] == pytest.approx(agent.trainer.curve["heldout_loss"][2])
@@ -100,7 +100,7 @@ def test_resume_keeps_the_heldout_curve_and_the_snapshots(dataset, tmp_path):
 def test_load_weights_refuses_another_architecture(dataset, tmp_path):
     agent = make_agent(dataset, tmp_path, snapshot_every=12)
     agent.learn(progress_bar=False)
-    other = VIOLA(None, dataset, "quick", logger=None, num_layers=2)
+    other = ImitationAgent(None, dataset, "quick", logger=None, num_layers=2)
     with pytest.raises(ValueError, match="num_layers"):
         other.load_weights(tmp_path / "run/checkpoints/step_000012.pt")
     with pytest.raises(ValueError, match="no policy weights"):
@@ -110,7 +110,7 @@ def test_load_weights_refuses_another_architecture(dataset, tmp_path):
 
 @pytest.mark.parametrize(("kw", "window"), [({}, 3), ({"rnn_horizon": 2}, 2)])
 def test_bc_rnn_trains_on_windows_as_long_as_the_chunks_it_acts_in(dataset, kw, window):
-    agent = VIOLA(None, dataset, "quick", logger=None, policy="bc_rnn", **kw)
+    agent = ImitationAgent(None, dataset, "quick", logger=None, policy="bc_rnn", **kw)
     assert agent.policy_config.rnn_horizon == window
     assert agent.window_length == window
     batch = agent._training_data().sample()

@@ -86,12 +86,14 @@ def test_viola_in_the_real_sorting_env(tmp_path):
     import torch
 
     import viola_envs
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
 
     torch.set_num_threads(1)
     env = viola_envs.make_task("sorting", image_size=32, horizon=8)
     boxes = torch.tensor([[0.0, 0.0, 16.0, 16.0]]).repeat(4, 1)
-    agent = VIOLA(env, None, "quick", logger=None, proposal_module=lambda td: boxes.expand(td.shape[0], 4, 4))
+    agent = ImitationAgent(
+        env, None, "quick", logger=None, proposal_module=lambda td: boxes.expand(td.shape[0], 4, 4)
+    )
     seen = []
     predict = agent.predict
     agent.predict = lambda *a, **k: seen.append(predict(*a, **k)) or seen[-1]

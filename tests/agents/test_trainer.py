@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.presets import PRESETS, TrainConfig, get_preset
 from viola_rl.agents.rng import get_rng_state, seeded, set_rng_state
 from viola_rl.agents.trainer import Trainer
-from viola_rl.agents.viola import VIOLA
 from viola_rl.atomic import atomic_torch_save
 
 from .test_viola import make_dataset
@@ -54,14 +54,14 @@ def test_resume_equals_uninterrupted(tmp_path):
     torch.set_num_threads(1)
     data = make_dataset(tmp_path / "syn.hdf5")
     kw = dict(total_steps=4, checkpoint_every=2, history=2, logger=None)
-    full = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="full", **kw)
+    full = ImitationAgent(None, data, "quick", log_dir=tmp_path, exp_name="full", **kw)
     full.learn(progress_bar=False)
     # same run, interrupted after step 2 (last.pt was written at the step-2 checkpoint) ...
-    part = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
+    part = ImitationAgent(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
     part.learn(progress_bar=False, callback=lambda trainer, m: trainer.step < 2)
     assert part.trainer.step == 2
     # ... then a fresh process-like start resumes it
-    resumed = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
+    resumed = ImitationAgent(None, data, "quick", log_dir=tmp_path, exp_name="part", **kw)
     resumed.learn(progress_bar=False, resume=True)
     assert resumed.trainer.step == 4
     assert resumed.trainer.curve["loss"] == full.trainer.curve["loss"]
@@ -131,7 +131,7 @@ def test_cuda_amp_training(tmp_path, precision):
     if not torch.cuda.is_available():
         pytest.fail("the gpu marker needs a CUDA device")
     data = make_dataset(tmp_path / "syn.hdf5")
-    agent = VIOLA(None, data, "quick", log_dir=tmp_path, exp_name="gpu", logger=None, device="cuda",
+    agent = ImitationAgent(None, data, "quick", log_dir=tmp_path, exp_name="gpu", logger=None, device="cuda",
                   precision=precision, total_steps=12, checkpoint_every=6, lr=3e-3)  # fmt: skip
     agent.learn(progress_bar=False)
     losses = agent.trainer.curve["loss"]

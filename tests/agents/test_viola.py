@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.data.hdf5 import load_demos
 from viola_rl.data.synthetic import write_synthetic
 
@@ -36,15 +36,15 @@ def dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def agent(dataset, tmp_path_factory) -> VIOLA:
+def agent(dataset, tmp_path_factory) -> ImitationAgent:
     """An untrained agent (acting tests do not need trained weights)."""
     return make_agent(dataset, tmp_path_factory.mktemp("runs"))
 
 
-def make_agent(dataset: Path, tmp: Path, **kw) -> VIOLA:
+def make_agent(dataset: Path, tmp: Path, **kw) -> ImitationAgent:
     torch.set_num_threads(1)
     kw.setdefault("total_steps", 4)
-    return VIOLA(None, dataset, "quick", log_dir=tmp, exp_name="run", logger="csv", history=T, **kw)
+    return ImitationAgent(None, dataset, "quick", log_dir=tmp, exp_name="run", logger="csv", history=T, **kw)
 
 
 def frame(demos: TensorDict, i: int) -> dict[str, torch.Tensor]:
@@ -117,7 +117,7 @@ def test_predict_acts_in_eval_mode_whatever_mode_the_policy_was_left_in(dataset,
 def test_save_load_same_actions(dataset, agent, tmp_path):
     obs = frame(load_demos(dataset), 3)
     path = agent.save(tmp_path / "model.pt")
-    loaded = VIOLA.load(path)
+    loaded = ImitationAgent.load(path)
     torch.manual_seed(123)
     a1 = [agent.predict(obs, episode_start=i == 0)[0] for i in range(3)]
     torch.manual_seed(123)
@@ -158,7 +158,7 @@ def test_train_main_cli(dataset, tmp_path, capsys):
     argv += ["--exp-name", "cli", "--logger", "none", "--no-progress", "--set", "history=2", "lr=0.001"]
     argv += ["--set", "random_erasing=false"]  # benchmarks/task_table.py's ablation switches
     assert train_main(argv) == 0
-    loaded = VIOLA.load(tmp_path / "cli/model.pt")
+    loaded = ImitationAgent.load(tmp_path / "cli/model.pt")
     assert loaded.policy_config.history == 2 and not loaded.policy_config.random_erasing
     assert loaded.config.lr == 1e-3 and loaded.config.total_steps == 2
     assert "saved" in capsys.readouterr().out
@@ -182,7 +182,7 @@ def test_proprio_norm_standardises_with_training_demo_stats_and_is_saved(dataset
     for z in (zj, zg):  # what the linear projections see: zero mean, unit spread per dimension
         torch.testing.assert_close(z.mean(0), torch.zeros(z.shape[1]), atol=1e-3, rtol=0)
         torch.testing.assert_close(z.std(0, unbiased=False), torch.ones(z.shape[1]), atol=1e-3, rtol=0)
-    loaded = VIOLA.load(agent.save(tmp_path / "model.pt"))
+    loaded = ImitationAgent.load(agent.save(tmp_path / "model.pt"))
     for a, b in zip(norms, [m for m in loaded.policy.modules() if isinstance(m, ProprioNorm)], strict=True):
         torch.testing.assert_close(a.gripper_std, b.gripper_std)
         torch.testing.assert_close(a.joint_mean, b.joint_mean)
@@ -218,12 +218,12 @@ def test_acting_proposes_with_the_weights_the_demos_were_proposed_with(tmp_path,
 
     agent = make_agent(data, tmp_path)
     assert agent.proposal_source == source
-    loaded = VIOLA.load(agent.save(tmp_path / "m.pt"))
+    loaded = ImitationAgent.load(agent.save(tmp_path / "m.pt"))
     assert loaded.proposal_source == source
     payload = torch.load(tmp_path / "m.pt", weights_only=True)
     payload.pop("proposal_source")  # a checkpoint from before the field: the dataset still names the source
     torch.save(payload, tmp_path / "old.pt")
-    assert VIOLA.load(tmp_path / "old.pt").proposal_source == source
+    assert ImitationAgent.load(tmp_path / "old.pt").proposal_source == source
 
     import viola_rl.proposals.rpn as rpn_mod
 
@@ -262,7 +262,7 @@ def test_render_quality_travels_from_dataset_to_checkpoint_to_evaluation(dataset
     _set_env_kwargs(path, task="sorting", render_quality="full")
     agent = make_agent(path, tmp_path)
     assert agent.render_quality == "full"
-    loaded = VIOLA.load(agent.save(tmp_path / "m.pt"))
+    loaded = ImitationAgent.load(agent.save(tmp_path / "m.pt"))
     assert loaded.render_quality == "full"
     env = viola_envs.make_task("sorting", image_size=SIZE, render_quality="fast")
     with pytest.raises(ValueError, match="render_quality='full' frames but the env renders 'fast'"):

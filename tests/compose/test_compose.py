@@ -13,7 +13,7 @@ from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequentia
 from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.modules import GMM, ObjectCentricEncoder, PolicyConfig
 from viola_rl.modules.compose import EncoderEmbedding, add_next_embedding, load_encoder
 from viola_rl.modules.encoder import EMBEDDING_KEY
@@ -88,7 +88,7 @@ def test_composed_actor_gradients_reach_encoder_only_when_unfrozen(frozen: bool)
 def test_load_encoder_gives_the_viola_policys_embedding(tmp_path: Path) -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    agent = VIOLA(None, None, "quick", logger=None, **TINY)
+    agent = ImitationAgent(None, None, "quick", logger=None, **TINY)
     path = agent.save(tmp_path / "viola.pt")
     encoder = load_encoder(path)
     assert encoder is not agent.encoder

@@ -85,12 +85,12 @@ def test_shards_are_disjoint_parts_of_the_global_batch(tmp_path):
 
 
 def test_training_windows_refuse_an_uneven_batch(tmp_path, monkeypatch):
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
 
     data = make_dataset(tmp_path / "syn.hdf5")
     for name, value in (("RANK", "0"), ("WORLD_SIZE", "3"), ("LOCAL_RANK", "0")):
         monkeypatch.setenv(name, value)
-    agent = VIOLA(None, data, "quick", logger=None, log_dir=tmp_path)  # quick: batch 4
+    agent = ImitationAgent(None, data, "quick", logger=None, log_dir=tmp_path)  # quick: batch 4
     with pytest.raises(ValueError, match="batch_size=4 does not split over 3 ranks"):
         agent._training_data()
 
@@ -221,9 +221,9 @@ def test_two_ranks_follow_one_rank_at_the_same_global_batch(dataset, tmp_path):
 
 
 def _initial(dataset: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
 
-    agent = VIOLA(None, dataset, "quick", logger=None, log_dir=tmp_path)
+    agent = ImitationAgent(None, dataset, "quick", logger=None, log_dir=tmp_path)
     state = agent.policy.state_dict()  # the weights (not BatchNorm's running statistics)
     return {k: v for k, v in state.items() if v.is_floating_point() and "running_" not in k}
 

@@ -19,6 +19,7 @@ from viola_rl.agents.online import (
     OnlineFinetuner,
 )
 from viola_rl.agents.online.checkpoint import FORMAT, FORMAT_V1
+from viola_rl.modules.actor_critic import BCPolicy
 
 #: the top-level keys of a format-1 ``online.pt`` (every method; "awr_loss" None unless AWR)
 V1_KEYS = ["awr_loss", "bc_head", "config", "counters", "curve", "dataset", "encoder", "format", "loss",
@@ -77,7 +78,8 @@ def test_each_method_builds_only_its_own_networks(demos):
         assert not any(
             hasattr(ft, name) for name in ("loss", "actor", "selector", "bc_proposal", "target_updater")
         )
-        assert ft.make_policy().mode == "bc" and ft.make_policy().rl_actor is None
+        policy = ft.make_policy()
+        assert isinstance(policy, BCPolicy) and not hasattr(policy, "rl_actor")
     assert set(awr.optimizers) == {"bc", "value"} and set(fbc.optimizers) == {"bc"}
     assert {k.split(".")[0] for k in awr.weights()} == {"bc", "awr"} and {
         k.split(".")[0] for k in fbc.weights()

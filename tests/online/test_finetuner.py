@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from tests.online.tiny import ONLINE, tiny_bc, tiny_viola_bc
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.online import OnlineFinetuner
-from viola_rl.agents.viola import VIOLA
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.policies import find_module
 
@@ -167,7 +167,7 @@ def test_finetuner_proposes_boxes_the_way_the_bc_agent_does():
     from viola_rl.proposals.rpn import pretrained_proposals
 
     torch.manual_seed(0)
-    bc = VIOLA("sorting", None, preset="quick", logger=None, policy="viola", image_size=64, num_proposals=6,
+    bc = ImitationAgent("sorting", None, preset="quick", logger=None, policy="viola", image_size=64, num_proposals=6,
                embed_dim=16, num_layers=1, num_heads=2, head_dim=8, ff_dim=32, mlp_dims=(32,), history=2)  # fmt: skip
     ft = OnlineFinetuner(bc, **ONLINE)
     assert ft.proposal_module is bc.get_proposal_module()
@@ -359,7 +359,7 @@ def test_awr_finetuner_weights_every_episode_and_saves_its_value_critic(demos, t
     every online episode; it acts with the BC policy; the value critic survives save/load."""
     bc = tiny_bc()
     ft = OnlineFinetuner(bc, dataset=demos, method="awr", critic_pretrain_steps=3, **ONLINE)
-    assert set(ft.optimizers) == {"bc", "value"} and ft.make_policy().mode == "bc"
+    assert set(ft.optimizers) == {"bc", "value"} and type(ft.make_policy()).__name__ == "BCPolicy"
     from viola_rl.modules.gmm import GMMHead
 
     assert find_module(ft.awr_loss.actor_network, GMMHead) is bc.head

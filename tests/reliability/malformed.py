@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import viola_envs.initial_states as ist
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.data.hdf5 import DatasetError
 from viola_rl.data.sampler import SequenceDataset
 from viola_rl.data.synthetic import write_synthetic
@@ -139,9 +139,9 @@ REDO = "re-collect the dataset"  # what the readers say about a demo they cannot
 IMAGE0, IMAGE1 = "data/demo_0/obs/agentview_image", "data/demo_1/obs/agentview_image"
 
 
-def agent(path: Path | None, **kw: Any) -> VIOLA:
-    """VIOLA(dataset=path) with the quick preset (K = 4), as a user builds one to train."""
-    return VIOLA(None, path, "quick", logger=None, **kw)
+def agent(path: Path | None, **kw: Any) -> ImitationAgent:
+    """ImitationAgent(dataset=path) with the quick preset (K = 4), as a user builds one to train."""
+    return ImitationAgent(None, path, "quick", logger=None, **kw)
 
 
 def windows(path: Path, keys: list[str] = KEYS) -> SequenceDataset:

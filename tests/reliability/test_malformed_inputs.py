@@ -51,9 +51,9 @@ from tests.reliability.malformed import (
     windows,
 )
 from viola_rl import cli
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.online import OnlineConfig, OnlineFinetuner
 from viola_rl.agents.presets import get_preset
-from viola_rl.agents.viola import VIOLA
 from viola_rl.data.hdf5 import DatasetError, load_demos
 from viola_rl.data.validation import validate
 from viola_rl.modules.compose import load_encoder
@@ -71,7 +71,7 @@ def model_file(tmp_path_factory) -> Path:
 def bc_model_file(tmp_path_factory) -> Path:
     """A VIOLA.save() file of a BC (no object-centric encoder) policy."""
     torch.manual_seed(0)
-    bc = VIOLA("sorting", None, "quick", logger=None, policy="bc", image_size=32)
+    bc = ImitationAgent("sorting", None, "quick", logger=None, policy="bc", image_size=32)
     return bc.save(tmp_path_factory.mktemp("bc") / "bc.pt")
 
 
@@ -82,7 +82,7 @@ CASES = [
          "truncated HDF5 file -> validate() raises DatasetError: truncated or corrupt, re-create it",
          on(truncated, validate), DatasetError, ["cannot open"], "Re-create it"),
     case("hdf5-truncated-VIOLA",
-         "truncated HDF5 file -> VIOLA(dataset=...) raises DatasetError naming the file",
+         "truncated HDF5 file -> ImitationAgent(dataset=...) raises DatasetError naming the file",
          on(truncated, agent), DatasetError, ["truncated or corrupt"], "Re-create it"),
     case("hdf5-not-hdf5-load_demos",
          "a text file named .hdf5 -> load_demos raises DatasetError: cannot open as HDF5",
@@ -199,19 +199,19 @@ CASES = [
     # ---------------------------------------------------------------- model files and checkpoints
     case("model-missing",
          "VIOLA.load of a path that does not exist -> FileNotFoundError: train one",
-         on(lambda t: t / "absent.pt", VIOLA.load), FileNotFoundError, ["does not exist"], "viola-rl train"),
+         on(lambda t: t / "absent.pt", ImitationAgent.load), FileNotFoundError, ["does not exist"], "viola-rl train"),
     case("model-not-torch",
          "VIOLA.load of random bytes -> CheckpointError: refused by weights_only, not a model file",
-         on(file_with("noise.pt", os.urandom(600)), VIOLA.load), CheckpointError,
+         on(file_with("noise.pt", os.urandom(600)), ImitationAgent.load), CheckpointError,
          ["not a viola_rl model file"],
          "VIOLA.save"),
     case("model-newer-format",
          "a model file of format viola_rl.VIOLA/2 -> CheckpointError: upgrade viola_rl",
-         on(torch_file("new.pt", lambda: {"format": "viola_rl.VIOLA/2"}), VIOLA.load), CheckpointError,
+         on(torch_file("new.pt", lambda: {"format": "viola_rl.VIOLA/2"}), ImitationAgent.load), CheckpointError,
          ["'viola_rl.VIOLA/2'", FORMAT], "pip install -U viola_rl"),
     case("model-is-rpn-weights",
          "VIOLA.load of an RPN state dict -> CheckpointError: not a VIOLA.save() file",
-         on(torch_file("rpn.pt", lambda: SimRPN(width=8, channels=16).state_dict()), VIOLA.load),
+         on(torch_file("rpn.pt", lambda: SimRPN(width=8, channels=16).state_dict()), ImitationAgent.load),
          CheckpointError, ["not a VIOLA.save() file", "format None"], "viola-rl train"),
     case("online-newer-format",
          "online.pt of format viola_rl.online/3 -> OnlineFinetuner.load raises CheckpointError: upgrade",
@@ -250,8 +250,8 @@ CASES = [
          "sorting, stacking"),
     # ---------------------------------------------------------------- configuration values
     case("config-unknown-preset",
-         "VIOLA(preset='fast') -> ValueError listing the presets",
-         on(nothing, lambda _: VIOLA(None, None, "fast", logger=None)), ValueError, ["'fast'"], "'quick'"),
+         "ImitationAgent(preset='fast') -> ValueError listing the presets",
+         on(nothing, lambda _: ImitationAgent(None, None, "fast", logger=None)), ValueError, ["'fast'"], "'quick'"),
     case("config-negative-total-steps",
          "get_preset('quick', total_steps=-5) -> ValueError: must be >= 1",
          on(nothing, lambda _: get_preset("quick", total_steps=-5)), ValueError, ["total_steps=-5"], ">= 1"),
@@ -260,10 +260,10 @@ CASES = [
          on(nothing, lambda _: get_preset("cpu", batch_size=-1)), ValueError, ["batch_size=-1"],
          "must be >= 1"),
     case("config-negative-num-demos",
-         "VIOLA(num_demos=-2) -> ValueError: >= 1 or None",
+         "ImitationAgent(num_demos=-2) -> ValueError: >= 1 or None",
          on(nothing, lambda _: agent(None, num_demos=-2)), ValueError, ["num_demos=-2"], ">= 1 or None"),
     case("config-negative-history",
-         "VIOLA(history=-3) -> ValueError: must be a positive int",
+         "ImitationAgent(history=-3) -> ValueError: must be a positive int",
          on(nothing, lambda _: agent(None, history=-3)), ValueError, ["PolicyConfig.history", "-3"],
          "positive int"),
     case("config-negative-workers",
@@ -274,7 +274,7 @@ CASES = [
          "pretrained_proposals(k=500), the RPN keeps 100 per frame -> ValueError (was padded silently)",
          on(nothing, lambda _: pretrained_proposals(64, k=500)), ValueError, ["k=500", "(100)"], "<= 100"),
     case("config-unknown-hyperparameter",
-         "VIOLA(learning_rate=...) -> TypeError listing the valid settings",
+         "ImitationAgent(learning_rate=...) -> TypeError listing the valid settings",
          on(nothing, lambda _: agent(None, learning_rate=1e-3)), TypeError, ["'learning_rate'"],
          "training settings"),
 ]
@@ -315,7 +315,9 @@ def test_model_file_truncated(model_file: Path, tmp_path: Path) -> None:
     """a model file cut to half its size -> VIOLA.load raises CheckpointError: truncated or corrupt."""
     bad = tmp_path / "half.pt"
     bad.write_bytes(model_file.read_bytes()[: model_file.stat().st_size // 2])
-    _message(CheckpointError, lambda: VIOLA.load(bad), "half.pt", "truncated or corrupt", fix="VIOLA.save")
+    _message(
+        CheckpointError, lambda: ImitationAgent.load(bad), "half.pt", "truncated or corrupt", fix="VIOLA.save"
+    )
 
 
 @pytest.mark.parametrize("where", ["VIOLA.load", "OnlineFinetuner.load", "load_encoder"])
@@ -331,7 +333,7 @@ def test_pickled_code_is_refused_and_never_runs(where: str, tmp_path: Path) -> N
     else:
         target = tmp_path / "evil.pt"
         torch.save(payload, target)
-        loader = VIOLA.load if where == "VIOLA.load" else load_encoder
+        loader = ImitationAgent.load if where == "VIOLA.load" else load_encoder
         call, name = (lambda: loader(target)), "model file"
     _message(CheckpointError, call, target.name, f"not a viola_rl {name}", "weights_only=True",
              "pickled Python objects",
@@ -344,10 +346,10 @@ def test_pickled_code_is_refused_and_never_runs(where: str, tmp_path: Path) -> N
 
 def test_weights_of_another_policy_type(model_file: Path, bc_model_file: Path) -> None:
     """a BC policy's weights -> load_weights of a Patch agent raises CheckpointError naming both types."""
-    patch = VIOLA.load(model_file)
+    patch = ImitationAgent.load(model_file)
     _message(CheckpointError, lambda: patch.load_weights(bc_model_file), "bc.pt", "policy='bc'",
              "not 'patch'",
-             fix="VIOLA.load")  # fmt: skip
+             fix="ImitationAgent.load")  # fmt: skip
 
 
 def test_encoder_of_a_policy_without_one(bc_model_file: Path) -> None:
@@ -363,14 +365,14 @@ def test_finetuner_folder_given_to_viola_load(model_file: Path, tmp_path: Path) 
     folder.mkdir()
     shutil.copy(model_file, folder / "bc.pt")
     torch.save({"format": "viola_rl.online/2"}, folder / "online.pt")
-    _message(IsADirectoryError, lambda: VIOLA.load(folder), "ft", "OnlineFinetuner.save() folder",
+    _message(IsADirectoryError, lambda: ImitationAgent.load(folder), "ft", "OnlineFinetuner.save() folder",
              fix="OnlineFinetuner.load(")  # fmt: skip
 
 
 def test_model_file_given_to_finetuner_load(model_file: Path) -> None:
     """a VIOLA model file -> OnlineFinetuner.load raises NotADirectoryError: it takes the save() folder."""
     _message(NotADirectoryError, lambda: OnlineFinetuner.load(model_file), "model.pt", "is a file",
-             fix="VIOLA.load")  # fmt: skip
+             fix="ImitationAgent.load")  # fmt: skip
 
 
 def test_online_checkpoint_corrupt(model_file: Path, tmp_path: Path) -> None:

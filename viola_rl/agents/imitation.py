@@ -1,6 +1,8 @@
-"""The VIOLA agent: a stable-baselines3-style front door to training and acting.
+"""The behavioural-cloning agent every policy family shares: a stable-baselines3-style front door to training
+and acting (``learn``, ``predict``, ``save``, ``load``).
 
-::
+Users build a family's own class (:class:`viola_rl.VIOLA`, :class:`viola_rl.VIOLAPatch`, :class:`viola_rl.BC`,
+:class:`viola_rl.BCRNN`), each an :class:`ImitationAgent` with its policy fixed::
 
     from viola_rl import VIOLA, evaluate_policy
     model = VIOLA("sorting", dataset="data/sorting.hdf5", preset="cpu")
@@ -8,8 +10,9 @@
     model.save("sorting_viola.pt")
     model = VIOLA.load("sorting_viola.pt")
     action, state = model.predict(obs)              # one env, or a batch of envs
+    agent = ImitationAgent.load("any_model.pt")     # whichever family the file holds
 
-Observations for :meth:`VIOLA.predict` are dicts or TensorDicts with the TorchRL env's image and proprio keys,
+Observations for :meth:`ImitationAgent.predict` are dicts or TensorDicts with the TorchRL env's image and proprio keys,
 for one environment or a batch of N (:mod:`viola_rl.agents.observations`). The agent keeps, per environment,
 what the policy remembers between steps (:mod:`viola_rl.agents.acting`); ``episode_start`` (bool per env)
 starts a new history. Weights and configs are saved to one model file (:mod:`viola_rl.agents.model_file`).
@@ -28,7 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from viola_rl.agents.acting import PolicyState, ensure_eval, step_frame, step_rnn, step_window
+from viola_rl.agents.acting import PolicyState, ensure_eval
 from viola_rl.agents.dataset_info import read_dataset_info
 from viola_rl.agents.model_file import (
     read_model_file,
@@ -39,39 +42,34 @@ from viola_rl.agents.model_file import (
 from viola_rl.agents.observations import episode_starts, is_single, prepare_observation
 from viola_rl.agents.presets import TrainConfig, get_preset
 from viola_rl.agents.runtime import make_logger, resolve_device
-from viola_rl.agents.settings import make_policy_config, split_hyperparameters
+from viola_rl.agents.settings import fix_family, make_policy_config, split_hyperparameters
 from viola_rl.agents.trainer import Trainer
 from viola_rl.agents.training import demo_windows, fill_proprio_norms, make_trainer, training_names
 from viola_rl.hardware import saved_policy_config
 from viola_rl.keys import ObsKeys
-from viola_rl.modules import (
-    GMM,
-    BCRNNNet,
-    GMMHead,
-    ImageProprioNet,
-    ObjectCentricEncoder,
-    find_module,
-    make_bc_actor,
-    make_bc_rnn_actor,
-    make_patch_actor,
-    make_viola_actor,
-)
+from viola_rl.modules import GMM, GMMHead, find_module
+from viola_rl.modules.config import PolicyConfig
+from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.proposals.rpn import saved_proposal_source
 
-__all__ = ["VIOLA", "PolicyState"]
+__all__ = ["ImitationAgent", "PolicyState"]
 
 log = logging.getLogger(__name__)
 
-_BUILDERS = {
-    "viola": make_viola_actor,
-    "patch": make_patch_actor,
-    "bc": make_bc_actor,
-    "bc_rnn": make_bc_rnn_actor,
-}
+#: policy family -> its agent class, filled by :meth:`ImitationAgent.__init_subclass__` as the family modules
+#: (``agents/viola.py``, ``agents/baselines.py``) are imported, which ``viola_rl.agents``' ``__init__`` does first
+_FAMILIES: dict[str, type[ImitationAgent]] = {}
 
 
-class VIOLA:
-    """Object-centric imitation policy (or a baseline: ``policy="bc" | "bc_rnn" | "patch"``).
+class ImitationAgent:
+    """A policy trained by behavioural cloning (GMM NLL) from a robomimic-layout dataset.
+
+    The family is the ``policy`` setting (``"viola" | "patch" | "bc" | "bc_rnn"``). Each family is a subclass
+    that fixes it and defines its network (:meth:`build_policy`), the parts acting reads and one acting step
+    (:class:`~viola_rl.agents.viola.VIOLA`, :class:`~viola_rl.agents.viola.VIOLAPatch`,
+    :class:`~viola_rl.agents.baselines.BC`, :class:`~viola_rl.agents.baselines.BCRNN`). Code that handles every
+    family alike (tables, commands) writes ``ImitationAgent(..., policy=name)``, which builds that family's
+    class, and :meth:`load` returns the class of the family a file holds.
 
     Args:
         env_or_task: a task name (``"sorting"``), a ``viola_envs`` TaskEnv or a ``viola_rl.envs.ViolaEnv``;
@@ -101,6 +99,11 @@ class VIOLA:
         obs_keys: ObsKeys | dict | None = None,
         **hyperparameters: Any,
     ) -> None:
+        if self.policy_family is not None:
+            classes = {f: c.__name__ for f, c in _FAMILIES.items()}
+            preset, hyperparameters = fix_family(
+                type(self).__name__, self.policy_family, preset, hyperparameters, classes
+            )
         self.env = None if isinstance(env_or_task, str) else env_or_task
         self.task = env_or_task if isinstance(env_or_task, str) else getattr(env_or_task, "task", None)
         self.dataset = None if dataset is None else Path(dataset)
@@ -118,7 +121,7 @@ class VIOLA:
         )
         self.device = resolve_device(self.config.device)
         torch.manual_seed(self.config.seed)
-        self.policy = _BUILDERS[self.config.policy](self.policy_config).to(self.device)
+        self.policy = self.build_policy(self.policy_config).to(self.device)
         self.proposal_module = proposal_module
         #: where the training demos' proposals came from (``viola-rl propose``'s ``proposal_source``, e.g.
         #: ``"sim_rpn:<weights digest>"``); acting proposes with the same weights (:meth:`get_proposal_module`)
@@ -135,15 +138,45 @@ class VIOLA:
         if self.policy_config.proprio_norm and self.dataset is not None:
             self._set_proprio_stats()
 
-    # ------------------------------------------------------------------ construction helpers
-    def _bind_parts(self) -> None:
-        self.encoder = None
-        if self.config.policy in ("viola", "patch"):
-            self.encoder = find_module(self.policy, ObjectCentricEncoder)
-        self.head = find_module(self.policy, GMMHead)
-        self.rnn = find_module(self.policy, BCRNNNet) if self.config.policy == "bc_rnn" else None
-        self.bc_net = find_module(self.policy, ImageProprioNet) if self.config.policy == "bc" else None
+    #: the policy family a subclass trains (None: this class, which takes ``policy=``)
+    policy_family: str | None = None
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.policy_family is not None:
+            _FAMILIES[cls.policy_family] = cls
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> ImitationAgent:
+        """``ImitationAgent(..., policy=name)`` builds that family's class (its network, parts and acting)."""
+        if cls.policy_family is None:
+            preset = args[2] if len(args) > 2 else kwargs.get("preset", "cpu")
+            family = kwargs.get("policy") or getattr(preset, "policy", None)
+            if family is None:
+                family = get_preset(preset).policy if isinstance(preset, str) else "viola"
+            if family not in _FAMILIES:
+                raise ValueError(f"unknown policy {family!r}; valid: {sorted(_FAMILIES)}")
+            cls = _FAMILIES[family]
+        return super().__new__(cls)
+
+    # ------------------------------------------------------------------ what each family defines
+    #: the parts of the network acting reads (set by :meth:`_bind_parts`; None where a family has none)
+    encoder: ObjectCentricEncoder | None = None
+
+    def build_policy(self, config: PolicyConfig) -> torch.nn.Module:
+        """The family's network (a TorchRL ``ProbabilisticActor`` over a GMM, :mod:`viola_rl.modules.policies`)."""
+        raise NotImplementedError
+
+    def _bind_parts(self) -> None:
+        """Find the modules acting reads in :attr:`policy` (after it is built or loaded)."""
+        self.head = find_module(self.policy, GMMHead)
+
+    def _embed(
+        self, td: TensorDict, st: PolicyState, starts: torch.Tensor
+    ) -> tuple[torch.Tensor, PolicyState]:
+        """One control step: the embedding the GMM head reads (N, D), and the updated acting memory."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ construction helpers
     def _training_names(self) -> list[str]:
         return training_names(self.info, self.config.num_demos)
 
@@ -158,9 +191,7 @@ class VIOLA:
     # ------------------------------------------------------------------ training
     @property
     def window_length(self) -> int:
-        """Steps per training window: T (``history``), or the BC-RNN's ``rnn_horizon`` (its acting chunks)."""
-        if self.config.policy == "bc_rnn":
-            return int(self.policy_config.rnn_horizon)
+        """Steps per training window: T (``history``; BC-RNN: the chunks it acts in)."""
         return int(self.policy_config.history)
 
     def _sequence_data(self, names: Sequence[str]):
@@ -177,7 +208,8 @@ class VIOLA:
 
     def _training_data(self):
         if self.dataset is None:
-            raise ValueError("VIOLA.learn() needs a dataset: VIOLA(task, dataset='path/to/demos.hdf5')")
+            name = type(self).__name__
+            raise ValueError(f"{name}.learn() needs a dataset: {name}(task, dataset='path/to/demos.hdf5')")
         names = self._training_names()
         if self.config.num_demos and len(names) < self.config.num_demos:
             log.warning(
@@ -210,7 +242,7 @@ class VIOLA:
         progress_bar: bool = True,
         *,
         resume: bool | str | os.PathLike = False,
-    ) -> VIOLA:
+    ) -> ImitationAgent:
         """Train by behavioural cloning; the policy ends with the lowest-selection-loss weights.
 
         ``total_steps`` / ``epochs`` override the preset's length (total optimiser steps, counted from the
@@ -302,12 +334,7 @@ class VIOLA:
         if st is None or st.n_envs != n:
             st, starts = PolicyState(), torch.ones(n, dtype=torch.bool, device=self.device)
         ensure_eval(self.policy)
-        if self.rnn is not None:
-            emb, st = step_rnn(self.rnn, self.policy_config.rnn_horizon, td, st, starts)
-        elif self.encoder is not None:
-            emb, st = step_window(self.encoder, self.policy_config.history, td, st, starts)
-        else:  # BC: the current frame only
-            emb, st = step_frame(self.bc_net, td)
+        emb, st = self._embed(td, st, starts)
         dist = GMM(*self.head(emb))
         action = dist.deterministic_sample if deterministic else dist.sample()
         action = action.clamp(-1.0, 1.0).float().cpu().numpy()
@@ -345,17 +372,27 @@ class VIOLA:
     @classmethod
     def load(
         cls, path: str | os.PathLike, env: Any = None, *, device: str | None = None, **kwargs: Any
-    ) -> VIOLA:
+    ) -> ImitationAgent:
         """Rebuild an agent saved with :meth:`save` (``env`` for evaluation; ``device`` overrides).
 
         ``kwargs`` override saved settings, e.g. ``precision="fp32"`` or ``cnn_autocast=False`` to act in fp32
         whatever the hardware. The CNN trunks' precision is not taken from the file unless it was set there
-        on purpose (:func:`saved_policy_config`): by default the machine that loads the policy decides."""
+        on purpose (:func:`saved_policy_config`): by default the machine that loads the policy decides.
+
+        ``ImitationAgent.load`` returns the class of the family the file holds; a family's class
+        (``VIOLA.load``) refuses a file of another family, naming the class that loads it."""
         data = read_model_file(path)
         train = dict(data["train_config"])
         if device is not None:
             train["device"] = device
-        agent = cls(
+        family = train.get("policy", "viola")
+        classes = _FAMILIES
+        if cls.policy_family is not None and family != cls.policy_family:
+            raise ValueError(
+                f"{path} holds a policy={family!r} model, not {cls.policy_family!r}: load it with "
+                f"viola_rl.{classes[family].__name__}.load or viola_rl.ImitationAgent.load"
+            )
+        agent = classes.get(family, cls)(
             env if env is not None else data.get("task"),
             None,
             TrainConfig.from_dict(train),
@@ -374,7 +411,7 @@ class VIOLA:
         ``best.pt``, ``last.pt`` or a :meth:`save` file of the same architecture. Returns the file's
         ``{"step", "loss"}`` (None where it has none), e.g. to save the model of a chosen training step::
 
-            agent = VIOLA.load("model.pt")
+            agent = ImitationAgent.load("model.pt")
             agent.load_weights("runs/sorting_viola/checkpoints/step_002000.pt")
             agent.save("model_step2000.pt")
         """

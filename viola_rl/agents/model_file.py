@@ -104,7 +104,7 @@ def read_policy_weights(
     if policy is not None and kind is not None and kind != policy:
         raise CheckpointError(
             f"{path} holds the weights of a policy={kind!r} agent, not {policy!r}; load it as its own agent "
-            "with VIOLA.load (model files), or into an agent built with the same policy"
+            "with ImitationAgent.load (model files), or into an agent built with the same policy"
         )
     saved = data.get("policy_config") or (data.get("extra") or {}).get("policy_config")
     if saved is not None:

@@ -19,7 +19,7 @@ from viola_rl.agents.presets import TrainConfig
 from viola_rl.hardware import cnn_autocast_for
 from viola_rl.modules import PolicyConfig
 
-__all__ = ["make_policy_config", "split_hyperparameters"]
+__all__ = ["fix_family", "make_policy_config", "split_hyperparameters"]
 
 _DEFAULTS = PolicyConfig()
 
@@ -82,3 +82,23 @@ def make_policy_config(
             f"{k}; run `viola-rl propose` on it or lower num_proposals"
         )
     return PolicyConfig(**kwargs)
+
+
+def fix_family(
+    name: str, family: str, preset: Any, hp: dict[str, Any], classes: Mapping[str, str]
+) -> tuple[Any, dict[str, Any]]:
+    """The preset and keywords of the agent class ``name``, which trains ``family`` only: a ``policy=``
+    naming another family is refused (pointing at its class in ``classes``: family -> class name), and a
+    TrainConfig's ``policy`` field gives way to the class unless it names another family."""
+    asked = hp.get("policy", family)
+    if asked != family:
+        hint = f"viola_rl.{classes[asked]}(...)" if asked in classes else "ImitationAgent(..., policy=...)"
+        raise ValueError(f"{name} trains the {family!r} policy, not policy={asked!r}: use {hint}")
+    if isinstance(preset, TrainConfig):
+        if preset.policy not in (family, "viola"):  # "viola": the field's default
+            raise ValueError(
+                f"{name} trains the {family!r} policy, but the TrainConfig says policy={preset.policy!r}: "
+                "use ImitationAgent(..., config) or that family's class"
+            )
+        preset = preset.replace(policy=family)
+    return preset, {**hp, "policy": family}

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.args import add_common, command_parser
 from viola_rl.distributed_ray import add_ray_argument, check_ray
 from viola_rl.evaluation.parallel import evaluate_parallel
@@ -24,7 +24,7 @@ def load_agent_for_eval(
 ) -> tuple[Any, str]:
     """A saved :class:`~viola_rl.VIOLA` and the task to evaluate it on (``task`` overrides the recorded one);
     ``rpn`` replaces its proposal source by other sim-RPN weights (frames upsampled as the shipped ones)."""
-    agent = VIOLA.load(model, device=device)
+    agent = ImitationAgent.load(model, device=device)
     task = task or agent.task
     if task is None:
         raise SystemExit(f"{model} does not record its task; pass --task")
@@ -57,7 +57,11 @@ def _parser() -> argparse.ArgumentParser:
         "viola-rl eval",
         "Evaluate a saved policy on the fixed initial states in parallel workers (resumable).",
     )
-    p.add_argument("model", metavar="MODEL", help="model file written by VIOLA.save / viola-rl train")
+    p.add_argument(
+        "model",
+        metavar="MODEL",
+        help="model file written by viola-rl train or an agent's save() (VIOLA, VIOLAPatch, BC, BCRNN)",
+    )
     add_common(
         p, "task", task={"default": None, "help": "task to evaluate on (default: the one the model records)"}
     )

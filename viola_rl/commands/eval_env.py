@@ -21,7 +21,11 @@ def _parser() -> argparse.ArgumentParser:
         "Evaluate a saved policy in the robosuite env its dataset's env_args name (parallel, resumable).",
         "viola-rl eval-env runs/lift.pt --seeds 0-49 --workers 2",
     )
-    p.add_argument("model", metavar="MODEL", help="model file written by VIOLA.save / viola-rl train")
+    p.add_argument(
+        "model",
+        metavar="MODEL",
+        help="model file written by viola-rl train or an agent's save() (VIOLA, VIOLAPatch, BC, BCRNN)",
+    )
     scenes = p.add_mutually_exclusive_group()
     scenes.add_argument("--seeds", default=None, help="fixed scene seeds, e.g. 0-49 (default: 0-49)")
     add_common(
@@ -48,10 +52,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     seeds = parse_ints(args.seeds or "0-49")
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
     from viola_rl.evaluation.dataset_env import dataset_scenes, evaluate_in_dataset_env, seed_scenes
 
-    agent = VIOLA.load(args.model, device=args.device)
+    agent = ImitationAgent.load(args.model, device=args.device)
     env_args = json.loads(args.env_args) if args.env_args else agent.env_args
     if not env_args or (env_args.get("env_kwargs") or {}).get("task"):
         raise ValueError(

@@ -6,7 +6,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from viola_rl.agents.viola import VIOLA
+from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.args import add_common, command_parser
 from viola_rl.evaluation import open_loop
 from viola_rl.evaluation.open_loop import open_loop_errors
@@ -16,7 +16,11 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = command_parser("viola-rl open-loop", open_loop.__doc__.splitlines()[0])
-    p.add_argument("model", metavar="MODEL", help="model file written by VIOLA.save / viola-rl train")
+    p.add_argument(
+        "model",
+        metavar="MODEL",
+        help="model file written by viola-rl train or an agent's save() (VIOLA, VIOLAPatch, BC, BCRNN)",
+    )
     add_common(
         p, "dataset", "threads",
         dataset={"required": True, "help": "robomimic-layout HDF5 file of demonstrations with obs/proposals"},
@@ -31,7 +35,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(a.threads)
-    agent = VIOLA.load(a.model)
+    agent = ImitationAgent.load(a.model)
     res = open_loop_errors(agent, a.dataset, split=None if a.split == "all" else a.split,
                            max_demos=a.demos, deterministic=not a.sampled)  # fmt: skip
     for d in res["demos"]:

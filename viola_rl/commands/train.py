@@ -77,7 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.dataset
     ).is_file():  # refused before torch builds anything (one line at the command line)
         raise FileNotFoundError(f"dataset not found: {args.dataset}")
-    from viola_rl.agents.viola import VIOLA  # torch and the model stack: only once the arguments are good
+    # torch and the model stack: only once the arguments are good
+    from viola_rl.agents.imitation import ImitationAgent
     from viola_rl.distributed import env_context
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -102,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     hp["obs_keys"] = obs_keys_from_args(args, args.dataset)
     logger = None if args.logger == "none" else args.logger
     ctx = env_context()
-    model = VIOLA(
+    model = ImitationAgent(
         args.task,
         args.dataset,
         args.preset,

@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 #: PolicyConfig switches of the ablation ladder (MODEL.md), recorded with every result.
 ABLATION_FLAGS = ("temporal_window", "temporal_code", "region_visual", "region_position", "random_erasing")
 METHOD_NAMES = {"viola": "VIOLA", "patch": "VIOLA-Patch", "bc": "BC", "bc_rnn": "BC-RNN"}
-#: policies the trainer applies random erasing to (viola_rl.agents.viola.VIOLA._make_trainer).
+#: policies the trainer applies random erasing to (viola_rl.agents.imitation.ImitationAgent._make_trainer).
 ERASING_POLICIES = ("viola", "patch")
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from viola_rl.modules.actor_critic import (
+    BCPolicy,
     IBRLPolicy,
     IBRLSelector,
     QNet,
     RLActorNet,
+    WindowPolicy,
     make_bc_proposal,
     make_critic,
     make_rl_actor,
@@ -43,6 +45,8 @@ __all__ = [
     "QNet",
     "IBRLSelector",
     "IBRLPolicy",
+    "BCPolicy",
+    "WindowPolicy",
     "BCRNNNet",
     "BCRNNStepper",
     "BoxPositionCode",

@@ -12,8 +12,9 @@ modules are small MLPs on top of the shared encoder:
 - :class:`GMMProposal`: the BC policy's proposal from its GMM head: a sample of the mixture, or the most
   probable component's mean.
 - :class:`IBRLSelector` / :func:`ibrl_select`: argmax over the proposals of ``min`` over the critic heads.
-- :class:`IBRLPolicy`: the acting policy for TorchRL collectors (per-env token history, both proposals,
-  exploration noise, selection by the target critic).
+- :class:`WindowPolicy`: acting for TorchRL collectors over per-env token histories; :class:`BCPolicy` acts
+  with the BC GMM head (AWR, filtered BC), :class:`IBRLPolicy` with both proposals, exploration noise and
+  selection by the target critic.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder, missin
 from viola_rl.modules.gmm import GMM, GMMHead
 
 __all__ = [
+    "BCPolicy",
     "FRAME_TOKENS_KEY",
     "GMMProposal",
     "IBRLPolicy",
@@ -39,6 +41,7 @@ __all__ = [
     "RLActorNet",
     "VNet",
     "ResidualActorNet",
+    "WindowPolicy",
     "clamp_straight_through",
     "critic_heads_like",
     "ibrl_select",
@@ -49,9 +52,9 @@ __all__ = [
     "make_value_net",
 ]
 
-#: the tokens of the newest frame only (N_tok, D), written by :class:`IBRLPolicy` for the replay buffer.
+#: the tokens of the newest frame only (N_tok, D), written by every :class:`WindowPolicy` for the replay buffer.
 FRAME_TOKENS_KEY = ("viola", "frame_tokens")
-ActMode = Literal["ibrl", "bc", "rl"]
+ActMode = Literal["ibrl", "rl"]
 
 
 def clamp_straight_through(
@@ -275,56 +278,22 @@ class IBRLSelector(nn.Module):
         return action, idx, scores
 
 
-class IBRLPolicy(TensorDictModuleBase):
-    """Acting policy for TorchRL collectors (one or more envs, batch ``[]`` or ``[B]``).
+class WindowPolicy(TensorDictModuleBase):
+    """Acting policy for TorchRL collectors (one or more envs, batch ``[]`` or ``[B]``) over the encoder's
+    per-env token windows; a subclass's :meth:`act` maps the embedding to the action.
 
     Per step: the encoder's CNNs run on the new frame only (``encode_frames``), the tokens join a per-env
     queue of the last ``history`` steps (cleared where ``is_init`` is True, from TorchRL's ``InitTracker``),
-    ``aggregate`` gives the embedding, then:
-
-    - ``mode="ibrl"``: proposals a_IL (a sample of the BC GMM with ``il_sample``, else its most probable
-      component's mean) and a_RL (actor mean, plus ``N(0, sigma)`` noise without clipping when ``explore`` is
-      on, then clamped to [-1, 1]); the selector picks one. A residual actor (:class:`ResidualActorNet`)
-      computes a_RL as a correction of this same a_IL. With ``il_samples = N > 1`` a_IL is N draws (with
-      ``il_sample``; the mode is one proposal however many are asked for), and with ``rl_proposal=False``
-      the selector picks among those draws only (EMaQ's policy: the best of N BC samples).
-    - ``mode="bc"``: the BC GMM head's action (sampled, or its deterministic sample if not ``explore``):
-      the acting policy of the filtered-BC baseline.
-    - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
-
-    A VIOLA encoder reads ``proposals`` from the observations (the collector envs carry a
-    :class:`~viola_rl.proposals.transform.ProposalTransform`); without them the policy raises ``KeyError``.
-    Writes ``action``, ``("viola", "embedding")``, ``("viola", "frame_tokens")`` and ``chose_bc`` (bool (1,)).
-    The encoder, BC head and actor are the SAME module objects as the agent's (not copies).
+    and ``aggregate`` gives the embedding. A VIOLA encoder reads ``proposals`` from the observations (the
+    collector envs carry a :class:`~viola_rl.proposals.transform.ProposalTransform`); without them the policy
+    raises ``KeyError``. Writes ``action``, ``("viola", "embedding")``, ``("viola", "frame_tokens")`` and
+    ``chose_bc`` (bool (1,): whether the action is the BC policy's). The modules are the SAME objects as the
+    agent's (not copies).
     """
 
-    def __init__(
-        self,
-        encoder: ObjectCentricEncoder,
-        bc_head: GMMHead,
-        rl_actor: nn.Module,
-        selector: IBRLSelector,
-        *,
-        history: int,
-        sigma: float = 0.1,
-        mode: ActMode = "ibrl",
-        explore: bool = True,
-        il_sample: bool = False,
-        il_samples: int = 1,
-        rl_proposal: bool = True,
-    ) -> None:
+    def __init__(self, encoder: ObjectCentricEncoder, *, history: int) -> None:
         super().__init__()
-        if mode not in ("ibrl", "bc", "rl"):
-            raise ValueError(f"IBRLPolicy mode must be 'ibrl', 'bc' or 'rl', got {mode!r}")
-        if int(il_samples) < 1 or (mode == "rl" and not rl_proposal):
-            raise ValueError(
-                f"IBRLPolicy needs il_samples >= 1 and, in mode 'rl', the RL proposal; got {il_samples!r}, "
-                f"mode={mode!r}, rl_proposal={rl_proposal!r}"
-            )
-        self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
-        self.encoder, self.bc_head, self.rl_actor, self.selector = encoder, bc_head, rl_actor, selector
-        self.history, self.sigma, self.mode, self.explore = history, sigma, mode, explore
-        self.il_sample = il_sample
+        self.encoder, self.history = encoder, history
         self.in_keys = list(encoder.in_keys) + ["is_init"]
         self.out_keys = ["action", EMBEDDING_KEY, FRAME_TOKENS_KEY, "chose_bc"]
         self._window: torch.Tensor | None = None
@@ -343,12 +312,94 @@ class IBRLPolicy(TensorDictModuleBase):
         self._window = torch.cat([self._window[:, 1:] * keep[..., None, None], tokens[:, None]], dim=1)
         self._mask = torch.cat([self._mask[:, 1:] & keep, torch.ones_like(keep)], dim=1)
 
-    @torch.no_grad()
     def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action (B, A), chose_bc (B,)) for embeddings (B, D)."""
-        if self.mode == "bc":
-            action = gmm_action(self.bc_head, embedding, self.explore)
-            return action, torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        name = type(self).__name__
+        unbatched = tensordict.batch_dims == 0
+        td = tensordict.unsqueeze(0) if unbatched else tensordict
+        if td.batch_dims != 1:
+            raise ValueError(f"{name} expects batch [] or [B], got {tuple(td.batch_size)}")
+        if self.encoder.uses_proposals and "proposals" not in td.keys():
+            raise KeyError(missing_proposals(name, td))
+        tokens = self.encoder.encode_frames(td)  # (B, N, D)
+        is_init = td.get("is_init", None)
+        if is_init is None:
+            is_init = torch.zeros(td.shape[0], dtype=torch.bool, device=tokens.device)
+        self._push(tokens, is_init)
+        embedding = self.encoder.aggregate(self._window, self._mask)
+        action, chose_bc = self.act(embedding)
+        out = {
+            "action": action,
+            EMBEDDING_KEY: embedding,
+            FRAME_TOKENS_KEY: tokens,
+            "chose_bc": chose_bc[:, None],
+        }
+        for key, value in out.items():
+            tensordict.set(key, value[0] if unbatched else value)
+        return tensordict
+
+
+class BCPolicy(WindowPolicy):
+    """The BC policy's GMM head acting (sampled while ``explore`` is on, else its most probable component's
+    mean): what AWR and filtered BC collect and act with."""
+
+    def __init__(
+        self, encoder: ObjectCentricEncoder, bc_head: GMMHead, *, history: int, explore: bool = True
+    ):
+        super().__init__(encoder, history=history)
+        self.bc_head, self.explore = bc_head, explore
+
+    @torch.no_grad()
+    def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = gmm_action(self.bc_head, embedding, self.explore)
+        return action, torch.ones(action.shape[0], dtype=torch.bool, device=action.device)
+
+
+class IBRLPolicy(WindowPolicy):
+    """IBRL's acting policy over the shared encoder's windows (:class:`WindowPolicy`):
+
+    - ``mode="ibrl"``: proposals a_IL (a sample of the BC GMM with ``il_sample``, else its most probable
+      component's mean) and a_RL (actor mean, plus ``N(0, sigma)`` noise without clipping when ``explore`` is
+      on, then clamped to [-1, 1]); the selector picks one. A residual actor (:class:`ResidualActorNet`)
+      computes a_RL as a correction of this same a_IL. With ``il_samples = N > 1`` a_IL is N draws (with
+      ``il_sample``; the mode is one proposal however many are asked for), and with ``rl_proposal=False``
+      the selector picks among those draws only (EMaQ's policy: the best of N BC samples).
+    - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
+    """
+
+    def __init__(
+        self,
+        encoder: ObjectCentricEncoder,
+        bc_head: GMMHead,
+        rl_actor: nn.Module,
+        selector: IBRLSelector,
+        *,
+        history: int,
+        sigma: float = 0.1,
+        mode: ActMode = "ibrl",
+        explore: bool = True,
+        il_sample: bool = False,
+        il_samples: int = 1,
+        rl_proposal: bool = True,
+    ) -> None:
+        super().__init__(encoder, history=history)
+        if mode not in ("ibrl", "rl"):
+            raise ValueError(f"IBRLPolicy mode must be 'ibrl' or 'rl' (BC acting: BCPolicy), got {mode!r}")
+        if int(il_samples) < 1 or (mode == "rl" and not rl_proposal):
+            raise ValueError(
+                f"IBRLPolicy needs il_samples >= 1 and, in mode 'rl', the RL proposal; got {il_samples!r}, "
+                f"mode={mode!r}, rl_proposal={rl_proposal!r}"
+            )
+        self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
+        self.bc_head, self.rl_actor, self.selector = bc_head, rl_actor, selector
+        self.sigma, self.mode, self.explore, self.il_sample = sigma, mode, explore, il_sample
+
+    @torch.no_grad()
+    def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         residual = is_residual(self.rl_actor)
         n = self.il_samples if self.il_sample else 1
         a_il = (  # (n, B, A)
@@ -367,31 +418,6 @@ class IBRLPolicy(TensorDictModuleBase):
             return a_rl, torch.zeros(a_rl.shape[0], dtype=torch.bool, device=a_rl.device)
         action, idx, _ = self.selector(embedding, torch.cat([a_il, a_rl[None]]))
         return action, idx < n
-
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        unbatched = tensordict.batch_dims == 0
-        td = tensordict.unsqueeze(0) if unbatched else tensordict
-        if td.batch_dims != 1:
-            raise ValueError(f"IBRLPolicy expects batch [] or [B], got {tuple(td.batch_size)}")
-        if self.encoder.uses_proposals and "proposals" not in td.keys():
-            raise KeyError(missing_proposals("IBRLPolicy", td))
-        tokens = self.encoder.encode_frames(td)  # (B, N, D)
-        is_init = td.get("is_init", None)
-        if is_init is None:
-            is_init = torch.zeros(td.shape[0], dtype=torch.bool, device=tokens.device)
-        self._push(tokens, is_init)
-        embedding = self.encoder.aggregate(self._window, self._mask)
-        action, chose_bc = self.act(embedding)
-        out = {
-            "action": action,
-            EMBEDDING_KEY: embedding,
-            FRAME_TOKENS_KEY: tokens,
-            "chose_bc": chose_bc[:, None],
-        }
-        for key, value in out.items():
-            tensordict.set(key, value[0] if unbatched else value)
-        return tensordict
 
 
 def critic_heads_like(critic: TensorDictModule, n: int = 2) -> list[nn.Module]:

@@ -17,7 +17,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["FORMAT", "CheckpointError", "load_weights_only", "newer_format", "read_model_file"]
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "load_weights_only",
+    "newer_format",
+    "read_model_file",
+    "refuse_newer_format",
+]
 
 #: the ``"format"`` entry of every model file
 FORMAT = "viola_rl.VIOLA/1"
@@ -72,23 +79,29 @@ def newer_format(found: Any, expected: str) -> bool:
     return found_name == name and found_version.isdigit() and int(found_version) > int(version)
 
 
+def refuse_newer_format(found: Any, where: str, *reads: str) -> None:
+    """The one refusal of a file of a later format than this version ``reads`` (the first is the current)."""
+    if newer_format(found, reads[0]):
+        known = " and ".join(repr(r) for r in reads)
+        raise CheckpointError(
+            f"{where} was written by a newer viola_rl (format {found!r}; this version reads {known}); "
+            "upgrade viola_rl (`pip install -U viola_rl`) to load it"
+        )
+
+
 def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
     """The payload of a model file (``weights_only=True``); ``ValueError`` for any other file."""
     path = Path(path)
     if path.is_dir() and (path / "online.pt").exists():
         raise IsADirectoryError(
             f"{path} is an OnlineFinetuner.save() folder, not a model file; load it with "
-            f"OnlineFinetuner.load({str(path)!r}) (its BC agent alone: VIOLA.load of {path / 'bc.pt'})"
+            f"OnlineFinetuner.load({str(path)!r}) (its BC agent alone: ImitationAgent.load of {path / 'bc.pt'})"
         )
     data = load_weights_only(path, "model file", _REMAKE)
     fmt = data.get("format") if isinstance(data, dict) else None
     if fmt == FORMAT:
         return data
-    if newer_format(fmt, FORMAT):
-        raise CheckpointError(
-            f"{path} was written by a newer viola_rl (format {fmt!r}; this version reads {FORMAT!r}); "
-            "upgrade viola_rl (`pip install -U viola_rl`) to load it"
-        )
+    refuse_newer_format(fmt, str(path), FORMAT)
     if isinstance(fmt, str) and fmt.startswith("viola_rl.online/"):
         raise CheckpointError(
             f"{path} is an OnlineFinetuner checkpoint, not a model file; load its folder with "

@@ -33,7 +33,7 @@ from viola_rl.agents.online import checkpoint
 from viola_rl.agents.online.common import _WindowEmbedding, make_collector
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.agents.online.data import OnlineReplay
-from viola_rl.modules.actor_critic import IBRLPolicy
+from viola_rl.modules.actor_critic import BCPolicy, WindowPolicy
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.gmm import GMMHead
 
@@ -118,7 +118,7 @@ class OnlineFinetuner(abc.ABC):
         """Set by :meth:`warm_start` (None until it ran); saved in the checkpoint, so it runs once."""
         self._proposal_module = None
         self._eval_mode(True)  # acting mode between updates: collectors copy the policy in this mode
-        self._eval_policy: IBRLPolicy | None = None
+        self._eval_policy: WindowPolicy | None = None
         self._legacy_weights: dict[str, torch.Tensor] | None = None  # see checkpoint.upgrade
 
     @classmethod
@@ -172,14 +172,10 @@ class OnlineFinetuner(abc.ABC):
         """Put the method's own networks in acting mode (``on``: eval, no dropout) or training mode; the agent
         is in acting mode except inside :meth:`_training_mode` (updates and the warm start)."""
 
-    def make_policy(self, explore: bool = True) -> IBRLPolicy:
+    def make_policy(self, explore: bool = True) -> WindowPolicy:
         """The acting policy (shares every module with this agent): here the BC policy's GMM head, sampled
         while ``explore`` is on, else its most probable component's mean."""
-        # mode "bc" reads neither an RL actor nor a selector, and a BC method builds neither
-        return IBRLPolicy(
-            self.encoder, self.bc_head, None, None, history=self.history, sigma=self.config.sigma, mode="bc",
-            explore=explore, il_sample=self.config.il_proposal == "sample",
-        )  # fmt: skip
+        return BCPolicy(self.encoder, self.bc_head, history=self.history, explore=explore)
 
     # -------------------------------------------------------------- properties
     @property
@@ -314,7 +310,7 @@ class OnlineFinetuner(abc.ABC):
         return metrics
 
     # -------------------------------------------------------------- collection
-    def _make_collector(self, policy: IBRLPolicy, total_frames: int):
+    def _make_collector(self, policy: WindowPolicy, total_frames: int):
         # roll out in envs of the quality the BC policy's demos were rendered in (unknown: the default)
         # a VIOLA policy reads `proposals`: every env proposes them with the BC agent's own module
         cfg, module = self.config, self.proposal_module
@@ -400,7 +396,8 @@ class OnlineFinetuner(abc.ABC):
             self._eval_policy = self.make_policy(explore=False)
         pol = self._eval_policy
         pol.explore = self._explore_when_predicting(deterministic)
-        pol.il_sample = self.config.il_proposal == "sample" and not deterministic
+        if hasattr(pol, "il_sample"):  # IBRL's BC proposal (BC acting samples by ``explore`` alone)
+            pol.il_sample = self.config.il_proposal == "sample" and not deterministic
         td = self.bc.prepare_observation(observation)
         n = td.shape[0]
         starts = torch.ones(n, dtype=torch.bool) if episode_start is None else torch.as_tensor(
@@ -428,7 +425,7 @@ class OnlineFinetuner(abc.ABC):
     def load(cls, path: str | os.PathLike, bc_agent: Any = None, **overrides: Any) -> OnlineFinetuner:
         """Rebuild from :meth:`save` (buffers included); ``learn`` then continues from the saved frame count.
         Checkpoints of the older format 1 load too (see ``checkpoint.upgrade``)."""
-        from viola_rl.agents.viola import VIOLA
+        from viola_rl.agents.imitation import ImitationAgent
 
         path = Path(path)
         state = checkpoint.read(path)
@@ -437,7 +434,7 @@ class OnlineFinetuner(abc.ABC):
                 f"{path} holds a method={state['method']!r} fine-tuner, not {overrides['method']!r}; it loads only "
                 f"as that method: OnlineFinetuner.load(path) without method="
             )
-        bc = bc_agent if bc_agent is not None else VIOLA.load(path / "bc.pt")
+        bc = bc_agent if bc_agent is not None else ImitationAgent.load(path / "bc.pt")
         ft = cls(bc, state["task"], state["dataset"], OnlineConfig(**{**state["config"], **overrides}))
         ft.load_state_dict(state)
         checkpoint.load_buffers(ft, path, int(state["counters"]["demo_capacity"]))

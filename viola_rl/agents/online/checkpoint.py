@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from viola_rl.agents.rng import get_rng_state, set_rng_state
 from viola_rl.atomic import atomic_torch_save, atomic_write_json, remove_stale_temporaries
-from viola_rl.modules.saved import CheckpointError, load_weights_only, newer_format
+from viola_rl.modules.saved import CheckpointError, load_weights_only, refuse_newer_format
 
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
@@ -53,11 +53,7 @@ def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, A
     fmt = state.get("format") if isinstance(state, dict) else None
     if fmt == FORMAT:
         return state
-    if newer_format(fmt, FORMAT):
-        raise CheckpointError(
-            f"{where} was written by a newer viola_rl (format {fmt!r}; this version reads {FORMAT!r} and "
-            f"{FORMAT_V1!r}); upgrade viola_rl (`pip install -U viola_rl`) to load it"
-        )
+    refuse_newer_format(fmt, where, FORMAT, FORMAT_V1)
     if fmt != FORMAT_V1:
         raise CheckpointError(
             f"{where} is not an OnlineFinetuner checkpoint (format {fmt!r}, expected {FORMAT!r} or "
@@ -180,7 +176,7 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     if path.is_file():
         raise NotADirectoryError(
             f"{path} is a file; OnlineFinetuner.load takes the folder OnlineFinetuner.save() wrote (a VIOLA "
-            "model file loads with VIOLA.load)"
+            "model file loads with ImitationAgent.load)"
         )
     file = path / "online.pt"
     fix = "pass the folder OnlineFinetuner.save() wrote (it holds online.pt, bc.pt and buffers/)"

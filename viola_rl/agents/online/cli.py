@@ -130,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def finetune_main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``viola-rl finetune MODEL --dataset demos.hdf5 --frames 20000 [--method filtered_bc]``."""
-    from viola_rl.agents.viola import VIOLA
+    from viola_rl.agents.imitation import ImitationAgent
 
     args = _parser().parse_args(argv)
     names = {f.name for f in dataclasses.fields(OnlineConfig)}
@@ -140,13 +140,13 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
         logging.getLogger(__name__).info("continuing the fine-tuning checkpointed in %s", args.out)
         src = Path(args.out)
     if src.is_dir():
-        bc = VIOLA.load(src / "bc.pt", device=args.device) if args.device else None
+        bc = ImitationAgent.load(src / "bc.pt", device=args.device) if args.device else None
         ft = OnlineFinetuner.load(src, bc_agent=bc, **overrides)
     elif not src.is_file():
         raise FileNotFoundError(f"no model file or fine-tuning folder at {src}")
     else:
         ft = OnlineFinetuner(
-            VIOLA.load(src, device=args.device), args.task, dataset=args.dataset, **overrides
+            ImitationAgent.load(src, device=args.device), args.task, dataset=args.dataset, **overrides
         )
     if src.is_dir() and ft.frames >= args.frames:
         logging.getLogger(__name__).info("%s already holds %d frames; nothing to do", src, ft.frames)
