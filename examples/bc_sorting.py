@@ -1,218 +1,24 @@
 """VIOLA on Sorting, end to end: demos -> proposals -> behavioural cloning -> evaluation on fixed scenes.
 
-    python examples/bc_sorting.py            # CPU budget: <= 60 min on 2 cores from an empty cache
+    python examples/bc_sorting.py            # the cpu preset; evaluation at the task's horizon
     python examples/bc_sorting.py --quick    # the whole pipeline in a few minutes (success rate meaningless)
     python examples/bc_sorting.py --help
 
-Everything goes to ``--out``; re-running reuses what exists (demos, proposals, the trained model and
-the evaluation) and redoes only what is missing. Outputs: ``results.json``, ``learning_curve.png``
-(with the ``plots`` extra, matplotlib), ``rollout.mp4``, ``model.pt``, training logs in ``runs/``.
+Everything goes to ``--out`` (default ``outputs/bc_sorting``); re-running reuses what exists (demos, proposals,
+the trained model and the evaluation) and redoes only what is missing. Outputs: ``results.json``,
+``learning_curve.png`` (with the ``plots`` extra, matplotlib), ``rollout.mp4``, ``model.pt``, training logs
+in ``runs/``. The stages are :mod:`viola_rl.commands.pipeline` (``viola-rl pipeline --task sorting``).
 """
 
 from __future__ import annotations
 
-import logging
-import shutil
 import sys
-import time
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal
 
-import h5py
-import torch
-
-from viola_rl import plots
-from viola_rl.agents.presets import get_preset
-from viola_rl.agents.viola import VIOLA
-from viola_rl.args import help_field, parse_dataclass
-from viola_rl.atomic import atomic_write_json
-from viola_rl.data.collect import collect_demos
-from viola_rl.evaluation.parallel import evaluate_parallel
-from viola_rl.evaluation.results import ResultsFile, model_record
-from viola_rl.proposals.base import ProposalModule
-from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
-from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
-
-#: The demos' proposals come from the shipped v3 RPN, not the current default one (retrained 2026-12-14 with
-#: better K=20 recall on fresh frames): on the same demos, seed and 50 Canonical scenes, VIOLA trained on v3
-#: proposals solved 35, on the current RPN's 13 (McNemar p 3e-5; results/rpn_weights_policy.md).
-POLICY_RPN_WEIGHTS = DEFAULT_WEIGHTS.with_name("sim_rpn_v3.pt")
-
-
-@dataclass
-class Args:
-    out: str = help_field(
-        "outputs/bc_sorting", "folder of demos, model, logs and results (reused on re-runs)"
-    )
-    quick: bool = help_field(
-        False, "smoke run: tiny demos/model/steps/episodes; the success rate is NOT meaningful"
-    )
-    preset: Literal["paper", "cpu", "quick"] = help_field("cpu", "training preset (--quick forces quick)")
-    variant: Literal["canonical", "placement", "distractor", "camera_jitter"] = help_field(
-        "canonical", "task variant to evaluate on"
-    )
-    demos: int | None = help_field(
-        None,
-        "demonstrations to collect (default: the preset's num_demos, else 50; the file's split holds out 10 %%)",
-    )
-    total_steps: int | None = help_field(None, "training steps (default: the preset's)")
-    eval_episodes: int | None = help_field(
-        None, "evaluation episodes on the fixed initial states (default: the preset's, 50 for cpu)"
-    )
-    eval_horizon: int | None = help_field(
-        None,
-        "policy steps per evaluation episode (default: the preset's; the paper preset's: the task horizon)",
-    )
-    deterministic: bool = help_field(
-        False, "act with the most probable mixture mode instead of sampling (the paper sampled)"
-    )
-    expert_noise: float = help_field(
-        0.05,
-        "std of Gaussian noise on the scripted expert's dxyz actions, in action units (wider state coverage)",
-    )
-    workers: int = help_field(2, "worker processes collecting demonstrations and running evaluation episodes")
-    threads: int = help_field(2, "torch threads for proposals, training and evaluation")
-    seed: int = help_field(7, "training seed (the paper's 7)")
-    rpn_weights: str | None = help_field(
-        None, "sim-RPN state dict to propose with (default: the shipped v3 weights, see POLICY_RPN_WEIGHTS)"
-    )
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    """The command line of ``Args`` (each field's help is its ``--help`` text)."""
-    return parse_dataclass(
-        Args, argv, description=__doc__.splitlines()[0], example="python examples/bc_sorting.py --quick"
-    )
-
-
-def learning_curve_png(steps, losses, ckpt_steps, ckpt_losses, path: Path, title: str) -> Path | None:
-    """Training loss against step (smoothed over the raw per-batch loss) with the eval-mode selection loss of
-    each checkpoint as points (:func:`viola_rl.plots.learning_curve`); None without matplotlib."""
-    checkpoints = plots.Series(ckpt_steps, ckpt_losses, label="eval-mode selection loss (checkpoints)")
-    return plots.learning_curve(steps, losses, path, points=checkpoints, title=title, ylabel="loss (NLL)",
-                                label="train NLL")  # fmt: skip
+from viola_rl.commands.pipeline import parse_args, run
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    log = logging.getLogger("bc_sorting")
-    torch.set_num_threads(args.threads)
-    out = Path(args.out) / ("quick" if args.quick else args.preset)
-    out.mkdir(parents=True, exist_ok=True)
-    overrides = {
-        k: v for k, v in {"total_steps": args.total_steps, "eval_horizon": args.eval_horizon}.items() if v
-    }
-    cfg = get_preset("quick" if args.quick else args.preset, task="sorting", seed=args.seed, **overrides)
-    n_demos = args.demos or cfg.num_demos or 50
-    n_eval = args.eval_episodes or cfg.eval_episodes
-    times: dict[str, float] = {}
-
-    # ---- 1. demonstrations (scripted expert; resumable)
-    t0 = time.perf_counter()
-    size = cfg.policy_setting("image_size")
-    data = out / f"sorting_{size}px_{n_demos}demos_noise{args.expert_noise:g}.hdf5"
-    collect_demos("sorting", n_demos, data, workers=args.workers, image_size=size,
-                  noise=args.expert_noise, seed=0)  # fmt: skip
-    times["collect_s"] = time.perf_counter() - t0
-
-    # ---- 2. proposals from the shipped sim-pretrained RPN (skips demos that already have them). A dataset
-    # proposed by an earlier run keeps the weights it was proposed with (older shipped versions stay in the
-    # package), so a model trained on it is evaluated with the boxes it learned from
-    t0 = time.perf_counter()
-    with h5py.File(data, "r") as f:
-        earlier = f["data"].attrs.get("proposal_source")
-    earlier = earlier.decode() if isinstance(earlier, bytes) else earlier
-    earlier_weights = find_sim_rpn_weights(str(earlier)) if earlier is not None else None
-    weights = Path(args.rpn_weights) if args.rpn_weights else (earlier_weights or POLICY_RPN_WEIGHTS)
-    k = cfg.policy_setting("num_proposals")
-    proposer = pretrained_proposals(size, k, path=weights)  # upsamples frames below 128 px
-    propose_dataset(data, proposer, source=sim_rpn_source(weights), k=k, progress=True)
-    times["propose_s"] = time.perf_counter() - t0
-
-    # ---- 3. train VIOLA (or load the model a previous run saved)
-    t0 = time.perf_counter()
-    model_path = out / "model.pt"
-    if model_path.exists():
-        model = VIOLA.load(model_path)
-        log.info("reusing %s", model_path)
-    else:
-        model = VIOLA("sorting", data, cfg, log_dir=out / "runs", exp_name="viola")
-        model.learn(resume=True)  # continues an interrupted run from runs/viola/checkpoints/last.pt
-        model.save(model_path)
-    model.proposal_module = ProposalModule(proposer.configure(k=k))
-    times["train_s"] = time.perf_counter() - t0
-    last = torch.load(out / "runs/viola/checkpoints/last.pt", weights_only=True)
-    curve = last["curve"]
-    curve_png = learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
-                                   out / "learning_curve.png", f"VIOLA Sorting ({'quick' if args.quick else args.preset})")  # fmt: skip
-
-    # ---- 4. evaluate on the fixed Canonical initial states (5 zero-motion steps, then the policy), in
-    # parallel env workers with batched inference; every finished episode is appended to a JSONL file, so an
-    # interrupted evaluation resumes where it stopped
-    t0 = time.perf_counter()
-    mode = "det" if args.deterministic else "sampled"
-    results_path = out / f"eval_{args.variant}_h{cfg.eval_horizon}_{mode}.jsonl"
-    if (
-        results_path.exists()
-        and ResultsFile(results_path).header.get("model_sha256")
-        != model_record(model, model_path)["model_sha256"]
-    ):
-        log.info("%s belongs to an older model; starting it over", results_path)
-        results_path.replace(results_path.with_suffix(".stale.jsonl"))
-    summary_eval = evaluate_parallel(
-        model, "sorting", [args.variant], runs=[0], episodes=n_eval, results_path=results_path,
-        num_workers=args.workers, horizon=cfg.eval_horizon, deterministic=args.deterministic, seed=args.seed,
-        model_path=model_path, video_dir=out / "videos", video_episodes=[0], progress_bar=True,
-    )  # fmt: skip
-    variant_summary = summary_eval["variants"][args.variant]
-    episodes = [r for r in ResultsFile(results_path).episodes if r["variant"] == args.variant]
-    result = {
-        "success_rate": variant_summary["success_mean"],
-        "n_episodes": len(episodes),
-        "mean_episode_length": variant_summary["mean_length"],
-        "successes": [bool(r["success"]) for r in episodes],
-    }
-    video = out / "videos" / f"sorting_{args.variant}_run0_ep0.mp4"
-    if video.exists():
-        shutil.copyfile(video, out / "rollout.mp4")
-    times["eval_s"] = time.perf_counter() - t0
-    timing = summary_eval["timing"].get(args.variant)
-    eval_steps_per_s = None if timing is None else timing["steps_per_s"]
-
-    # ---- 5. report
-    summary = {
-        "task": "sorting",
-        "variant": args.variant,
-        "quick": args.quick,
-        "note": "quick smoke run: the success rate is not meaningful" if args.quick else "",
-        "success_rate": result["success_rate"],
-        "n_episodes": result["n_episodes"],
-        "mean_episode_length": result["mean_episode_length"],
-        "eval_horizon": cfg.eval_horizon,
-        "best_selection_loss": float(last["best_loss"]),
-        "best_step": int(last["best_step"]),
-        "train_config": cfg.to_dict(),
-        "n_demos": n_demos,
-        "model_path": str(model_path),
-        "dataset": str(data),
-        "times_s": times,
-        "torch_threads": args.threads,
-        "eval_env_steps_per_s": eval_steps_per_s,
-        "eval_results": str(results_path),
-    }
-    atomic_write_json(out / "results.json", summary)  # examples/online_finetune.py reads it
-    tag = " (quick smoke run: not meaningful)" if args.quick else ""
-    print(
-        f"Sorting/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes{tag}"
-    )
-    print(
-        f"results: {out / 'results.json'}  curve: {curve_png or f'not drawn ({plots.INSTALL_HINT})'}  "
-        f"video: {out / 'rollout.mp4'}"
-    )
-    print("stage times (s): " + ", ".join(f"{k}={v:.0f}" for k, v in times.items()))
-    return 0
+    return run(parse_args(argv, task="sorting", example="python examples/bc_sorting.py --quick"))
 
 
 if __name__ == "__main__":

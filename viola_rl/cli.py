@@ -112,6 +112,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "draw the top-3 attended regions of a rollout",
         "viola-rl attention runs/viola.pt --episode 3 --out runs/attention",
     ),
+    "pipeline": (
+        "viola_rl.commands.pipeline",
+        "main",
+        "one task end to end: collect, propose, train VIOLA, evaluate (resumable; examples/bc_<task>.py)",
+        "viola-rl pipeline --task kitchen --quick --workers 2",
+    ),
     "finetune": (
         "viola_rl.agents.online",
         "finetune_main",
