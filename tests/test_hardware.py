@@ -152,6 +152,17 @@ def test_machine_info_records_the_machine(monkeypatch, has_bf16):
     assert forced["autocast_dtype"] is None and forced["bf16_autocast"] is False
 
 
+def test_machine_line_names_the_cpu_its_flags_and_the_precision():
+    info = {**hardware.machine_info(), "cpu": "Test CPU", "cpu_count": 4, "cpu_has_bf16": True}
+    info["cpu_flags"] = {name: name in ("avx2", "amx_bf16") for name in hardware.RELEVANT_CPU_FLAGS}
+    line = hardware.machine_line(info)
+    assert line.startswith("CPU: Test CPU (4 cores; avx2 amx_bf16; flags sha256 ")
+    assert info["cpu_flags_sha256"] in line and "bf16 kernels: yes" in line and "precision auto" in line
+    assert "avx512f" not in line and "GPU" not in line
+    old = hardware.machine_line({"cpu": "Old CPU"})  # a record from before some keys existed
+    assert old.startswith("CPU: Old CPU (? cores; ?;") and "precision ?" in old
+
+
 def test_precision_maps_to_cnn_autocast():
     assert PolicyConfig().cnn_autocast is None  # the hardware decides
     assert [cnn_autocast_for(p) for p in ("auto", "fp32", "bf16", "fp16")] == [None, False, True, False]

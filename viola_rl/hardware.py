@@ -6,7 +6,8 @@ products natively; without them (AVX2-only CPUs, older AVX-512 Xeons) bf16 is em
 autocast makes the CNN trunks slower than plain fp32 channels-last. So precision is chosen at run time from
 the device a module runs on (:func:`autocast_dtype`), never frozen into a preset or a checkpoint.
 
-:func:`machine_info` describes the machine for results files (every benchmark and report records it).
+:func:`machine_info` describes the machine for results files (every benchmark and report records it under
+the key ``"machine"``); :func:`machine_line` names it in the Markdown beside them.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import platform
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,7 @@ __all__ = [
     "autocast_dtype",
     "step_autocast_dtype",
     "machine_info",
+    "machine_line",
     "PRECISIONS",
     "RELEVANT_CPU_FLAGS",
 ]
@@ -220,6 +223,27 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "auto") ->
         "load_average": _load_average(),
         "git_commit": _git_commit(),
     }
+
+
+def machine_line(info: Mapping[str, Any]) -> str:
+    """The machine of a :func:`machine_info` record as one Markdown sentence fragment, for results tables.
+
+    ``CPU: <model> (<cores> cores; <relevant flags present>; flags sha256 <digest>; bf16 kernels: yes|no)``,
+    the GPU where there was one, the device and precision with the autocast dtype they gave, and torch. A key
+    that a record from an older run lacks reads ``?``; commit and load average are left to the caller."""
+    flags = info.get("cpu_flags")
+    present = " ".join(n for n in RELEVANT_CPU_FLAGS if flags.get(n)) if isinstance(flags, Mapping) else "?"
+    bf16 = {True: "yes", False: "no"}.get(info.get("cpu_has_bf16"), "?")
+    cpu = (
+        f"CPU: {info.get('cpu', '?')} ({info.get('cpu_count', '?')} cores; {present or 'no AVX2, AVX-512 or AMX'}; "
+        f"flags sha256 {info.get('cpu_flags_sha256') or '?'}; bf16 kernels: {bf16})"
+    )
+    gpu = f"; GPU: {info['cuda_device']}" if info.get("cuda_device") else ""
+    autocast = info.get("autocast_dtype") or ("fp32" if "autocast_dtype" in info else "?")
+    return (
+        f"{cpu}{gpu}; device {info.get('device', '?')}, precision {info.get('precision', '?')} "
+        f"(autocast: {autocast}); torch {info.get('torch', '?')}"
+    )
 
 
 #: ``PolicyConfig.cnn_autocast`` for each ``TrainConfig.precision``. "auto" leaves it to the hardware at run time
