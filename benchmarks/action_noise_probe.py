@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -86,7 +87,8 @@ def main() -> None:
         rows.append({"sigma": sigma, "successes": int(sum(got.values())), "episodes": len(got),
                      "source": str(path), "timing": summary.get("timing")})  # fmt: skip
     result = {"model": args.model, "task": "sorting", "variant": "canonical", "horizon": args.horizon,
-              "scenes": f"run 0, scenes 0..{args.episodes - 1}", "sampled": True, "rows": rows}  # fmt: skip
+              "scenes": f"run 0, scenes 0..{args.episodes - 1}", "sampled": True, "rows": rows,
+              "machine": machine_info(agent.device, agent.config.precision)}  # fmt: skip
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     lines = [
         "# BC policy with exploration noise on its actions (Sorting Canonical)",
@@ -103,6 +105,8 @@ def main() -> None:
         "",
         f"Command: `python benchmarks/action_noise_probe.py --sigma {' '.join(f'{s:g}' for s in args.sigma)} "
         f"--episodes {args.episodes}`",
+        "",
+        f"{machine_line(result['machine'])}; commit `{result['machine']['git_commit']}`.",
     ]
     for suffix, text in ((".json", json.dumps(result, indent=2)), (".md", "\n".join(lines) + "\n")):
         atomic_write_text(args.results + suffix, text)

@@ -2,23 +2,24 @@
 
     python benchmarks/collect_demos.py --task sorting --demos 100 --image-size 128 --workers 2
 
-Writes results/collect_<task>.json and .md. The dataset goes to outputs/ (git-ignored); a re-run resumes it,
-so delete it first for a timing from scratch (the script refuses to time a resumed run).
+Writes results/collect_<task>.json and .md (atomically, with the machine). The dataset goes to outputs/
+(git-ignored); a re-run resumes it, so delete it first for a timing from scratch (the script refuses to time a
+resumed run).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
+from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.data.collect import collect_demos
 from viola_rl.data.validation import validate
+from viola_rl.hardware import machine_info, machine_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,12 +45,11 @@ def main(argv: list[str] | None = None) -> int:
         "task": args.task, "demos": args.demos, "image_size": args.image_size, "workers": args.workers,
         "noise": args.noise, "wall_s": round(wall, 1), "stats": dataclasses.asdict(stats),
         "expert_success_rate": stats.successes / max(stats.attempts, 1), "validation_problems": problems,
-        "file_mb": round(data.stat().st_size / 2**20, 1), "machine": f"{platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs", "load_average_end": os.getloadavg(),
+        "file_mb": round(data.stat().st_size / 2**20, 1), "machine": machine_info(),
+        "load_average_end": os.getloadavg(),
     }  # fmt: skip
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"collect_{args.task}.json").write_text(json.dumps(result, indent=2))
+    atomic_write_json(out / f"collect_{args.task}.json", result, indent=2)
     md = (
         f"# Demonstration collection: {args.task}\n\n"
         f"{args.demos} demos at {args.image_size} px, {args.workers} workers, expert noise {args.noise}.\n\n"
@@ -57,9 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         f"| {wall / 60:.1f} min | {stats.attempts} | {stats.successes} | {stats.failures} | "
         f"{result['expert_success_rate']:.1%} | {stats.steps} | {result['file_mb']} MB |\n\n"
         f"Validation problems: {problems or 'none'}. Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
+        f"{machine_line(result['machine'])}; commit `{result['machine']['git_commit']}`.\n\n"
         f"Command: `{result['command']}`\n"
     )
-    (out / f"collect_{args.task}.md").write_text(md)
+    atomic_write_text(out / f"collect_{args.task}.md", md)
     print(md)
     return 0
 

@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 import viola_envs  # noqa: E402
 from viola_envs.fast_osc import fast_osc_enabled  # noqa: E402
 from viola_rl.atomic import atomic_write_text  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 logger = logging.getLogger("controller_speed")
 
@@ -51,25 +52,6 @@ class _Timed:
         t0 = time.perf_counter()
         self.inner(action, policy_step)
         self.seconds += time.perf_counter() - t0
-
-
-def _cpuinfo() -> dict[str, str]:
-    """Model name and flags of the first processor in /proc/cpuinfo."""
-    out = {"model_name": "unknown", "flags": ""}
-    try:
-        text = Path("/proc/cpuinfo").read_text(errors="replace")
-    except OSError:
-        return out
-    for line in text.splitlines():
-        if not line.strip():
-            break
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name":
-            out["model_name"] = value.strip()
-        elif key in ("flags", "Features"):
-            out["flags"] = value.strip()
-    return out
 
 
 def _git(*args: str) -> str | None:
@@ -170,12 +152,12 @@ def _markdown(report: dict[str, Any]) -> str:
         "Controller share: time in the env's `_pre_action` (robot control and part controllers, run at every "
         "physics substep) over the step time.",
         "",
-        f"Machine: {m['cpu_model_name']} ({m['cpu_count']} cores); load average at the end "
+        f"{machine_line(m)}; load average at the end "
         f"{', '.join(f'{x:.2f}' for x in m['load_average'] or [])}; robosuite {m['robosuite']}, "
-        f"mujoco {m['mujoco']}, numpy {m['numpy']}. Git commit `{m['git_commit']}`"
+        f"mujoco {m['mujoco']}, numpy {m['numpy']}, numba {m['numba']}. Git commit `{m['git_commit']}`"
         f"{' (uncommitted changes present)' if m['git_dirty'] else ''}.",
         "",
-        f"CPU flags: `{m['cpu_flags']}`",
+        f"CPU flags: `{m['cpu_flags_all']}`",
         "",
     ]
     if report.get("caveat"):
@@ -211,15 +193,10 @@ def main(argv: list[str] | None = None) -> int:
             100 * r["fast"]["controller_share"],
             r["states_identical_at_end"],
         )
-    cpu = _cpuinfo()
+    # the physics runs no torch: the precision recorded is only what "auto" would pick here
     machine = {
-        "cpu_model_name": cpu["model_name"],
-        "cpu_flags": cpu["flags"],
-        "cpu_count": os.cpu_count(),
-        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
-        "python": sys.version.split()[0],
-        **{k: _version(k) for k in ("robosuite", "mujoco", "numpy", "numba")},
-        "git_commit": _git("rev-parse", "HEAD"),
+        **machine_info(),
+        "numba": _version("numba"),  # robosuite's OSC math is numba-compiled where numba is installed
         "git_dirty": bool(_git("status", "--porcelain")),
     }
     report = {

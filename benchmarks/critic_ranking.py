@@ -13,7 +13,7 @@ selector (min over the target critic's heads), and reports:
 - how far the critic's choice lies from the demonstrator's action, against a draw taken at random;
 - the share of states where the RL proposal outscores every draw, and its mean |a| per dimension.
 
-Writes ``<out>.json`` and ``<out>.md``. Runs in seconds on the CPU (no simulator).
+Writes ``<out>.json`` (the reports and the machine) and ``<out>.md``. Runs in seconds on the CPU (no simulator).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 
 
 def rank_report(folder: str, states: int, draws: int, seed: int) -> dict:
@@ -69,7 +70,7 @@ def rank_report(folder: str, states: int, draws: int, seed: int) -> dict:
     return report
 
 
-def markdown(reports: list[dict]) -> str:
+def markdown(reports: list[dict], machine: dict) -> str:
     rows = [
         "# Critic ranking at one state (demo states, stored embeddings)",
         "",
@@ -89,6 +90,7 @@ def markdown(reports: list[dict]) -> str:
             f"| {'-' if rl is None else f'{100 * rl:.0f}%'} |"
         )
     rows += ["", f"{reports[0]['states']} states, {reports[0]['draws']} draws per state.", ""]
+    rows += [f"{machine_line(machine)}; commit `{machine['git_commit']}`.", ""]
     return "\n".join(rows)
 
 
@@ -105,10 +107,15 @@ def main() -> None:
         raise SystemExit(f"need --states >= 2 and --draws >= 2, got {args.states}, {args.draws}")
     torch.set_num_threads(args.threads)
     reports = [rank_report(f, args.states, args.draws, args.seed) for f in args.runs]
+    machine = machine_info()
     out = Path(args.out)
-    for suffix, text in ((".json", json.dumps(reports, indent=2)), (".md", markdown(reports))):
+    md = markdown(reports, machine)
+    for suffix, text in (
+        (".json", json.dumps({"reports": reports, "machine": machine}, indent=2)),
+        (".md", md),
+    ):
         atomic_write_text(out.with_suffix(suffix), text)
-    print(markdown(reports))
+    print(md)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ For every (task, variant) cell and every seed: ``viola_envs.make_task(task, vari
 ``env.reset(seed=seed)``, ``viola_envs.experts.make_expert(env, noise=noise, seed=seed)``, then expert actions
 until the episode ends (success, horizon, or simulation failure). An episode whose expert has finished (or
 given up) without success is stopped ``--patience`` steps later and counted as a failure (it cannot succeed
-any more). Runs in one process, no torch. Writes ``results/expert_success.json`` and ``.md`` (atomically);
+any more). Runs in one process, no network. Writes ``results/expert_success.json`` and ``.md`` (atomically);
 the JSON keeps every episode (seed, success, length, and for the kitchen the phase it stopped in).
 """
 
@@ -16,7 +16,6 @@ import argparse
 import json
 import logging
 import os
-import platform
 import shlex
 import sys
 import time
@@ -29,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 
 logger = logging.getLogger("expert_success")
 
@@ -124,6 +124,7 @@ def _merge(old: list[dict[str, Any]], cells: list[dict[str, Any]]) -> list[dict[
 
 
 def _markdown(report: dict[str, Any]) -> str:
+    m = report["machine"]
     lines = [
         "# Scripted expert success",
         "",
@@ -154,7 +155,7 @@ def _markdown(report: dict[str, Any]) -> str:
         "",
         *[f"- `{cmd}`" for cmd in commands],
         "",
-        f"Machine: {report['machine']}. Wall time per cell (s): "
+        f"{machine_line(m)}; robosuite {m['robosuite']}, mujoco {m['mujoco']}. Wall time per cell (s): "
         + ", ".join(f"{c['task']}/{c['variant']} {c['seconds']:.0f}" for c in report["cells"])
         + ".",
         "",
@@ -182,13 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("robosuite", "robosuite_logs", "OpenGL"):
         logging.getLogger(name).setLevel(logging.WARNING)
     seeds = parse_seeds(args.seeds)
-    import mujoco
-    import robosuite
-
-    machine = (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"robosuite {robosuite.__version__}, mujoco {mujoco.__version__}"
-    )
+    machine = machine_info()
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])])
     json_path = args.out.with_suffix(".json")
     old = [] if args.fresh or not json_path.exists() else json.loads(json_path.read_text()).get("cells", [])

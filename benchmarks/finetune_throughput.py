@@ -15,15 +15,13 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import platform
 import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
-
-from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 
 def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -> dict:
@@ -31,7 +29,8 @@ def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -
     from viola_rl.agents.viola import VIOLA
 
     t0 = time.perf_counter()
-    agent = OnlineFinetuner(VIOLA.load(checkpoint), "sorting", dataset, method=method, horizon=horizon)
+    bc = VIOLA.load(checkpoint)
+    agent = OnlineFinetuner(bc, "sorting", dataset, method=method, horizon=horizon)
     agent.load_demos()
     setup_s = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -49,6 +48,8 @@ def run(checkpoint: str, dataset: str, method: str, frames: int, horizon: int) -
         "workers": agent.config.num_workers,
         "utd": agent.config.utd,
         "batch_size": agent.config.batch_size,
+        "device": str(bc.device),
+        "precision": bc.config.precision,
     }
 
 
@@ -67,7 +68,7 @@ def main() -> None:
     res = {
         "command": "python benchmarks/finetune_throughput.py "
         + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("out", "note")),
-        "machine": f"{platform.machine()} {os.cpu_count()} cores, torch {torch.__version__}, no GPU",
+        "machine": machine_info(cases[0]["device"], cases[0]["precision"]),
         "cases": cases,
     }
     out = Path(a.out)
@@ -80,7 +81,7 @@ def main() -> None:
     atomic_write_text(
         out.with_suffix(".md"),
         f"# Online fine-tuning throughput (Sorting Canonical, from the cpu-preset BC checkpoint)\n\n"
-        f"`{res['command']}` on {res['machine']}.\n\n"
+        f"`{res['command']}`. {machine_line(res['machine'])}; commit `{res['machine']['git_commit']}`.\n\n"
         f"| method | env frames | learn s | env frames/s | updates | updates/s | episodes ended |\n"
         f"|---|---|---|---|---|---|---|\n{rows}\n\n"
         f"Collection runs in {cases[0]['workers']} worker processes (TorchRL MultiSyncCollector) while the main "

@@ -8,7 +8,7 @@ runs is labelled with the run's non-default IBRL settings. A folder without ``re
 evaluation was cut short) is read from what it left: each method's checkpoint (``<method>/online.pt`` and its
 ``config.json``), the per-episode evaluation files and ``stage_times.json``; its row says how many of the
 evaluation episodes are done. Writes ``<out>.json`` (every run's results, curves
-included), ``<out>.md`` (before/after per method, env steps, speeds, stage times) and copies the first run's
+included, and the machine the report was made on), ``<out>.md`` (before/after per method, env steps, speeds, stage times) and copies the first run's
 ``success_vs_steps.png`` to ``<out>.png``.
 """
 
@@ -20,6 +20,7 @@ import shutil
 from pathlib import Path
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 
 
 def _deterministic(args: dict) -> bool:
@@ -207,12 +208,16 @@ def main() -> None:
         lines.append(f"- `{folder}`: " + ", ".join(f"{k} {t:.0f}" for k, t in timed.items()))
     cmds = [_command(folder, r) for folder, r in runs.items()]
     lines += ["", "Commands:", "", *[f"    {c}" for c in cmds]]
+    # the example's results.json does not say where a run ran: this is the machine that collects them
+    machine = machine_info()
+    lines += ["", f"Report made at commit `{machine['git_commit']}`; {machine_line(machine)}."]
     if args.note:
         lines += ["", args.note]
     out = Path(args.out)
     atomic_write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
     atomic_write_text(
-        out.with_suffix(".json"), json.dumps({"table": table, "runs": runs, "commands": cmds}, indent=1)
+        out.with_suffix(".json"),
+        json.dumps({"table": table, "runs": runs, "commands": cmds, "machine": machine}, indent=1),
     )
     png = Path(args.runs[0]) / "success_vs_steps.png"
     if png.exists():

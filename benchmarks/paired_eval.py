@@ -10,7 +10,8 @@ file has are compared (within ``--scenes``, ``start:stop`` of the episode index,
 pair of methods is scored on the same initial states. Per method: successes, rate, its binomial standard error and a 95 % Wilson interval.
 Per pair: the scenes that only one of them solved, and the exact two-sided McNemar p-value (a binomial test
 of those discordant scenes at 1/2), which is the test that uses the pairing; the gain over ``--baseline``.
-The statistics are ``viola_rl.evaluation.stats``. Writes ``<out>.json`` and ``<out>.md``.
+The statistics are ``viola_rl.evaluation.stats``. Writes ``<out>.json`` and ``<out>.md`` (with the machine
+and commit the report was made with; the episodes themselves ran where their files say).
 
 ``--split`` says what the comparison is for (``docs/evaluation.md``): ``val`` (run 0) when it informs a choice,
 ``test`` (runs 1, 2) when it reports; an episode of the other split stops it.
@@ -24,6 +25,7 @@ from pathlib import Path
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.splits import SPLITS, split_of
 from viola_rl.evaluation.stats import format_p, paired_comparison, read_successes
+from viola_rl.hardware import machine_info, machine_line
 
 
 def markdown(report: dict, title: str, note: str) -> str:
@@ -51,6 +53,8 @@ def markdown(report: dict, title: str, note: str) -> str:
     for p in report["pairs"]:
         rows.append(f"| {p['a']} vs {p['b']} | {p['only_a']} | {p['only_b']} | {format_p(p['mcnemar_p'])} |")
     rows += ["", "Files:", ""] + [f"- {k}: `{v}`" for k, v in report["files"].items()]
+    m = report["machine"]
+    rows += ["", f"Report made at commit `{m['git_commit']}`; {machine_line(m)}."]
     if note:
         rows += ["", note]
     return "\n".join(rows) + "\n"
@@ -98,6 +102,7 @@ def main() -> None:
     report.update(
         files=files, split=a.split,
         selection=f"split {a.split}, variant {a.variant}, episode numbers {start}..{stop - 1}",
+        machine=machine_info(),
     )  # fmt: skip
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), report)

@@ -36,6 +36,7 @@ import torch
 from torchvision.ops import box_iou
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -219,6 +220,8 @@ def markdown(report: dict) -> str:
     for n in names:
         d = report["datasets"][n]
         out.append(f"- {n}: `{d['path']}` (proposal_source {d['proposal_source']}, K = {d['k']})")
+    m = report["machine"]
+    out += ["", f"{machine_line(m)}; commit `{m['git_commit']}`."]
     if report.get("note"):
         out += ["", report["note"]]
     return "\n".join(out) + "\n"
@@ -250,6 +253,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     report = measure(datasets, demos)
     report["note"] = a.note
+    report["machine"] = machine_info()  # where the scoring ran (the proposals were made with the datasets)
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), report)
     atomic_write_text(out.with_suffix(".md"), markdown(report))

@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import torch
 
 from viola_rl.atomic import atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 from viola_rl.proposals import load_pretrained_rpn
 
 
@@ -63,18 +63,16 @@ def main() -> None:
     meta = dict(
         image_size=args.size,
         k=20,
-        torch=torch.__version__,
-        cpu=platform.processor() or platform.machine(),
-        cpu_count=os.cpu_count(),
         load_avg_1min=os.getloadavg()[0],
         command="python benchmarks/proposal_latency.py",
     )
+    machine = machine_info("cpu", "fp32")  # the proposal call runs in fp32, no autocast
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     md = [
         "# Proposal latency (sim RPN, K = 20, whole call incl. filtering)",
         "",
-        f"{meta['cpu_count']} CPUs, 1-min load average at the end {meta['load_avg_1min']:.1f} (shared machine).",
+        f"{machine_line(machine)}; commit `{machine['git_commit']}`. 1-min load average at the end "
+        f"{meta['load_avg_1min']:.1f} (shared machine).",
         "",
         f"| torch threads | batch 1 median ms | p10 | p90 | batched frames/s (batch {args.batch}) |",
         "|---|---|---|---|---|",
@@ -85,7 +83,7 @@ def main() -> None:
         for r in rows
     ]
     for name, text in (
-        ("proposal_latency.json", json.dumps(dict(meta=meta, rows=rows), indent=2)),
+        ("proposal_latency.json", json.dumps(dict(meta=meta, rows=rows, machine=machine), indent=2)),
         ("proposal_latency.md", "\n".join(md) + "\n"),
     ):
         atomic_write_text(out / name, text)

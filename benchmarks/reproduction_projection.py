@@ -29,15 +29,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 TASKS, METHODS, VARIANTS = 3, 4, 4
 ABLATIONS, ABLATION_VARIANTS = 5, 2
@@ -49,8 +50,9 @@ def _json(name: str) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def measured_rates() -> dict[str, float | str]:
-    """Per-machine rates from the committed results files (each with where it came from)."""
+def measured_rates() -> dict[str, Any]:
+    """Per-machine rates from the committed results files (each with where it came from, and the machine of
+    the training rates: ``machine`` of results/distributed_train.json)."""
     viola = _json("eval_throughput.json").get("cases", {}).get("viola")
     if viola is None:
         raise SystemExit(
@@ -71,7 +73,7 @@ def measured_rates() -> dict[str, float | str]:
     ray2 = dist.get("ray_2", {})
     overhead = float(ray2["overhead_ms_per_episode"]) / float(ray2["actor_ms_per_episode"]) if ray2 else 0.0
     return {
-        "cpu": str(_json("distributed_train.json").get("machine", {}).get("cpu", "unknown")),
+        "machine": _json("distributed_train.json").get("machine", {}),
         "t_step": alone,
         "t_step_source": "results/distributed_train.md: cpu preset, 1 rank x all threads, median s/step",
         "ddp_efficiency": efficiency,
@@ -118,19 +120,19 @@ def project(args: argparse.Namespace, rates: dict) -> dict:
     )
 
 
-def markdown(out: dict, commit: str) -> str:
+def markdown(out: dict) -> str:
     w, r = out["workload"], out["rates"]
     lines = [
         "# Projected time of the full three-task reproduction on N machines",
         "",
-        f"`python benchmarks/reproduction_projection.py --steps {w['steps_per_run']}` (commit `{commit}`).",
+        f"`python benchmarks/reproduction_projection.py --steps {w['steps_per_run']}` (commit `{out['commit']}`).",
         "",
         f"Workload: {w['training_runs']} training runs of {w['steps_per_run']} steps (3 tasks x 4 methods x "
         f"{w['seeds']} seeds, the tuning runs of a {w['lr_grid']}-point learning-rate grid, 5 ablations); "
         f"{w['episodes']} evaluation episodes ({w['scenes_per_cell']} test scenes per cell), at most "
         f"{w['env_steps_upper_bound']:.3g} env steps (every episode to its horizon).",
         "",
-        f"Per-machine rates (one machine of this kind, CPU {r['cpu']}, no GPU):",
+        f"Per-machine rates (one machine of this kind: {machine_line(r['machine'])}):",
         f"- t_step = {r['t_step']:.3f} s per training step, one run per machine ({r['t_step_source']})",
         f"- r_eval = {r['r_eval']:.1f} env steps/s with the policy acting ({r['r_eval_source']})",
         f"- o = {r['ray_overhead']:.4f} of an episode's time in the Ray driver ({r['ray_overhead_source']})",
@@ -167,13 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(REPO / "results"))
     args = p.parse_args(argv)
     out = project(args, measured_rates())
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True)
-    sha = commit.stdout.strip() or "unknown"
-    out["commit"] = sha
+    out["machine"] = machine_info()  # where the projection was computed; the rates' machine is rates.machine
+    out["commit"] = out["machine"]["git_commit"] or "unknown"
     folder = Path(args.out)
     atomic_write_json(folder / "reproduction_projection.json", out, indent=2)
-    atomic_write_text(folder / "reproduction_projection.md", markdown(out, sha))
-    print(markdown(out, sha))
+    atomic_write_text(folder / "reproduction_projection.md", markdown(out))
+    print(markdown(out))
     return 0
 
 

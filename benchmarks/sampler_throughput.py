@@ -27,6 +27,7 @@ from viola_rl.atomic import atomic_write_text
 from viola_rl.data.augment import make_augmentation
 from viola_rl.data.sampler import SequenceDataset
 from viola_rl.data.synthetic import write_synthetic
+from viola_rl.hardware import machine_info, machine_line
 
 TARGET_BATCHES_PER_S = 5.0
 STEP_S = 2.0  # assumed typical CPU training step (s), not measured here
@@ -91,7 +92,6 @@ def _measure(a: argparse.Namespace) -> dict:
         "target_batches_per_s": TARGET_BATCHES_PER_S,
         "speedup_vs_cpu_train_step": round(with_aug * STEP_S, 1),
         "meets_target": with_aug >= TARGET_BATCHES_PER_S,
-        "cpu_count": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 1),
     }
 
@@ -109,7 +109,7 @@ def main() -> None:
     p.add_argument("--out", default="results")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    result = _measure(a)
+    result = {**_measure(a), "machine": machine_info()}
     out = Path(a.out)
     for name, text in (
         ("sampler_throughput.json", json.dumps(result, indent=2) + "\n"),
@@ -125,15 +125,15 @@ def _markdown(r: dict) -> str:
         "# Sampler throughput\n\n"
         f"Synthetic dataset: {d['demos']} demos x {d['steps_per_demo']} steps, two {d['image_size']}x"
         f"{d['image_size']} cameras, 20 proposals, LazyMemmapStorage; batch B=16, T=10; "
-        f"{r['torch_threads']} torch thread(s), {r['cpu_count']} CPU cores, "
-        f"1-min load average {r['load_average_1min']} (shared machine).\n\n"
+        f"{r['torch_threads']} torch thread(s), 1-min load average {r['load_average_1min']} (shared machine).\n\n"
         "| setting | batches/s |\n|---|---|\n"
         f"| sample only | {r['batches_per_s_no_aug']} |\n"
         f"| sample + shift + erasing + box noise | {r['batches_per_s_aug']} |\n"
         f"| same, prefetch 4 (background thread) | {r['batches_per_s_aug_prefetch4']} |\n\n"
         f"Target >= {r['target_batches_per_s']} batches/s (10x one ~2 s CPU training step): "
         f"{'met' if r['meets_target'] else 'NOT met'} ({r['speedup_vs_cpu_train_step']}x).\n"
-        f"Writing the HDF5 took {r['write_dataset_s']} s, loading it into the memmap {r['load_into_memmap_s']} s.\n"
+        f"Writing the HDF5 took {r['write_dataset_s']} s, loading it into the memmap {r['load_into_memmap_s']} s.\n\n"
+        f"{machine_line(r['machine'])}; commit `{r['machine']['git_commit']}`.\n"
     )
 
 

@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
+from viola_rl.hardware import machine_info, machine_line
 from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, find_module, make_viola_actor
 from viola_rl.objectives import ViolaBCLoss
 
@@ -149,6 +150,8 @@ def main() -> None:
             res[f"cuda_amp_b{bb}"] = {"step_s": med, "predictions_per_s": bb * t / med}
             log.info("cuda bf16 batch %d: %.4f s/step, %.1f predictions/s", bb, med, bb * t / med)
         res["cuda_device"] = torch.cuda.get_device_name()
+    # "ours" is precision "auto" (cnn_autocast None); machine_info also records what auto picks on the CPU
+    res["machine"] = machine_info("cuda" if torch.cuda.is_available() else "cpu")
     atomic_write_json(args.out.with_suffix(".json"), res)
     lines = [
         f"# VIOLA training throughput (batch {b} x T {t}, K {k}, {size} px, {args.threads} CPU threads)",
@@ -170,6 +173,7 @@ def main() -> None:
     if "cuda_device" in res:
         lines += ["", f"GPU: {res['cuda_device']} (bf16 autocast over the whole step)"]
     lines.append(f"Load average at the end: {os.getloadavg()[0]:.1f} (shared CPU)")
+    lines += ["", f"{machine_line(res['machine'])}; commit `{res['machine']['git_commit']}`."]
     atomic_write_text(args.out.with_suffix(".md"), "\n".join(lines) + "\n")
 
 
