@@ -19,7 +19,7 @@ from typing import Any
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.results import ResultsFile
-from viola_rl.hardware import machine_info
+from viola_rl.hardware import machine_info, machine_line
 
 TARGET_MIN = 60.0
 
@@ -87,7 +87,7 @@ def markdown(r: dict[str, Any]) -> str:
         "# examples/bc_sorting.py, default (`cpu` preset), Sorting Canonical",
         "",
         f"One run from an empty mesh cache and an empty output folder, timed in one piece, at commit `{r['commit']}`. "
-        f"CPU: {m['cpu']} ({m['cpu_count']} cores), bf16 hardware: {m['cpu_has_bf16']} (CNN trunks "
+        f"{machine_line(m)} (CNN trunks "
         f"{'bf16' if m['cpu_has_bf16'] else 'fp32, channels-last'}). Render quality of demos and evaluation: "
         f"`{r['render_quality']}`. {r['note']}",
         "",

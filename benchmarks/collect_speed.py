@@ -23,7 +23,7 @@ from typing import Any
 import viola_envs
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.data.collect import collect_demos
-from viola_rl.hardware import machine_info
+from viola_rl.hardware import machine_info, machine_line
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "before": {"render_quality": "full", "fast_controller": False},
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         f"# Collecting {args.demos} {args.task} demos at {args.image_size} px, {args.workers} workers",
         "",
-        f"Command: `{command}` at commit `{m.get('git_commit')}`; CPU {m['cpu']} ({m['cpu_count']} cores).",
+        f"Command: `{command}` at commit `{m.get('git_commit')}`; {machine_line(m)}.",
         "",
         "| setting | wall time | of which render (s, all workers) | sim (s, all workers) |",
         "|---|---|---|---|",

@@ -13,7 +13,8 @@ selector (min over the target critic's heads), and reports:
 - how far the critic's choice lies from the demonstrator's action, against a draw taken at random;
 - the share of states where the RL proposal outscores every draw, and its mean |a| per dimension.
 
-Writes ``<out>.json`` (the reports and the machine) and ``<out>.md``. Runs in seconds on the CPU (no simulator).
+Writes ``<out>.json`` (the reports and the machine) and ``<out>.md``. Runs in seconds on the CPU (no
+simulator).
 """
 
 from __future__ import annotations

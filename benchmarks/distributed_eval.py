@@ -31,7 +31,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from viola_rl.hardware import machine_info  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 log = logging.getLogger("distributed_eval")
 
@@ -101,8 +101,7 @@ def _markdown(res: dict) -> str:
         + ", ".join(f"{n} {c['actors_start_s']:.1f} s" for n, c in res["cases"].items() if "actors_start_s" in c)
         + ".",
         "",
-        f"Machine: {m['cpu']}, {m['cpu_count']} cores; torch {m['torch']}, torchrl {m['torchrl']}; "
-        f"commit `{m['git_commit']}`.",
+        f"{machine_line(m)}, torchrl {m['torchrl']}; commit `{m['git_commit']}`.",
         "",
     ])  # fmt: skip
 

@@ -78,6 +78,7 @@ def run_config(args: argparse.Namespace, ranks: int, threads: int, data: Path, t
 
 def write_markdown(res: dict, path: Path) -> None:
     from viola_rl.atomic import atomic_write_text
+    from viola_rl.hardware import machine_line
 
     m = res["machine"]
     lines = [
@@ -97,8 +98,7 @@ def write_markdown(res: dict, path: Path) -> None:
         )
     lines += [
         "",
-        f"CPU: {m['cpu']} ({m['cpu_count']} cores, bf16 hardware: {m['cpu_has_bf16']}); torch {m['torch']}; "
-        f"commit `{m['git_commit']}`.",
+        f"{machine_line(m)}; commit `{m['git_commit']}`.",
         "",
         f"**Contaminated timings**: {res['caveat']}",
         "",

@@ -29,7 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 
 from viola_rl.atomic import atomic_write_text
-from viola_rl.hardware import machine_info
+from viola_rl.hardware import machine_info, machine_line
 
 logger = logging.getLogger("env_speed")
 
@@ -133,8 +133,8 @@ def _markdown(report: dict[str, Any]) -> str:
         f"| (d) MultiSyncCollector, {c['before']['workers']} workers, cameras | {c['before']['frames_per_s']} "
         f"frames/s | {c['default']['frames_per_s']} frames/s | **{c['ratio']}x** |",
         "",
-        f"Machine: {m['cpu']} ({m['cpu_count']} cores, bf16 hardware {m['cpu_has_bf16']}), {m['platform']}, "
-        f"MUJOCO_GL={m['MUJOCO_GL']}; torch {m['torch']}, torchrl {m['torchrl']}, robosuite {m['robosuite']}, "
+        f"{machine_line(m)}; {m['platform']}, "
+        f"MUJOCO_GL={m['MUJOCO_GL']}; torchrl {m['torchrl']}, robosuite {m['robosuite']}, "
         f"mujoco {m['mujoco']}. Load average at the end: {', '.join(f'{x:.2f}' for x in m['load_average'])}.",
         "",
         f"Caveat: {report['caveat']}",

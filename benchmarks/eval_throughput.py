@@ -33,7 +33,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
-from viola_rl.hardware import machine_info
+from viola_rl.hardware import machine_info, machine_line
 
 log = logging.getLogger("eval_throughput")
 #: the envs as they were before render qualities and the fast controller (the issue's "today's")
@@ -214,8 +214,8 @@ def main() -> None:
         f"{policy_round_ms:.1f} ms more with the policy, whose call took {budget['policy_call_ms']:.1f} ms "
         f"({budget['proposal_ms'] or 0:.1f} of it proposals). 0.80 would leave the policy "
         f"{budget['policy_budget_ms_for_target']:.1f} ms (a quarter of the env step).",
-        f"Machine: {result['machine']['cpu']}, bf16 hardware {result['machine']['cpu_has_bf16']}, commit "
-        f"`{result['machine']['git_commit']}`, {os.cpu_count()} CPUs, load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
+        f"{machine_line(result['machine'])}; commit `{result['machine']['git_commit']}`, "
+        f"load average {load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end "
         f"({result['note']}).",
         "",
         f"Each case ran {args.repeats} times, the rounds in alternating order; steps/s is over all rounds.",

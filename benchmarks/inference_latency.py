@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -30,7 +29,7 @@ from tensordict import TensorDict
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
 from viola_rl.atomic import atomic_write_json, atomic_write_text
-from viola_rl.hardware import machine_info
+from viola_rl.hardware import machine_info, machine_line
 
 TARGET_MS = 25.0
 OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
@@ -159,8 +158,9 @@ def write_markdown(result: dict, path: Path) -> None:
     if m:
         lines += [
             "",
-            f"CPU: {m['cpu']} ({m['cpu_count']} cores), bf16 hardware: {m['cpu_has_bf16']} (so the CNN trunks ran "
-            f"{'under bf16 autocast' if m['cpu_has_bf16'] else 'in fp32, channels-last'}); commit `{m['git_commit']}`; "
+            f"{machine_line(m)} (so the CNN trunks ran "
+            f"{'under bf16 autocast' if m['bf16_autocast'] else 'in fp32, channels-last'}); "
+            f"commit `{m['git_commit']}`; "
             f"load average at the end {', '.join(f'{x:.1f}' for x in m['load_average'])}.",
         ]
     lines += [""]
@@ -185,9 +185,6 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "threads": args.threads,
         "load_average": [round(x, 2) for x in os.getloadavg()],
-        "cpu": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
         "target_ms": TARGET_MS,
         "runs": [measure(name, args.steps, args.warmup, args.device, args.frames) for name in args.presets],
     }

@@ -138,7 +138,7 @@ def main() -> None:
 def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None:  # noqa: ANN001
     import h5py
 
-    from viola_rl.hardware import machine_info
+    from viola_rl.hardware import machine_info, machine_line
 
     s = summary["variants"]["seeds"]
     n = sum(s["episodes_per_run"].values())
@@ -175,8 +175,7 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
     lines = [
         "# VIOLA on robosuite's own Lift (a foreign env and layout)",
         "",
-        f"`{record['command']}` (commit {record['commit']}; {m.get('cpu', '?')}, "
-        f"{m.get('cpu_count', '?')} cores shared with other jobs).",
+        f"`{record['command']}` (commit {record['commit']}; {machine_line(m)}; shared with other jobs).",
         "",
         f'- Data: {record["demos"]} scripted demos ({record["demo_steps"]} steps) of `robosuite.make("Lift")`'
         f" with OSC_POSE (7-D actions), {args.image_size} px agentview + eye-in-hand, robomimic layout.",

@@ -7,9 +7,9 @@ Each argument is an ``--out`` folder of the example (its ``results.json``); a me
 runs is labelled with the run's non-default IBRL settings. A folder without ``results.json`` (a run whose
 evaluation was cut short) is read from what it left: each method's checkpoint (``<method>/online.pt`` and its
 ``config.json``), the per-episode evaluation files and ``stage_times.json``; its row says how many of the
-evaluation episodes are done. Writes ``<out>.json`` (every run's results, curves
-included, and the machine the report was made on), ``<out>.md`` (before/after per method, env steps, speeds, stage times) and copies the first run's
-``success_vs_steps.png`` to ``<out>.png``.
+evaluation episodes are done. Writes ``<out>.json`` (every run's results, curves included, and the machine
+the report was made on), ``<out>.md`` (before/after per method, env steps, speeds, stage times) and copies the
+first run's ``success_vs_steps.png`` to ``<out>.png``.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ if str(REPO) not in sys.path:  # the test modules are imported (for their docstr
     sys.path.insert(0, str(REPO))
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from viola_rl.hardware import machine_info  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 #: test module name prefix -> kind
 KINDS = {
@@ -90,7 +90,7 @@ def _md(report: dict[str, Any]) -> str:
     lines = [
         "# Reliability: fault injection (kill -9, disk, concurrency, malformed input)",
         "",
-        f"CPU: {m['cpu']} ({m['cpu_count']} cores)  ",
+        f"{machine_line(m)}  ",
         f"Outcomes: {', '.join(f'{k} {v}' for k, v in report['totals'].items())}",
         "",
         "| run | command | commit | wall (s) | load average at the end |",
@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "runs": runs,
         "totals": totals,
-        "machine": {k: m[k] for k in ("cpu", "cpu_count", "cpu_has_bf16", "torch")},
+        "machine": m,  # of the latest run (each run keeps its own commit and load average)
         "cases": sorted(cases, key=lambda c: c["id"]),
     }
     atomic_write_json(out / "reliability.json", report, indent=1)

@@ -36,7 +36,7 @@ from viola_envs import initial_states  # noqa: E402
 from viola_envs.experts import make_expert  # noqa: E402
 from viola_envs.meshes import DEFAULT_FACE_BUDGET  # noqa: E402
 from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from viola_rl.hardware import machine_info  # noqa: E402
+from viola_rl.hardware import machine_info, machine_line  # noqa: E402
 
 log = logging.getLogger("render_speed")
 QUALITIES = ("full", "fast")
@@ -167,8 +167,8 @@ def markdown(report: dict[str, Any]) -> str:
     lines = [
         f"# Render cost and equivalence: `render_quality` full vs fast ({report['task']})",
         "",
-        f"Command: `{report['command']}` at commit `{m.get('git_commit')}`. CPU: {m['cpu']} "
-        f"({m['cpu_count']} cores; bf16 hardware: {m['cpu_has_bf16']}; flags sha256 {m['cpu_flags_sha256'][:12]}), MUJOCO_GL={report['mujoco_gl']}, "
+        f"Command: `{report['command']}` at commit `{m.get('git_commit')}`. {machine_line(m)}; "
+        f"MUJOCO_GL={report['mujoco_gl']}, "
         f"load average at the end {', '.join(f'{x:.1f}' for x in m['load_average'])}. "
         f"Fast quality: visual meshes over {report['face_budget']} faces decimated, geoms outside a camera's view "
         "not drawn, coarser primitives (`viola_envs.meshes`, `viola_envs.base`).",

@@ -125,7 +125,8 @@ def markdown(out: dict) -> str:
     lines = [
         "# Projected time of the full three-task reproduction on N machines",
         "",
-        f"`python benchmarks/reproduction_projection.py --steps {w['steps_per_run']}` (commit `{out['commit']}`).",
+        f"`python benchmarks/reproduction_projection.py --steps {w['steps_per_run']}` "
+        f"(commit `{out['commit']}`).",
         "",
         f"Workload: {w['training_runs']} training runs of {w['steps_per_run']} steps (3 tasks x 4 methods x "
         f"{w['seeds']} seeds, the tuning runs of a {w['lr_grid']}-point learning-rate grid, 5 ablations); "

@@ -125,14 +125,16 @@ def _markdown(r: dict) -> str:
         "# Sampler throughput\n\n"
         f"Synthetic dataset: {d['demos']} demos x {d['steps_per_demo']} steps, two {d['image_size']}x"
         f"{d['image_size']} cameras, 20 proposals, LazyMemmapStorage; batch B=16, T=10; "
-        f"{r['torch_threads']} torch thread(s), 1-min load average {r['load_average_1min']} (shared machine).\n\n"
+        f"{r['torch_threads']} torch thread(s), 1-min load average {r['load_average_1min']} "
+        "(shared machine).\n\n"
         "| setting | batches/s |\n|---|---|\n"
         f"| sample only | {r['batches_per_s_no_aug']} |\n"
         f"| sample + shift + erasing + box noise | {r['batches_per_s_aug']} |\n"
         f"| same, prefetch 4 (background thread) | {r['batches_per_s_aug_prefetch4']} |\n\n"
         f"Target >= {r['target_batches_per_s']} batches/s (10x one ~2 s CPU training step): "
         f"{'met' if r['meets_target'] else 'NOT met'} ({r['speedup_vs_cpu_train_step']}x).\n"
-        f"Writing the HDF5 took {r['write_dataset_s']} s, loading it into the memmap {r['load_into_memmap_s']} s.\n\n"
+        f"Writing the HDF5 took {r['write_dataset_s']} s, loading it into the memmap "
+        f"{r['load_into_memmap_s']} s.\n\n"
         f"{machine_line(r['machine'])}; commit `{r['machine']['git_commit']}`.\n"
     )
 

@@ -659,7 +659,9 @@ class Table:
 
     def _machine(self) -> str:
         info = self._machine_info()
-        return f"{info.get('cpu', '?')} ({info.get('cpu_count', '?')} cores, bf16 hardware: {info.get('cpu_has_bf16')})"
+        from viola_rl.hardware import machine_line
+
+        return machine_line(info)
 
 
 def _commit_results(repo: Path, paths: list[Path], message: str) -> None:

@@ -150,7 +150,7 @@ def main() -> None:
             res[f"cuda_amp_b{bb}"] = {"step_s": med, "predictions_per_s": bb * t / med}
             log.info("cuda bf16 batch %d: %.4f s/step, %.1f predictions/s", bb, med, bb * t / med)
         res["cuda_device"] = torch.cuda.get_device_name()
-    # "ours" is precision "auto" (cnn_autocast None); machine_info also records what auto picks on the CPU
+    # the device of the last rows (CUDA AMP where there is a GPU); cpu_autocast_dtype says what the CPU rows got
     res["machine"] = machine_info("cuda" if torch.cuda.is_available() else "cpu")
     atomic_write_json(args.out.with_suffix(".json"), res)
     lines = [

@@ -234,8 +234,9 @@ def machine_line(info: Mapping[str, Any]) -> str:
     flags = info.get("cpu_flags")
     present = " ".join(n for n in RELEVANT_CPU_FLAGS if flags.get(n)) if isinstance(flags, Mapping) else "?"
     bf16 = {True: "yes", False: "no"}.get(info.get("cpu_has_bf16"), "?")
+    present = present or "no AVX2, AVX-512 or AMX"
     cpu = (
-        f"CPU: {info.get('cpu', '?')} ({info.get('cpu_count', '?')} cores; {present or 'no AVX2, AVX-512 or AMX'}; "
+        f"CPU: {info.get('cpu', '?')} ({info.get('cpu_count', '?')} cores; {present}; "
         f"flags sha256 {info.get('cpu_flags_sha256') or '?'}; bf16 kernels: {bf16})"
     )
     gpu = f"; GPU: {info['cuda_device']}" if info.get("cuda_device") else ""
