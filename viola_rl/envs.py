@@ -32,7 +32,10 @@ last one (with a log message). This is the way to use fixed scenes under collect
 ``env.reset(td, set_state=True)`` is also accepted and then requires ``initial_state``.
 
 Seeding: :meth:`set_seed` seeds a numpy generator from which every random reset draws the seed of the
-task's scene sampler, so a seeded env replays the same sequence of scenes.
+task's scene sampler, so a seeded env replays the same sequence of scenes. :meth:`reset_state` is what the
+last reset started from (that generator and the fixed-scene cursor before it); after :meth:`repeat_reset`
+of it the next plain reset begins the same episode again and the scenes after it follow as they did (how
+:mod:`viola_rl.agents.online.resume` puts a checkpointed episode in flight back).
 
 Headless rendering: importing :mod:`viola_envs` sets ``MUJOCO_GL=egl`` unless the variable is already set,
 which renders with Mesa (llvmpipe) on machines without a display or GPU. Set ``MUJOCO_GL`` yourself
@@ -42,6 +45,7 @@ Rendering dominates the step time on CPU: use ``camera_obs=False`` where images 
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -150,6 +154,7 @@ class ViolaEnv(EnvBase):
         self._fixed = as_initial_states(initial_states)
         self._cursor = 0
         self._rng = np.random.default_rng(seed)
+        self._last_reset: dict[str, Any] | None = None  # see reset_state
         self._make_specs(self._task.reset(seed=int(self._rng.integers(2**31 - 1))))
         if seed is not None:
             self.set_seed(seed)
@@ -275,8 +280,27 @@ class ViolaEnv(EnvBase):
         return states[i], (int(indices[i]) if indices is not None else i)
 
     # ------------------------------------------------------------------ EnvBase API
+    def reset_state(self) -> dict[str, Any]:
+        """What the last reset started from: ``{"rng": the scene generator's state as JSON, "cursor": the
+        fixed-scene cursor}``, both as they were before it; :meth:`repeat_reset` takes it back."""
+        if self._last_reset is None:
+            raise RuntimeError(
+                "ViolaEnv.reset_state(): this env was never reset, or its last reset was given an explicit "
+                "initial_state, which reset_state does not keep; reset it without one first"
+            )
+        return dict(self._last_reset)
+
+    def repeat_reset(self, state: dict[str, Any]) -> None:
+        """Make the next reset without an explicit ``initial_state`` begin the episode that started from
+        ``state`` (a :meth:`reset_state`), with the same scene generator after it."""
+        self._rng.bit_generator.state = json.loads(state["rng"])
+        self._cursor = int(state["cursor"])
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        before = {"rng": json.dumps(self._rng.bit_generator.state), "cursor": self._cursor}
+        explicit = tensordict is not None and tensordict.get("initial_state", None) is not None
         state, episode = self._read_reset_request(tensordict, bool(kwargs.get("set_state", False)))
+        self._last_reset = None if explicit else before
         reset_kwargs: dict[str, Any] = {}
         if episode is not None:
             reset_kwargs["episode_index"] = episode

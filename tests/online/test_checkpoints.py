@@ -100,7 +100,7 @@ def test_learn_without_demonstrations_fails_before_collecting():
 def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
     """A checkpoint in the layout the code before the split wrote: IBRL's networks under "loss" for every
     method. It loads into the method's class, which builds no IBRL network for AWR or filtered BC; it acts as
-    the same model saved in format 2 does, and hashes as before (its results files stay its own)."""
+    the same model saved in the current format does, and hashes as before (its results files stay its own)."""
     ft = _trained(method, demos)
     ft.save(tmp_path / "v2")
     v2 = torch.load(tmp_path / "v2" / "online.pt", weights_only=True)
@@ -111,7 +111,7 @@ def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
         ibrl_loss = v2["networks"]["loss"]
     else:  # the old code built (and never trained) IBRL's networks for this method too
         ibrl_loss = OnlineFinetuner(tiny_bc(), method="ibrl", **ONLINE).loss.state_dict()
-    v1 = {k: v for k, v in v2.items() if k not in ("networks", "method", "legacy_weights")}
+    v1 = {k: v for k, v in v2.items() if k not in ("networks", "method", "legacy_weights", "collection")}
     v1.update(format=FORMAT_V1, loss=ibrl_loss, awr_loss=v2["networks"].get("awr_loss"))
     assert sorted(v1) == V1_KEYS and {k.split(".")[0] for k in v1["loss"]} == V1_LOSS_PREFIXES
     old_weights = {**{f"bc.{k}": v for k, v in ft.bc.policy.state_dict().items()},
@@ -130,7 +130,7 @@ def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
     for a, b in zip(_actions(old), _actions(new)):
         np.testing.assert_array_equal(a, b)
     assert _sha(old.weights()) == _sha(old_weights)  # the model hash of the old code, kept
-    # saved again (format 2), it keeps that hash, and the file loads with weights_only=True
+    # saved again (the current format), it keeps that hash, and the file loads with weights_only=True
     old.save(tmp_path / "again")
     again = OnlineFinetuner.load(tmp_path / "again")
     assert torch.load(tmp_path / "again" / "online.pt", weights_only=True)["format"] == FORMAT

@@ -227,14 +227,29 @@ def _finetune_setup(folder: Path) -> None:
     write_synthetic(folder / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
 
 
+def _seeded_rng(rng: dict | None) -> dict | None:
+    """An RNG record without numpy's and Python's global states: fine-tuning never seeds nor draws from them,
+    so they come from the OS at each process start (two uninterrupted runs differ there too)."""
+    return None if rng is None else {k: v for k, v in rng.items() if not k.startswith(("numpy", "python"))}
+
+
 def _finetune_outputs(folder: Path) -> dict:
+    from viola_rl.agents.online import OnlineFinetuner
     from viola_rl.agents.online.checkpoint import buffers_folder
 
     state = torch_file(folder / "ft/online.pt")
-    counters = {k: state["counters"][k] for k in ("frames", "updates", "episodes")}
     print(f"finetune episodes finished in {folder.name}: {state['counters']['episodes']}")
+    state["rng"] = _seeded_rng(state["rng"])
+    if state["collection"] is not None:  # the episode in flight at the end (a longer run would go on with it)
+        state["collection"]["rng"] = _seeded_rng(state["collection"]["rng"])
     buffers = buffers_folder(folder / "ft", state)
-    return {"counters": counters, "buffers": (buffers.name, sorted(p.name for p in buffers.iterdir()))}
+    ft = OnlineFinetuner.load(folder / "ft")
+    contents = {
+        name: rb[: len(rb)].to_dict() if len(rb) else None
+        for name, rb in zip(("demos", "online", "success"), ft.data.buffers())
+    }
+    # one in-process collector: bit-equal weights, optimisers, curve and buffers as well as the counters
+    return {"state": state, "buffers": (buffers.name, contents)}
 
 
 def _finetune_check(folder: Path, reference: dict) -> None:
@@ -245,7 +260,7 @@ def _finetune_check(folder: Path, reference: dict) -> None:
         state = torch_file(folder / "ft/online.pt")
         buffers = buffers_folder(folder / "ft", state)
         assert (buffers / MARKER).is_file(), sorted(p.name for p in (folder / "ft").iterdir())
-        assert state["counters"]["frames"] <= reference["counters"]["frames"]
+        assert state["counters"]["frames"] <= reference["state"]["counters"]["frames"]
 
 
 FINETUNE = Job(
@@ -255,7 +270,6 @@ FINETUNE = Job(
         "finetune model.pt --dataset demos.hdf5 --frames 24 --checkpoint-every 8 --out ft --workers 1 "
         "--frames-per-batch 8 --batch-size 16 --horizon 10 --utd 0.5"
     ),
-    # env steps in a collector process: the same frame and update counts, not bit-equal weights
     outputs=_finetune_outputs,
     check_partial=_finetune_check,
     timeout_s=600,
@@ -263,16 +277,6 @@ FINETUNE = Job(
 
 QUICK_JOBS = {"collect": COLLECT, "propose": PROPOSE}
 SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune": FINETUNE}
-#: known gap: the frames of an episode in flight at a kill are counted but its transitions are never stored (the
-#: online buffer takes whole episodes; the env's state is not checkpointed), so a resumed fine-tuning ends with
-#: fewer finished episodes and a smaller online buffer than an uninterrupted one
-FINETUNE_GAP = pytest.mark.xfail(
-    strict=False, reason="fine-tuning loses the transitions of the episode in flight at a kill (known gap)"
-)
-
-
-def _params(names) -> list:
-    return [pytest.param(n, marks=FINETUNE_GAP) if n == "finetune" else n for n in sorted(names)]
 
 
 def _run(job: Job, tmp_path: Path, n: int, seed: int) -> None:
@@ -291,14 +295,14 @@ def test_kill_two_points_then_resume_equals_uninterrupted(name: str, tmp_path: P
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", _params(SLOW_JOBS))
+@pytest.mark.parametrize("name", sorted(SLOW_JOBS))
 def test_kill_two_points_slow_jobs(name: str, tmp_path: Path) -> None:
     """kill -9 of a slow job at 2 seeded points, resumed: outputs as uninterrupted (see the job), rerun no-op."""
     _run(SLOW_JOBS[name], tmp_path, 2, seed=1)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", _params({**QUICK_JOBS, **SLOW_JOBS}))
+@pytest.mark.parametrize("name", sorted({**QUICK_JOBS, **SLOW_JOBS}))
 def test_kill_twenty_points(name: str, tmp_path: Path) -> None:
     """kill -9 at 20 seeded points over the job's life, resumed after each: outputs as uninterrupted, rerun no-op."""
     _run({**QUICK_JOBS, **SLOW_JOBS}[name], tmp_path, SLOW_POINTS, seed=0)

@@ -334,6 +334,14 @@ class IBRLPolicy(TensorDictModuleBase):
         """Forget every env's token history."""
         self._window = self._mask = None
 
+    def history_state(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Every env's token history (window (B, T, N, D), mask (B, T)), copies; None before the first step."""
+        return None if self._window is None else (self._window.clone(), self._mask.clone())
+
+    def load_history_state(self, state: tuple[torch.Tensor, torch.Tensor] | None) -> None:
+        """Take back a :meth:`history_state` (None: forget it, as :meth:`reset`)."""
+        self._window, self._mask = (None, None) if state is None else (state[0].clone(), state[1].clone())
+
     def _push(self, tokens: torch.Tensor, is_init: torch.Tensor) -> None:
         b = tokens.shape[0]
         if self._window is None or self._window.shape[0] != b or self._window.shape[2:] != tokens.shape[1:]:

@@ -29,7 +29,7 @@ from torch import nn
 from torchrl.data import OfflineToOnlineReplayBuffer, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
-from viola_rl.agents.online import checkpoint
+from viola_rl.agents.online import checkpoint, resume
 from viola_rl.agents.online.common import _WindowEmbedding, make_collector
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.agents.online.data import OnlineReplay
@@ -120,6 +120,8 @@ class OnlineFinetuner(abc.ABC):
         self._eval_mode(True)  # acting mode between updates: collectors copy the policy in this mode
         self._eval_policy: IBRLPolicy | None = None
         self._legacy_weights: dict[str, torch.Tensor] | None = None  # see checkpoint.upgrade
+        self._in_flight: dict[str, Any] | None = None  # the episode where collection stopped (resume.py)
+        self._live: tuple[Any, IBRLPolicy, dict] | None = None  # inside learn(): collector, policy, pending
 
     @classmethod
     def _resolve_config(cls, config: OnlineConfig | None, overrides: dict[str, Any]) -> OnlineConfig:
@@ -337,7 +339,8 @@ class OnlineFinetuner(abc.ABC):
         """Collect and update until ``self.frames`` reaches ``total_frames`` (counted over resumes).
 
         ``callback(self, metrics)`` runs after each collector batch; returning False stops. With
-        ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames.
+        ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames. The
+        episode in flight where it stops is kept (and saved): a later ``learn`` goes on with it (``resume.py``).
         """
         from tqdm.auto import tqdm
 
@@ -353,14 +356,17 @@ class OnlineFinetuner(abc.ABC):
                 "learn() updates on batches that mix demonstrations in, and the offline buffer is empty: "
                 "build with OnlineFinetuner(..., dataset='demos.hdf5') or call load_demos(path) first"
             )
-        collector = self._make_collector(self.make_policy(explore=True), remaining)
+        policy = self.make_policy(explore=True)
+        collector = self._make_collector(policy, remaining)
         bar = tqdm(
             total=total_frames, initial=self.frames, disable=not progress_bar, desc="finetune", unit="frame"
         )
-        pending: dict[int, list[TensorDictBase]] = {}
-        last_ckpt, metrics = self.frames, {}
+        last_ckpt, metrics, started = self.frames, {}, False
         try:
+            pending = resume.restore(collector, policy, self._in_flight)
+            self._live = (collector, policy, pending)
             for batch in collector:
+                started = True
                 n = self._ingest(batch, pending)
                 self.frames += n
                 bar.update(n)
@@ -379,7 +385,12 @@ class OnlineFinetuner(abc.ABC):
                     last_ckpt = self.frames
                 if callback is not None and callback(self, metrics) is False:
                     break
+            self._in_flight = resume.snapshot(collector, policy, pending)
+        except BaseException:
+            self._in_flight = None if started else self._in_flight  # mid-batch: the in-flight state is gone
+            raise
         finally:
+            self._live = None
             bar.close()
             collector.shutdown()
         return self
@@ -417,7 +428,7 @@ class OnlineFinetuner(abc.ABC):
         return checkpoint.finetuner_state(self)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (format 2, or format 1 as older versions wrote it)."""
+        """Restore :meth:`state_dict` (format 3, or an older one as older versions wrote it)."""
         checkpoint.restore(self, state)
 
     def save(self, path: str | os.PathLike, include_buffer: bool = True) -> Path:

@@ -1,7 +1,7 @@
 """The layout of ``online.pt`` (what :meth:`OnlineFinetuner.save` writes beside ``bc.pt`` and ``buffers/``), and
 the reading of older layouts.
 
-Format 2 (``"viola_rl.online/2"``)::
+Format 3 (``"viola_rl.online/3"``)::
 
     format, method, config, task, dataset
     networks        the method's own modules: IBRL {"loss": IBRLLoss}, AWR {"awr_loss": AWRLoss}, filtered BC {}
@@ -10,6 +10,8 @@ Format 2 (``"viola_rl.online/2"``)::
     optimizers      {name: Adam state}, the method's own
     counters, curve, rng
     legacy_weights  None, or the inert tensors of a format-1 checkpoint (see :func:`upgrade`)
+    collection      None, or the episode in flight where collection stopped (``resume.py``: its env's reset,
+                    its collected steps, the current observation, the policy's token history, the RNGs)
 
 Crash safety of :func:`save`: the buffers are written completely into a fresh hidden folder with a marker
 (``counters.json``: the frames, updates and episodes they belong to), then ``online.pt`` is replaced
@@ -17,9 +19,11 @@ atomically (the commit point), and only then are older buffer folders removed an
 ``buffers``. :func:`load_buffers` reads the folder whose marker matches ``online.pt``'s counters, so a kill at
 any point leaves an ``online.pt`` and the buffers of the same moment.
 
-Format 1 (``"viola_rl.online/1"``) had ``loss`` (IBRL's actor, twin critics and their targets) for EVERY
-method, and ``awr_loss`` (None unless AWR), in place of ``networks`` and ``legacy_weights``. Everything is a
-tensor, number, string, list or dict, so ``torch.load(weights_only=True)`` reads both.
+Format 2 (``"viola_rl.online/2"``) had no ``collection`` (a resume started fresh episodes: the steps of the
+episodes in flight were lost); it reads as ``collection=None``. Format 1 (``"viola_rl.online/1"``) had ``loss``
+(IBRL's actor, twin critics and their targets) for EVERY method, and ``awr_loss`` (None unless AWR), in place
+of ``networks`` and ``legacy_weights``. Everything is a tensor, number, string, list or dict, so
+``torch.load(weights_only=True)`` reads all three.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from viola_rl.agents.online import resume
 from viola_rl.agents.rng import get_rng_state, set_rng_state
 from viola_rl.atomic import atomic_torch_save, atomic_write_json, remove_stale_temporaries
 from viola_rl.modules.saved import CheckpointError, load_weights_only, newer_format
@@ -38,9 +43,20 @@ from viola_rl.modules.saved import CheckpointError, load_weights_only, newer_for
 if TYPE_CHECKING:
     from viola_rl.agents.online.base import OnlineFinetuner
 
-__all__ = ["FORMAT", "FORMAT_V1", "finetuner_state", "load_buffers", "read", "restore", "save", "upgrade"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_V1",
+    "FORMAT_V2",
+    "finetuner_state",
+    "load_buffers",
+    "read",
+    "restore",
+    "save",
+    "upgrade",
+]
 
-FORMAT = "viola_rl.online/2"
+FORMAT = "viola_rl.online/3"
+FORMAT_V2 = "viola_rl.online/2"
 FORMAT_V1 = "viola_rl.online/1"
 #: the replay buffers saved under ``buffers/``: demos, all online episodes, successful online episodes
 BUFFER_NAMES = ("demos", "online", "success")
@@ -49,23 +65,26 @@ MARKER = "counters.json"
 
 
 def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, Any]:
-    """``state`` in format 2 (a format-2 state is returned as it is; a format-1 one is converted)."""
+    """``state`` in format 3 (a format-3 state is returned as it is; a format-2 or 1 one is converted)."""
     fmt = state.get("format") if isinstance(state, dict) else None
     if fmt == FORMAT:
         return state
+    if fmt == FORMAT_V2:
+        return {**state, "format": FORMAT, "collection": None}
+    known = f"{FORMAT!r}, {FORMAT_V2!r} and {FORMAT_V1!r}"
     if newer_format(fmt, FORMAT):
         raise CheckpointError(
-            f"{where} was written by a newer viola_rl (format {fmt!r}; this version reads {FORMAT!r} and "
-            f"{FORMAT_V1!r}); upgrade viola_rl (`pip install -U viola_rl`) to load it"
+            f"{where} was written by a newer viola_rl (format {fmt!r}; this version reads {known}); upgrade "
+            "viola_rl (`pip install -U viola_rl`) to load it"
         )
     if fmt != FORMAT_V1:
         raise CheckpointError(
-            f"{where} is not an OnlineFinetuner checkpoint (format {fmt!r}, expected {FORMAT!r} or "
-            f"{FORMAT_V1!r}); pass the folder OnlineFinetuner.save() wrote"
+            f"{where} is not an OnlineFinetuner checkpoint (format {fmt!r}, expected {known}); pass the "
+            "folder OnlineFinetuner.save() wrote"
         )
     method = state["config"]["method"]
     new = {k: v for k, v in state.items() if k not in ("loss", "awr_loss")}
-    new.update(format=FORMAT, method=method, legacy_weights=None)
+    new.update(format=FORMAT, method=method, legacy_weights=None, collection=None)
     if method == "ibrl":
         new["networks"] = {"loss": state["loss"]}
         return new
@@ -80,7 +99,7 @@ def upgrade(state: dict[str, Any], where: str = "the checkpoint") -> dict[str, A
 
 
 def finetuner_state(ft: OnlineFinetuner) -> dict[str, Any]:
-    """``ft``'s ``online.pt`` in format 2 (the layout above)."""
+    """``ft``'s ``online.pt`` in format 3 (the layout above)."""
     return {
         "format": FORMAT,
         "method": ft.config.method,
@@ -103,11 +122,13 @@ def finetuner_state(ft: OnlineFinetuner) -> dict[str, Any]:
         "curve": {k: list(v) for k, v in ft.curve.items()},
         "rng": get_rng_state(),
         "legacy_weights": ft._legacy_weights,
+        # inside learn() the live collector's episode in flight, else the one learn() stopped with (or loaded)
+        "collection": resume.snapshot(*ft._live) if ft._live is not None else ft._in_flight,
     }
 
 
 def restore(ft: OnlineFinetuner, state: dict[str, Any]) -> None:
-    """Load ``state`` (format 2, or format 1) into ``ft``, a fine-tuner of the same method."""
+    """Load ``state`` (format 3, or an older one) into ``ft``, a fine-tuner of the same method."""
     state = upgrade(state)
     if state["method"] != ft.config.method:
         raise ValueError(
@@ -126,6 +147,7 @@ def restore(ft: OnlineFinetuner, state: dict[str, Any]) -> None:
     ft.pretrain_metrics = c.get("pretrain")
     ft.curve = {k: list(v) for k, v in state["curve"].items()}
     set_rng_state(state["rng"])
+    ft._in_flight = state["collection"]
 
 
 def _counters(state: dict[str, Any]) -> dict[str, int]:
@@ -175,7 +197,7 @@ def buffers_folder(path: str | os.PathLike, state: dict[str, Any]) -> Path:
 
 
 def read(path: str | os.PathLike) -> dict[str, Any]:
-    """``path/online.pt`` in format 2 (read with ``weights_only=True``)."""
+    """``path/online.pt`` in format 3 (read with ``weights_only=True``)."""
     path = Path(path)
     if path.is_file():
         raise NotADirectoryError(

@@ -117,10 +117,10 @@ class OnlineReplay:
         log.info("loaded %d demo transitions from %s", demos.shape[0], path)
         return demos.shape[0]
 
-    def add_episode(self, steps: TensorDictBase) -> bool:
-        """Add one complete collected episode (its rows in time order); returns whether it succeeded."""
+    def add_episode(self, steps: TensorDictBase, final: TensorDictBase) -> bool:
+        """Add one complete collected episode (its rows in time order, ``final`` its last next observation, batch
+        [1]); returns whether it succeeded."""
         terminated = bool(steps[-1].get(("next", "terminated")).any())
-        final = steps[-1:].get("next").select(*self.encoder.in_keys, strict=False)
         final_tokens = self.frame_tokens(final) if not terminated else steps[-1:].get(FRAME_TOKENS_KEY)
         tokens = torch.cat([steps.get(FRAME_TOKENS_KEY), final_tokens])
         rewards = steps.get(("next", "reward")).reshape(-1)
@@ -133,11 +133,13 @@ class OnlineReplay:
     def ingest(
         self, batch: TensorDictBase, pending: dict[int, list[TensorDictBase]]
     ) -> tuple[int, list[tuple[int, bool]]]:
-        """Split a collector batch into per-trajectory pieces (unfinished ones wait in ``pending``) and add the
-        finished episodes; returns the rows read and each finished episode's (length, success)."""
+        """Split a collector batch into per-trajectory pieces (unfinished ones wait in ``pending``, without their
+        observations: the stored features are their frame tokens) and add the finished episodes; returns the
+        rows read and each finished episode's (length, success)."""
         keep = ["action", FRAME_TOKENS_KEY, ("collector", "traj_ids"), ("next", "reward"), ("next", "done"),
-                ("next", "terminated"), *[("next", k) for k in self.encoder.in_keys]]  # fmt: skip
+                ("next", "terminated")]  # fmt: skip
         rows = batch.select(*keep, strict=False).reshape(-1)
+        obs = batch.get("next").select(*self.encoder.in_keys, strict=False).reshape(-1)
         ids = rows.get(("collector", "traj_ids")).reshape(-1)
         done = rows.get(("next", "done")).reshape(-1)
         start, finished = 0, []
@@ -147,6 +149,6 @@ class OnlineReplay:
                 pending.setdefault(tid, []).append(rows[start : i + 1])
                 if done[i]:
                     steps = torch.cat(pending.pop(tid))
-                    finished.append((steps.shape[0], self.add_episode(steps)))
+                    finished.append((steps.shape[0], self.add_episode(steps, obs[i : i + 1])))
                 start = i + 1
         return len(rows), finished
