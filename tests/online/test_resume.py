@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from tests.online.tiny import ONLINE, tiny_bc
+from tests.reliability.kill_harness import assert_same
 from viola_rl.agents.online import OnlineFinetuner, common
 from viola_rl.agents.online.checkpoint import FORMAT, FORMAT_V2
 from viola_rl.agents.online.resume import ResumeError
@@ -69,17 +70,6 @@ def _state(ft: OnlineFinetuner) -> dict:
     }
 
 
-def _assert_equal(got, want, where: str = "") -> None:  # noqa: ANN001
-    if isinstance(want, dict):
-        assert sorted(got) == sorted(want), where
-        for k in want:
-            _assert_equal(got[k], want[k], f"{where}/{k}")
-    elif isinstance(want, torch.Tensor):
-        assert torch.equal(got, want), f"{where} differs"
-    else:
-        assert got == want, f"{where}: {got} != {want}"
-
-
 def test_an_episode_in_flight_at_a_checkpoint_goes_on_after_resume(stand_in, demos, tmp_path):
     reference = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE).learn(32, progress_bar=False)
     # batches of 8, horizon 10: the checkpoint at frame 24 is taken 7 steps into an episode (saved with them)
@@ -89,10 +79,10 @@ def test_an_episode_in_flight_at_a_checkpoint_goes_on_after_resume(stand_in, dem
     assert 0 < in_flight < 10 and first.frames == 24 and len(first.replay.online_buffer) == 24 - in_flight
     resumed = OnlineFinetuner.load(tmp_path / "ck").learn(32, progress_bar=False)
     assert reference.episodes >= 3 and len(reference.success_replay.online_buffer)  # a success among them
-    _assert_equal(_state(resumed), _state(reference))
+    assert_same(_state(resumed), _state(reference))
     # in one process too: learn() keeps the episode it stopped in, and the next learn() goes on with it
     first.learn(32, progress_bar=False)
-    _assert_equal(_state(first), _state(reference))
+    assert_same(_state(first), _state(reference))
 
 
 def test_a_replay_that_does_not_reach_the_stored_observation_is_refused(stand_in, demos, tmp_path):
@@ -114,4 +104,4 @@ def test_a_format_2_checkpoint_loads_without_an_episode_in_flight(demos, tmp_pat
     torch.save({**state, "format": FORMAT_V2}, tmp_path / "ck" / "online.pt")
     again = OnlineFinetuner.load(tmp_path / "ck")
     assert again._in_flight is None and again.frames == 0 and len(again.demo_buffer) == len(ft.demo_buffer)
-    _assert_equal(again.weights(), ft.weights())
+    assert_same(again.weights(), ft.weights())
