@@ -80,6 +80,7 @@ def test_an_episode_in_flight_at_a_checkpoint_goes_on_after_resume(stand_in, dem
     resumed = OnlineFinetuner.load(tmp_path / "ck").learn(32, progress_bar=False)
     assert reference.episodes >= 3 and len(reference.success_replay.online_buffer)  # a success among them
     assert_same(_state(resumed), _state(reference))
+    assert_same(resumed._in_flight, reference._in_flight)  # and the episode a longer run would go on with
     # in one process too: learn() keeps the episode it stopped in, and the next learn() goes on with it
     first.learn(32, progress_bar=False)
     assert_same(_state(first), _state(reference))
@@ -105,3 +106,17 @@ def test_a_format_2_checkpoint_loads_without_an_episode_in_flight(demos, tmp_pat
     again = OnlineFinetuner.load(tmp_path / "ck")
     assert again._in_flight is None and again.frames == 0 and len(again.demo_buffer) == len(ft.demo_buffer)
     assert_same(again.weights(), ft.weights())
+
+
+@pytest.mark.slow  # ~40 s: two env worker processes
+def test_worker_collectors_start_afresh_after_a_resume_and_say_so(stand_in, demos, tmp_path, caplog):
+    """Worker processes hold their envs: the checkpoint records the steps it drops, a resume warns and goes on."""
+    two = {**ONLINE, "num_workers": 2}
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **two)
+    ft.learn(16, progress_bar=False, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
+    dropped = ft._in_flight["dropped_steps"]
+    assert set(ft._in_flight) == {"dropped_steps"} and 0 < dropped == 16 - len(ft.replay.online_buffer)
+    with caplog.at_level("WARNING", logger="viola_rl.agents.online.resume"):
+        resumed = OnlineFinetuner.load(tmp_path / "ck").learn(24, progress_bar=False)
+    assert f"{dropped} collected steps of unfinished episodes are not replayed" in caplog.text
+    assert resumed.frames == 24 and resumed.updates == 12

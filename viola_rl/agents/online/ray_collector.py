@@ -7,6 +7,9 @@ in sync: a batch holds one slice of every worker) on the Ray cluster of
 each round of updates ``learn()`` calls ``update_policy_weights_()``, which puts the policy's weights in Ray's
 object store once and has every remote collector load them before its next batch.
 
+A checkpoint does not hold the remote envs: a resume logs that the steps of the episodes in flight are not
+replayed and those envs start fresh episodes (``resume.py``; exact resume needs the in-process collector).
+
 Two choices, both because of what torchrl 0.15.0 does:
 
 - The weights go through TorchRL's :class:`~torchrl.collectors.weight_update.RayWeightUpdater` (Ray's object

@@ -60,11 +60,6 @@ def _exact(collector: Any) -> bool:
     return isinstance(collector, Collector)
 
 
-def _tensors(td: TensorDictBase) -> dict[str, Any]:
-    """A tensordict as nested dicts of tensors (``torch.load(weights_only=True)`` reads them)."""
-    return td.to_dict()
-
-
 def snapshot(
     collector: Any, policy: IBRLPolicy, pending: dict[int, list[TensorDictBase]]
 ) -> dict[str, Any] | None:
@@ -79,12 +74,13 @@ def snapshot(
         raise ResumeError(
             f"pending rows of trajectories {sorted(pending)}, the collector is on trajectory {tid}"
         )
-    steps = torch.cat(pending[tid]) if pending.get(tid) else None
+    # (the collector's trajectory ids are its own numbering: a new collector counts afresh)
+    steps = torch.cat(pending[tid]).exclude("collector") if pending.get(tid) else None
     observation = carrier.exclude("collector", *policy.out_keys)
-    return {
+    return {  # nested dicts of tensors: torch.load(weights_only=True) reads them
         "env": collector.env.base_env.reset_state(),
-        "steps": None if steps is None else _tensors(steps),
-        "observation": _tensors(observation),
+        "steps": None if steps is None else steps.to_dict(),
+        "observation": observation.to_dict(),
         "history": policy.history_state(),
         "rng": get_rng_state(),
     }
@@ -132,13 +128,16 @@ def restore(
     collector._carrier.update(td.select(*want.keys(True, True)))
     policy.load_history_state(state["history"])
     set_rng_state(state["rng"])
-    tid = int(collector._carrier.get(("collector", "traj_ids")).reshape(-1)[0])
     log.info("resumed the episode in flight: %d steps replayed", len(actions))
-    return {} if steps is None else {tid: [steps]}
+    if steps is None:
+        return {}
+    tid = collector._carrier.get(("collector", "traj_ids")).reshape(-1)[:1]
+    return {int(tid): [steps.set(("collector", "traj_ids"), tid.expand(len(actions)).clone())]}
 
 
 def _fix() -> str:
     return (
-        "the env did not play the stored actions back the same way (another MuJoCo, robosuite or renderer "
-        "than the one that wrote the checkpoint?); resume with the install that wrote it"
+        "the env did not play the stored actions back the same way (other env settings, such as the horizon "
+        "or image size, or another MuJoCo, robosuite or renderer than the run that wrote the checkpoint); "
+        "resume with the settings and install that wrote it"
     )
