@@ -147,3 +147,23 @@ def test_a_checkpoint_loads_only_as_its_own_method(demos, tmp_path):
     torch.save({"format": "something/else"}, tmp_path / "awr" / "online.pt")
     with pytest.raises(ValueError, match="not an OnlineFinetuner checkpoint"):
         OnlineFinetuner.load(tmp_path / "awr")
+
+
+def test_finish_save_completes_a_save_killed_after_its_commit_point(demos, tmp_path):
+    """A save killed after ``online.pt`` was replaced leaves its buffers under the temporary name (and maybe no
+    config.json); with no later save to tidy up (the finished run started again), finish_save does it."""
+    from viola_rl.agents.online.checkpoint import finish_save
+
+    ft = _trained("ibrl", demos)
+    ft.save(tmp_path / "done")
+    whole = sorted(p.name for p in (tmp_path / "done").iterdir())
+    (tmp_path / "done" / "buffers").rename(tmp_path / "done" / ".buffers.killed")
+    (tmp_path / "done" / "config.json").unlink()
+    (tmp_path / "done" / ".buffers.partial").mkdir()  # a save killed before its commit point, earlier
+    finish_save(tmp_path / "done")
+    assert sorted(p.name for p in (tmp_path / "done").iterdir()) == whole
+    again = OnlineFinetuner.load(tmp_path / "done")
+    assert len(again.demo_buffer) == len(ft.demo_buffer) and again.config == ft.config
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "done").rglob("*")}
+    finish_save(tmp_path / "done")  # a complete folder: nothing written
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "done").rglob("*")} == before

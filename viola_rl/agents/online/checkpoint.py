@@ -17,7 +17,8 @@ Crash safety of :func:`save`: the buffers are written completely into a fresh hi
 (``counters.json``: the frames, updates and episodes they belong to), then ``online.pt`` is replaced
 atomically (the commit point), and only then are older buffer folders removed and the new one renamed to
 ``buffers``. :func:`load_buffers` reads the folder whose marker matches ``online.pt``'s counters, so a kill at
-any point leaves an ``online.pt`` and the buffers of the same moment.
+any point leaves an ``online.pt`` and the buffers of the same moment. The next save tidies the folder up; where
+none follows (the finished run started again), :func:`finish_save` does what the killed save had left to do.
 
 Format 2 (``"viola_rl.online/2"``) had no ``collection`` (a resume started fresh episodes: the steps of the
 episodes in flight were lost); it reads as ``collection=None``. Format 1 (``"viola_rl.online/1"``) had ``loss``
@@ -47,6 +48,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_V1",
     "FORMAT_V2",
+    "finish_save",
     "finetuner_state",
     "load_buffers",
     "read",
@@ -171,13 +173,32 @@ def save(ft: OnlineFinetuner, path: str | os.PathLike, include_buffer: bool = Tr
                 rb.dumps(new / name)
         atomic_write_json(new / MARKER, _counters(state))
     atomic_torch_save(state, path / "online.pt")  # the commit point
-    if new is not None:
-        for old in _buffer_folders(path):
-            if old != new:
-                shutil.rmtree(old)
-        os.replace(new, path / "buffers")
-    atomic_write_json(path / "config.json", ft.config.to_dict(), indent=2)
+    _after_commit(path, new, ft.config.to_dict())
     return path
+
+
+def _after_commit(path: Path, folder: Path | None, config: dict[str, Any]) -> None:
+    """What follows the commit point: the other buffer folders go, ``folder`` becomes ``buffers``, and
+    ``config.json`` is written (unless it holds ``config`` already)."""
+    if folder is not None:
+        for old in _buffer_folders(path):
+            if old != folder:
+                shutil.rmtree(old)
+        if folder != path / "buffers":
+            os.replace(folder, path / "buffers")
+    file = path / "config.json"
+    if not file.is_file() or json.loads(file.read_text()) != json.loads(json.dumps(config)):
+        atomic_write_json(file, config, indent=2)
+
+
+def finish_save(path: str | os.PathLike) -> None:
+    """Complete a save of ``path`` killed after its commit point (its buffers still under their temporary name,
+    or no ``config.json``), as that save would have; a complete folder is left as it is. For a run that has
+    nothing left to do (``viola-rl finetune`` again after the last frame), so saves no more."""
+    path = Path(path)
+    state = read(path)
+    folder = buffers_folder(path, state)
+    _after_commit(path, folder if folder.is_dir() else None, state["config"])
 
 
 def _buffer_folders(path: Path) -> list[Path]:

@@ -11,6 +11,7 @@ import typing
 from collections.abc import Sequence
 from pathlib import Path
 
+from viola_rl.agents.online import checkpoint
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.args import COMMON, add_common, command_parser
@@ -150,6 +151,7 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
             VIOLA.load(src, device=args.device), args.task, dataset=args.dataset, **overrides
         )
     if src.is_dir() and ft.frames >= args.frames:
+        checkpoint.finish_save(src)  # the last save may have been killed after its commit point
         logging.getLogger(__name__).info("%s already holds %d frames; nothing to do", src, ft.frames)
         return 0
     ft.learn(args.frames, checkpoint_dir=args.out, checkpoint_every=args.checkpoint_every)
