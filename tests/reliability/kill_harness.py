@@ -9,8 +9,9 @@ that nothing there would be read as complete when it is not. :func:`run_kill_poi
 2. for each seeded kill point, ``(events k, delay d)``: starts the job, waits for ``k`` progress events and
    ``d`` more seconds, then SIGKILLs its whole process group (workers included), and checks the folder
    (:attr:`Job.check_partial`). A run that finishes before its kill point ends the chain: its outputs are
-   compared with the reference and the point is tried again in a fresh folder (where it kills, unless it lies
-   past the job's end);
+   compared with the reference and the point is tried again in a fresh folder, without the delay (where it
+   kills, unless the machine is so loaded that the run saw fewer changes than the reference: then once more, at
+   that run's last change but one);
 3. resumes the last chain to the end and compares its outputs with the reference (:func:`assert_same`: equal
    arrays and tensors, bit for bit, or whatever the job's ``outputs`` reduces them to);
 4. runs the command once more and checks that it exits 0 and leaves every file's bytes as they were, with no
@@ -161,9 +162,13 @@ def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Repor
     points = kill_points(seed, n_points, report.reference_events, min(gap, 1.0))
     folder = fresh(job, base, f"chain{report.chains}")
     for k, d in points:
-        # a chain that ends before the point: check it, retry in a fresh folder (without the delay)
-        for attempt in range(2):
-            outcome, seen, dt, _ = run(job, folder, (k, d if attempt == 0 else 0.0))
+        # a chain that ends before the point: check it, retry in a fresh folder (without the delay); a fresh
+        # run that ends before it too saw fewer changes than the reference (a loaded machine merges some):
+        # the last try kills at that run's last change but one
+        seen = k
+        for attempt in range(3):
+            at = (k, d) if attempt == 0 else (k if attempt == 1 else min(k, max(seen - 2, 0)), 0.0)
+            outcome, seen, dt, _ = run(job, folder, at)
             if outcome == "killed":
                 report.kills += 1
                 job.check_partial(folder, reference)
@@ -172,7 +177,7 @@ def run_kill_points(job: Job, base: Path, n_points: int, seed: int = 0) -> Repor
             assert_same(job.outputs(folder), reference, f"{job.name} after resumes ({folder.name})")
             report.chains += 1
             folder = fresh(job, base, f"chain{report.chains}")
-        report.points.append((k, round(d, 3), outcome))
+        report.points.append((at[0], round(d, 3), outcome))
     outcome, *_ = run(job, folder)
     assert outcome == "finished"
     assert_same(job.outputs(folder), reference, f"{job.name} after {report.kills} kills and resumes")
