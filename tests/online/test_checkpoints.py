@@ -102,7 +102,7 @@ def test_learn_without_demonstrations_fails_before_collecting():
 def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
     """A checkpoint in the layout the code before the split wrote: IBRL's networks under "loss" for every
     method. It loads into the method's class, which builds no IBRL network for AWR or filtered BC; it acts as
-    the same model saved in format 2 does, and hashes as before (its results files stay its own)."""
+    the same model saved in the current format does, and hashes as before (its results files stay its own)."""
     ft = _trained(method, demos)
     ft.save(tmp_path / "v2")
     v2 = torch.load(tmp_path / "v2" / "online.pt", weights_only=True)
@@ -113,7 +113,7 @@ def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
         ibrl_loss = v2["networks"]["loss"]
     else:  # the old code built (and never trained) IBRL's networks for this method too
         ibrl_loss = OnlineFinetuner(tiny_bc(), method="ibrl", **ONLINE).loss.state_dict()
-    v1 = {k: v for k, v in v2.items() if k not in ("networks", "method", "legacy_weights")}
+    v1 = {k: v for k, v in v2.items() if k not in ("networks", "method", "legacy_weights", "collection")}
     v1.update(format=FORMAT_V1, loss=ibrl_loss, awr_loss=v2["networks"].get("awr_loss"))
     assert sorted(v1) == V1_KEYS and {k.split(".")[0] for k in v1["loss"]} == V1_LOSS_PREFIXES
     old_weights = {**{f"bc.{k}": v for k, v in ft.bc.policy.state_dict().items()},
@@ -132,7 +132,7 @@ def test_format_1_checkpoint_loads_and_acts_the_same(method, demos, tmp_path):
     for a, b in zip(_actions(old), _actions(new)):
         np.testing.assert_array_equal(a, b)
     assert _sha(old.weights()) == _sha(old_weights)  # the model hash of the old code, kept
-    # saved again (format 2), it keeps that hash, and the file loads with weights_only=True
+    # saved again (the current format), it keeps that hash, and the file loads with weights_only=True
     old.save(tmp_path / "again")
     again = OnlineFinetuner.load(tmp_path / "again")
     assert torch.load(tmp_path / "again" / "online.pt", weights_only=True)["format"] == FORMAT
@@ -149,3 +149,23 @@ def test_a_checkpoint_loads_only_as_its_own_method(demos, tmp_path):
     torch.save({"format": "something/else"}, tmp_path / "awr" / "online.pt")
     with pytest.raises(ValueError, match="not an OnlineFinetuner checkpoint"):
         OnlineFinetuner.load(tmp_path / "awr")
+
+
+def test_finish_save_completes_a_save_killed_after_its_commit_point(demos, tmp_path):
+    """A save killed after ``online.pt`` was replaced leaves its buffers under the temporary name (and maybe no
+    config.json); with no later save to tidy up (the finished run started again), finish_save does it."""
+    from viola_rl.agents.online.checkpoint import finish_save
+
+    ft = _trained("ibrl", demos)
+    ft.save(tmp_path / "done")
+    whole = sorted(p.name for p in (tmp_path / "done").iterdir())
+    (tmp_path / "done" / "buffers").rename(tmp_path / "done" / ".buffers.killed")
+    (tmp_path / "done" / "config.json").unlink()
+    (tmp_path / "done" / ".buffers.partial").mkdir()  # a save killed before its commit point, earlier
+    finish_save(tmp_path / "done")
+    assert sorted(p.name for p in (tmp_path / "done").iterdir()) == whole
+    again = OnlineFinetuner.load(tmp_path / "done")
+    assert len(again.demo_buffer) == len(ft.demo_buffer) and again.config == ft.config
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "done").rglob("*")}
+    finish_save(tmp_path / "done")  # a complete folder: nothing written
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "done").rglob("*")} == before

@@ -82,7 +82,8 @@ def newer_format(found: Any, expected: str) -> bool:
 def refuse_newer_format(found: Any, where: str, *reads: str) -> None:
     """The one refusal of a file of a later format than this version ``reads`` (the first is the current)."""
     if newer_format(found, reads[0]):
-        known = " and ".join(repr(r) for r in reads)
+        names = [repr(r) for r in reads]
+        known = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
         raise CheckpointError(
             f"{where} was written by a newer viola_rl (format {found!r}; this version reads {known}); "
             "upgrade viola_rl (`pip install -U viola_rl`) to load it"

@@ -29,7 +29,7 @@ from torch import nn
 from torchrl.data import OfflineToOnlineReplayBuffer, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
-from viola_rl.agents.online import checkpoint
+from viola_rl.agents.online import checkpoint, resume
 from viola_rl.agents.online.common import _WindowEmbedding, make_collector
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.agents.online.data import OnlineReplay
@@ -46,8 +46,8 @@ class OnlineFinetuner(abc.ABC):
     """Online fine-tuning of a trained :class:`viola_rl.VIOLA` agent: IBRL, AWR or filtered BC (``method``).
 
     Args:
-        bc_agent: the trained VIOLA agent (``policy="viola"`` or ``"patch"``); its encoder is shared, not
-            copied, and its GMM head is the IL proposal (and what AWR and filtered BC fine-tune).
+        bc_agent: the trained VIOLA or VIOLAPatch agent; its encoder is shared, not copied, and its GMM head
+            is the IL proposal (and what AWR and filtered BC fine-tune).
         task: the task to collect on (default: the agent's).
         dataset: robomimic HDF5 with the demonstrations (and ``obs/proposals``) for the offline buffer.
         config: an :class:`OnlineConfig`, or pass its fields as keyword arguments.
@@ -120,6 +120,8 @@ class OnlineFinetuner(abc.ABC):
         self._eval_mode(True)  # acting mode between updates: collectors copy the policy in this mode
         self._eval_policy: WindowPolicy | None = None
         self._legacy_weights: dict[str, torch.Tensor] | None = None  # see checkpoint.upgrade
+        self._in_flight: dict[str, Any] | None = None  # the episode where collection stopped (resume.py)
+        self._live: tuple[Any, WindowPolicy, dict] | None = None  # inside learn(): collector, policy, pending
 
     @classmethod
     def _resolve_config(cls, config: OnlineConfig | None, overrides: dict[str, Any]) -> OnlineConfig:
@@ -195,8 +197,7 @@ class OnlineFinetuner(abc.ABC):
 
     @property
     def proposal_module(self) -> nn.Module | None:
-        """The module the collector envs propose boxes with (their :class:`~viola_rl.envs.ProposalTransform`;
-        None when the policy reads no proposals)."""
+        """The collector envs' proposal module (their ``ProposalTransform``; None: the policy reads none)."""
         if not self.encoder.uses_proposals:
             return None
         if self._proposal_module is None:
@@ -255,9 +256,9 @@ class OnlineFinetuner(abc.ABC):
 
     # -------------------------------------------------------------- updates
     def warm_start(self) -> dict[str, float]:
-        """Once, before any env step: the method's updates on demo batches (IBRL: ``actor_pretrain_steps``
-        then ``critic_pretrain_steps``; AWR: ``critic_pretrain_steps`` value-only steps; filtered BC: none).
-        Returns (and keeps in ``pretrain_metrics``) the last losses and the seconds spent."""
+        """Once, before any env step: the method's updates on demo batches (IBRL: actor then critic
+        pretraining; AWR: value-only steps; filtered BC: none). Returns (and keeps in ``pretrain_metrics``)
+        the last losses and the seconds spent."""
         metrics: dict[str, float] = {"actor_steps": 0.0, "critic_steps": 0.0}
         if self._warm_start_steps():
             if not len(self.demo_buffer):
@@ -333,7 +334,8 @@ class OnlineFinetuner(abc.ABC):
         """Collect and update until ``self.frames`` reaches ``total_frames`` (counted over resumes).
 
         ``callback(self, metrics)`` runs after each collector batch; returning False stops. With
-        ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames.
+        ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames. The
+        episode in flight where it stops is kept (and saved): a later ``learn`` goes on with it (``resume.py``).
         """
         from tqdm.auto import tqdm
 
@@ -349,14 +351,17 @@ class OnlineFinetuner(abc.ABC):
                 "learn() updates on batches that mix demonstrations in, and the offline buffer is empty: "
                 "build with OnlineFinetuner(..., dataset='demos.hdf5') or call load_demos(path) first"
             )
-        collector = self._make_collector(self.make_policy(explore=True), remaining)
+        policy = self.make_policy(explore=True)
+        collector = self._make_collector(policy, remaining)
         bar = tqdm(
             total=total_frames, initial=self.frames, disable=not progress_bar, desc="finetune", unit="frame"
         )
-        pending: dict[int, list[TensorDictBase]] = {}
-        last_ckpt, metrics = self.frames, {}
+        last_ckpt, metrics, started = self.frames, {}, False
         try:
+            pending = resume.restore(collector, policy, self._in_flight)
+            self._live = (collector, policy, pending)
             for batch in collector:
+                started = True
                 n = self._ingest(batch, pending)
                 self.frames += n
                 bar.update(n)
@@ -375,7 +380,12 @@ class OnlineFinetuner(abc.ABC):
                     last_ckpt = self.frames
                 if callback is not None and callback(self, metrics) is False:
                     break
+            self._in_flight = resume.snapshot(collector, policy, pending)
+        except BaseException:
+            self._in_flight = None if started else self._in_flight  # mid-batch: the in-flight state is gone
+            raise
         finally:
+            self._live = None
             bar.close()
             collector.shutdown()
         return self
@@ -387,10 +397,9 @@ class OnlineFinetuner(abc.ABC):
     ) -> tuple[np.ndarray, None]:
         """Actions for one or N envs (numpy obs as :meth:`viola_rl.VIOLA.predict` takes them).
 
-        IBRL: the critic's choice between the BC proposal and the RL actor's mean (never exploration noise);
-        the BC proposal is a GMM sample (``il_proposal="sample"``) unless ``deterministic``, which takes the
-        most probable component's mean. AWR and filtered BC: the BC policy, sampled unless ``deterministic``.
-        The token history is kept internally and restarted where ``episode_start`` is True.
+        IBRL: the critic's choice between the BC proposal (a GMM sample with ``il_proposal="sample"``, the
+        most probable mean if ``deterministic``) and the RL actor's mean (no noise). AWR and filtered BC: the
+        BC policy, sampled unless ``deterministic``. The token history restarts where ``episode_start``.
         """
         if self._eval_policy is None:
             self._eval_policy = self.make_policy(explore=False)
@@ -414,7 +423,7 @@ class OnlineFinetuner(abc.ABC):
         return checkpoint.finetuner_state(self)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (format 2, or format 1 as older versions wrote it)."""
+        """Restore :meth:`state_dict` (format 3, or an older one as older versions wrote it)."""
         checkpoint.restore(self, state)
 
     def save(self, path: str | os.PathLike, include_buffer: bool = True) -> Path:
@@ -423,8 +432,8 @@ class OnlineFinetuner(abc.ABC):
 
     @classmethod
     def load(cls, path: str | os.PathLike, bc_agent: Any = None, **overrides: Any) -> OnlineFinetuner:
-        """Rebuild from :meth:`save` (buffers included); ``learn`` then continues from the saved frame count.
-        Checkpoints of the older format 1 load too (see ``checkpoint.upgrade``)."""
+        """Rebuild from :meth:`save` (buffers included; older formats too: ``checkpoint.upgrade``); ``learn``
+        then continues from the saved frame count and the episode in flight (``resume.py``)."""
         from viola_rl.agents.imitation import ImitationAgent
 
         path = Path(path)

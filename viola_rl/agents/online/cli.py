@@ -11,6 +11,7 @@ import typing
 from collections.abc import Sequence
 from pathlib import Path
 
+from viola_rl.agents.online import checkpoint
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.args import COMMON, add_common, command_parser
@@ -24,7 +25,8 @@ FIELD_HELP = {
     "with a state-value critic; filtered_bc: BC on demos + successful episodes",
     "variant": "task variant the online episodes are collected in",
     "horizon": "episode length in env steps while collecting (default: the task's evaluation horizon)",
-    "num_workers": "collector processes (1: an in-process Collector); with --collector ray, Ray actors",
+    "num_workers": "collector processes (1: an in-process Collector, the one whose episode in flight a resume "
+    "continues exactly); with --collector ray, Ray actors",
     "collector": "local: TorchRL's Collector / MultiSyncCollector here; ray: its RayCollector on a Ray cluster "
     '(pip install -e ".[distributed]"), weights synced each round',
     "ray_address": "with --collector ray: the cluster's address (default: a local cluster, or RAY_ADDRESS's)",
@@ -149,6 +151,7 @@ def finetune_main(argv: Sequence[str] | None = None) -> int:
             ImitationAgent.load(src, device=args.device), args.task, dataset=args.dataset, **overrides
         )
     if src.is_dir() and ft.frames >= args.frames:
+        checkpoint.finish_save(src)  # the last save may have been killed after its commit point
         logging.getLogger(__name__).info("%s already holds %d frames; nothing to do", src, ft.frames)
         return 0
     ft.learn(args.frames, checkpoint_dir=args.out, checkpoint_every=args.checkpoint_every)
