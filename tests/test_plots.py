@@ -136,9 +136,10 @@ def test_a_learning_curve_without_values_still_draws_its_points(tmp_path):
 
 
 def test_the_examples_draw_their_curves_and_handle_a_missing_matplotlib(tmp_path, load_script, monkeypatch):
-    bc = load_script("examples/bc_sorting.py")
+    from viola_rl.commands import pipeline  # the stages examples/bc_<task>.py run
+
     steps = [float(s) for s in range(200)]
-    out = bc.learning_curve_png(steps, [2.0 - s / 200 for s in steps], [100.0, 199.0], [1.4, 1.1],
+    out = pipeline.learning_curve_png(steps, [2.0 - s / 200 for s in steps], [100.0, 199.0], [1.4, 1.1],
                                 tmp_path / "learning_curve.png", "VIOLA Sorting (quick)")  # fmt: skip
     _assert_png(out)
     online = load_script("examples/online_finetune.py")
