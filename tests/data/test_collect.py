@@ -168,6 +168,8 @@ def test_collect_layout_and_rendered_frames(fake_module: Path, tmp_path: Path) -
         assert g["obs/agentview_image"].shape == (t, 16, 16, 3)
         assert g["dones"][-1] == 1 and g["rewards"][-1] == 1.0
         assert "camera_obs" in f["data"].attrs["env_args"]
+        # every demo says who made it, as teleoperated and collect-robosuite demos do
+        assert {f["data"][n].attrs["source"] for n in f["data"]} == {"scripted:FakeExpert"}
 
 
 def test_settings_mismatch_on_resume(fake_module: Path, tmp_path: Path) -> None:

@@ -158,6 +158,8 @@ def _attempt(k: int, store: bool = True) -> dict[str, Any]:
             "dones": dones,
             "states": np.stack(rec["states"]),
             "model_file": env.model_xml(),
+            # who made the demo, as teleoperated and `collect-robosuite` demos say (scripted:<expert class>)
+            "attrs": {"source": f"scripted:{type(expert).__name__}"},
         }
     return _store(Path(cfg["parts_dir"]), result) if store else result
 
