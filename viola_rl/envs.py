@@ -54,7 +54,7 @@ from torchrl.envs import EnvBase
 
 from viola_envs.core import IMAGE_KEYS, TaskEnv, make_task
 from viola_envs.core import PROPRIO_KEYS as TASK_PROPRIO_KEYS
-from viola_rl.keys import ObsKeys
+from viola_rl.keys import AGENTVIEW, PROPOSALS, ObsKeys
 from viola_rl.proposals.transform import ProposalTransform  # noqa: F401  (the env's transform, one home)
 
 logger = logging.getLogger(__name__)
@@ -136,11 +136,20 @@ class ViolaEnv(EnvBase):
         warmup_steps: int = 0,
         obs_keys: ObsKeys | None = None,
         image_size: int | None = None,
+        proposal_module: torch.nn.Module | None = None,
+        proposal_image_size: int | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
         if obs_keys is not None and image_size is None:
             raise ValueError("ViolaEnv(obs_keys=...) needs image_size, the policy's frame size")
+        if proposal_module is not None and obs_keys is None:
+            raise ValueError(
+                "ViolaEnv(proposal_module=...) proposes on a foreign env's frames before they are resized and "
+                "needs obs_keys; for the project's tasks add viola_rl.envs.ProposalTransform instead"
+            )
         self.obs_keys, self.image_size = obs_keys, image_size
+        self.proposal_module = None if proposal_module is None else proposal_module.eval()
+        self.proposal_image_size = None if proposal_image_size is None else int(proposal_image_size)
         if int(warmup_steps) < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps!r}")
         self.warmup_steps = int(warmup_steps)
@@ -179,7 +188,31 @@ class ViolaEnv(EnvBase):
                 f"it has {sorted(obs)}"
             )
         arrays = {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in self.obs_keys.file_keys()}
+        if self.proposal_module is not None:
+            arrays[PROPOSALS] = self._propose(arrays[self.obs_keys.workspace])
         return policy_inputs(arrays, self.obs_keys, int(self.image_size))
+
+    @torch.no_grad()
+    def _propose(self, frame: torch.Tensor) -> torch.Tensor:
+        """(K, 4) boxes of the env's own (H, W, 3) workspace frame, before it is resized to the policy's size.
+
+        As ``viola-rl propose`` made the training demos' proposals on the file's frames (of the size the
+        policy records, ``proposal_image_size``); :func:`~viola_rl.data.inputs.policy_inputs` then scales
+        them with the frame, as it does for the demos. :class:`ProposalTransform` does not fit here: it runs
+        on the env's output, which is already resized."""
+        h, w = frame.shape[:2]
+        size = self.proposal_image_size
+        if size is not None and (h, w) != (size, size):
+            raise ValueError(
+                f"env {self._task.task!r} renders {h}x{w} px {self.obs_keys.workspace!r} frames, but the "
+                f"policy's training proposals were made on {size}x{size} px frames; build the env with the "
+                f"dataset's camera size (camera_heights=camera_widths={size})"
+            )
+        param = next(self.proposal_module.parameters(), None)
+        x = frame.permute(2, 0, 1)[None]
+        x = x if param is None else x.to(param.device)
+        out = self.proposal_module(TensorDict({AGENTVIEW: x}, [1]))
+        return out.get(PROPOSALS)[0].float().cpu()
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self, obs: dict[str, np.ndarray]) -> None:
@@ -232,6 +265,10 @@ class ViolaEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ conversions
+    def map_observation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """A raw observation of the wrapped task as this env delivers it (the policy's keys and sizes)."""
+        return self._read_obs(obs)
+
     def _read_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         if self.obs_keys is not None:
             return self._mapped(obs)
@@ -401,27 +438,47 @@ def make_env_from_args(
     seed: int | None = None,
     initial_states: Any = None,
     warmup_steps: int = 0,
+    proposal_module: torch.nn.Module | None = None,
+    proposal_image_size: int | None = None,
+    num_proposals: int | None = None,
     **env_kwargs: Any,
-) -> ViolaEnv:
+) -> EnvBase:
     """The TorchRL env of the simulator a dataset's ``env_args`` (robomimic's ``env_meta``) name.
 
     One of the project's tasks (``env_kwargs["task"]`` set) is built by :func:`make_env`; any other name is a
     robosuite env (``robosuite.make``, :mod:`viola_envs.foreign`), whose observations are mapped onto the
     policy's inputs by ``obs_keys`` (default: robosuite's names) and resized to ``image_size``. ``horizon``
-    counts policy steps; ``warmup_steps`` are added to it. ``env_kwargs`` replace entries of the file's."""
+    counts policy steps; ``warmup_steps`` are added to it. ``env_kwargs`` replace entries of the file's.
+
+    ``proposal_module`` (e.g. ``agent.get_proposal_module()``) adds ``proposals`` to every observation, made
+    as the training demos' were: on a foreign env's own workspace frame, before the resize, which must be
+    ``proposal_image_size`` px (the policy's :attr:`~viola_rl.VIOLA.proposal_image_size`); for one of the
+    project's tasks, on its frames through :class:`ProposalTransform` (``num_proposals`` boxes)."""
     kwargs = dict(env_args.get("env_kwargs") or {})
     if kwargs.get("task") is not None:
-        return make_env(
+        size = int(proposal_image_size or image_size)
+        if proposal_module is not None and (num_proposals is None or size != int(image_size)):
+            raise ValueError(
+                f"task {kwargs['task']!r}: proposals on its frames need num_proposals (K) and the policy's "
+                f"image_size ({image_size}) equal to the frames the proposals were made on ({size})"
+            )
+        env = make_env(
             kwargs["task"], kwargs.get("variant", "canonical"), image_size=image_size,
             controller=kwargs.get("controller", "OSC_POSITION"), proprio_keys=TASK_PROPRIO_KEYS[:2],
             device=device, seed=seed, initial_states=initial_states, warmup_steps=warmup_steps,
             horizon=horizon, render_quality=kwargs.get("render_quality", "fast"),
         )  # fmt: skip
+        if proposal_module is None:
+            return env
+        from torchrl.envs import TransformedEnv
+
+        return TransformedEnv(env, ProposalTransform(proposal_module, int(num_proposals)))
     from viola_envs.foreign import make_robosuite_task
 
     total = None if horizon is None else int(horizon) + int(warmup_steps)
     task = make_robosuite_task(env_args, horizon=total, **env_kwargs)
     return ViolaEnv(
         task, obs_keys=obs_keys or ObsKeys(), image_size=image_size, device=device, seed=seed,
-        initial_states=initial_states, warmup_steps=warmup_steps,
+        initial_states=initial_states, warmup_steps=warmup_steps, proposal_module=proposal_module,
+        proposal_image_size=proposal_image_size,
     )  # fmt: skip

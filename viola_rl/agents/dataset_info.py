@@ -3,8 +3,8 @@
 :func:`read_dataset_info` reads a robomimic HDF5 file's first training demo and attributes once: sizes the
 policy is built with (image size, action and proprio sizes, K proposals), the train / held-out demo names, the
 file keys that are the policy's inputs (:class:`~viola_rl.keys.ObsKeys`), the env it names (``env_args``), and
-the provenance a checkpoint records so acting can match training (the proposal source and the render quality
-of the frames).
+the provenance a checkpoint records so acting can match training (the proposal source, the size of the frames
+the proposals were made on, and the render quality of the frames).
 """
 
 from __future__ import annotations
@@ -65,6 +65,8 @@ def read_dataset_info(
         "gripper_dim": d.gripper_dim,
         "num_proposals": d.num_proposals,
         "proposal_source": _attr_str(attrs.get("proposal_source")),
+        # the proposals were made on the workspace frames as the file stores them: acting proposes at this size
+        "proposal_image_size": d.image_size if d.num_proposals else None,
         "task": d.project_task,
         "env_args": d.env_args,
         "obs_keys": d.obs_keys,

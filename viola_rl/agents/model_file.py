@@ -4,7 +4,8 @@
 One ``torch.save`` dict of plain tensors and containers (``torch.load(weights_only=True)`` reads it), tagged
 ``"format": FORMAT``: ``policy`` (the state dict on the CPU), ``policy_config`` and ``train_config`` (as plain
 dicts, enough to rebuild the network), ``task``, ``dataset`` (its path), ``proposal_source`` and
-``render_quality`` (what acting must match), ``obs_keys`` and ``env_args`` (the dataset's input keys and the env
+``render_quality`` (what acting must match), ``proposal_image_size`` (the side of the workspace frames the
+training demos' proposals were made on: acting proposes on frames of that size), ``obs_keys`` and ``env_args`` (the dataset's input keys and the env
 it names), ``cnn_autocast_at_runtime`` (see
 :func:`viola_rl.hardware.saved_policy_config`) and ``best`` (the selected training step and its loss, or None).
 Files written before a key existed still load: the readers here and in :mod:`viola_rl.hardware` /
@@ -32,6 +33,7 @@ __all__ = [
     "policy_config_dict",
     "read_model_file",
     "read_policy_weights",
+    "saved_proposal_image_size",
     "saved_render_quality",
     "write_model_file",
 ]
@@ -56,6 +58,7 @@ def write_model_file(
     best: Mapping[str, Any] | None,
     obs_keys: Mapping[str, Any] | None = None,
     env_args: Mapping[str, Any] | None = None,
+    proposal_image_size: int | None = None,
 ) -> Path:
     """Write a model file to ``path`` atomically; returns the path."""
     payload = {
@@ -66,6 +69,7 @@ def write_model_file(
         "task": task,
         "dataset": None if dataset is None else str(dataset),
         "proposal_source": proposal_source,
+        "proposal_image_size": None if proposal_image_size is None else int(proposal_image_size),
         "render_quality": render_quality,
         # policy_config's cnn_autocast follows cnn_autocast_for (None = decided from the hardware at run time)
         "cnn_autocast_at_runtime": True,
@@ -87,6 +91,18 @@ def saved_render_quality(data: Mapping[str, Any]) -> str | None:
             quality = read_dataset_info(dataset).get("render_quality")
         quality = quality or "full"
     return quality
+
+
+def saved_proposal_image_size(data: Mapping[str, Any]) -> int | None:
+    """The side of the frames a model file's training proposals were made on; files saved before model files
+    recorded it take their dataset's when it is still there, else None (acting proposes on the frames it
+    gets, as it did then)."""
+    if "proposal_image_size" in data:
+        return data["proposal_image_size"]
+    dataset = data.get("dataset")
+    if dataset is not None and Path(dataset).exists():
+        return read_dataset_info(dataset, check_env=False).get("proposal_image_size")
+    return None
 
 
 def read_policy_weights(

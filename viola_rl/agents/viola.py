@@ -33,6 +33,7 @@ from viola_rl.agents.dataset_info import read_dataset_info
 from viola_rl.agents.model_file import (
     read_model_file,
     read_policy_weights,
+    saved_proposal_image_size,
     saved_render_quality,
     write_model_file,
 )
@@ -123,6 +124,10 @@ class VIOLA:
         #: where the training demos' proposals came from (``viola-rl propose``'s ``proposal_source``, e.g.
         #: ``"sim_rpn:<weights digest>"``); acting proposes with the same weights (:meth:`get_proposal_module`)
         self.proposal_source: str | None = self.info.get("proposal_source")
+        #: the side of the workspace frames those proposals were made on (the file's frames, before they are
+        #: resized to the policy's ``image_size``); acting proposes on frames of this size (None: unknown, the
+        #: frames acting gets)
+        self.proposal_image_size: int | None = self.info.get("proposal_image_size")
         #: render quality of the training demos' frames (``viola_envs.meshes``); envs it acts in must match
         self.render_quality: str | None = self.info.get("render_quality")
         self.logger_kind, self.log_dir = logger, Path(log_dir)
@@ -250,20 +255,33 @@ class VIOLA:
         """The module that proposes boxes for observations without ``proposals`` (``agentview_image`` in,
         ``proposals`` out): the one given to the constructor, else the shipped sim RPN, with the weights that
         proposed the training demos (:attr:`proposal_source`; older shipped versions are kept for this, the
-        current default when the source is unknown), configured for this
-        policy's image size and K (frames below the RPN's training size are upsampled for it, as
-        ``viola-rl propose`` does for the training demos). Built once, and shared by whoever acts with this
-        policy (:class:`viola_rl.OnlineFinetuner` too)."""
+        current default when the source is unknown), configured for K and for the frames the training
+        proposals were made on (:attr:`proposal_image_size`, else this policy's image size; frames below the
+        RPN's training size are upsampled for it, as ``viola-rl propose`` does for the training demos). Built
+        once, and shared by whoever acts with this policy (:class:`viola_rl.OnlineFinetuner` too)."""
         if self.proposal_module is None:
             from viola_rl.proposals.rpn import proposal_module_for
 
             cfg = self.policy_config
             self.proposal_module = proposal_module_for(
-                self.proposal_source, cfg.image_size, cfg.num_proposals, self.device
+                self.proposal_source,
+                self.proposal_image_size or cfg.image_size,
+                cfg.num_proposals,
+                self.device,
             )
         return self.proposal_module
 
     def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
+        size = int(agentview.shape[-1])
+        if self.proposal_image_size is not None and self.proposal_image_size != size:
+            raise ValueError(
+                f"this policy's training proposals were made on {self.proposal_image_size} px workspace frames, "
+                f"but the observation has {size} px frames and no 'proposals'; proposing on these would give "
+                "other boxes than training saw. Act through an env that proposes on its own "
+                f"{self.proposal_image_size} px frames (viola_rl.envs.make_env_from_args(..., "
+                "proposal_module=agent.get_proposal_module(), proposal_image_size=agent.proposal_image_size), "
+                "as `viola-rl eval-env` does), or pass 'proposals' made on them, scaled to the policy's frames"
+            )
         module = self.get_proposal_module()
         out = module(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
         return out.get("proposals") if isinstance(out, TensorDictBase) else out
@@ -340,6 +358,7 @@ class VIOLA:
             best=best,
             obs_keys=self.obs_keys.to_dict(),
             env_args=self.env_args,
+            proposal_image_size=self.proposal_image_size,
         )
 
     @classmethod
@@ -364,6 +383,7 @@ class VIOLA:
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
         agent.proposal_source = saved_proposal_source(data)
+        agent.proposal_image_size = saved_proposal_image_size(data)
         agent.render_quality = saved_render_quality(data)
         agent.obs_keys = ObsKeys.from_dict(data.get("obs_keys"))
         agent.env_args = data.get("env_args")
@@ -385,10 +405,20 @@ class VIOLA:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_eval_episodes: int | None = None, variant: str = "canonical", **kwargs: Any):
-        """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task)."""
+        """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task, or of
+        the robosuite env its foreign dataset names, proposing on that env's frames as the demos were)."""
         from viola_rl.evaluation.rollout import evaluate_policy
 
         env = self.env
+        if env is None and self.task is None and self.env_args:  # a foreign dataset's env (robosuite.make)
+            from viola_rl.envs import make_env_from_args
+
+            cfg = self.policy_config
+            env = self.env = make_env_from_args(
+                self.env_args, obs_keys=self.obs_keys, image_size=cfg.image_size,
+                proposal_module=self.get_proposal_module() if self.uses_proposals else None,
+                proposal_image_size=self.proposal_image_size, num_proposals=cfg.num_proposals,
+            )  # fmt: skip
         if env is None:
             import viola_envs
 

@@ -12,7 +12,8 @@
 
 The episodes run through the same pieces as :func:`viola_rl.evaluation.parallel.evaluate_parallel`: the
 TorchRL env (:func:`viola_rl.envs.make_env_from_args`, the file's keys mapped onto the policy's inputs and
-resized), TorchRL worker processes, the one episode loop with its warm-up
+resized, the proposals made in the workers on the env's own frames as the training demos' were), TorchRL
+worker processes, the one episode loop with its warm-up
 (:func:`~viola_rl.evaluation.parallel.run_episodes`), and a :class:`~viola_rl.evaluation.results.ResultsFile`
 (one line per finished episode; a rerun skips what is there).
 
@@ -33,7 +34,7 @@ import torch
 
 from viola_rl.atomic import atomic_write_json
 from viola_rl.evaluation.engine import WARMUP_STEPS
-from viola_rl.evaluation.parallel import EpisodeSpec, deal_scenes, run_episodes
+from viola_rl.evaluation.parallel import EpisodeSpec, deal_scenes, run_episodes, worker_proposals
 from viola_rl.evaluation.results import ResultsFile, results_header, summarize
 from viola_rl.keys import ObsKeys
 
@@ -79,12 +80,13 @@ def dataset_scenes(path: str | os.PathLike, names: Sequence[str] | None = None) 
         return specs
 
 
-def _worker_env(env_args, obs_keys, image_size, horizon, states):  # noqa: ANN001, ANN202
+def _worker_env(env_args, obs_keys, image_size, horizon, states, props=None, proposal_size=None):  # noqa: ANN001, ANN202
     from viola_rl.envs import make_env_from_args
 
+    module, k = props or (None, None)
     return make_env_from_args(
         env_args, obs_keys=ObsKeys.from_dict(obs_keys), image_size=image_size, horizon=horizon,
-        initial_states=states,
+        initial_states=states, proposal_module=module, proposal_image_size=proposal_size, num_proposals=k,
     )  # fmt: skip
 
 
@@ -130,6 +132,9 @@ def evaluate_in_dataset_env(
         queues = deal_scenes(todo, num_workers)
         keys = getattr(agent, "obs_keys", None) or ObsKeys()
         size = int(agent.policy_config.image_size)
+        # a policy that reads proposals gets them from its env workers, made on the env's own frames before
+        # they are resized, as the training demos' were (ViolaEnv(proposal_module=...))
+        props = worker_proposals(agent)
         fns = [
             functools.partial(
                 _worker_env,
@@ -138,6 +143,8 @@ def evaluate_in_dataset_env(
                 size,
                 h + WARMUP_STEPS,
                 np.stack([s.state for s in q]),
+                props,
+                getattr(agent, "proposal_image_size", None),
             )
             for q in queues
         ]

@@ -74,6 +74,24 @@ def _task_env(env: Any) -> Any:
     return task
 
 
+def _mapper(env: Any) -> Callable[[dict], dict] | None:
+    """How a task observation becomes the policy's: a :class:`~viola_rl.envs.ViolaEnv` over a foreign
+    robosuite env maps its own keys and sizes (and proposes on its frames) as its TorchRL output does; the
+    project's tasks already use the policy's keys (None). A bare foreign task has no mapping: refused."""
+    if getattr(env, "obs_keys", None) is not None:
+        return env.map_observation
+    from viola_envs.foreign import RobosuiteTask
+
+    if isinstance(env, RobosuiteTask):
+        raise TypeError(
+            f"evaluate_policy got robosuite's {env.task!r} unwrapped, whose observations are not the policy's "
+            "inputs; pass viola_rl.envs.make_env_from_args(agent.env_args, obs_keys=agent.obs_keys, "
+            "image_size=agent.policy_config.image_size, proposal_module=agent.get_proposal_module(), "
+            "proposal_image_size=agent.proposal_image_size), or use `viola-rl eval-env`"
+        )
+    return None
+
+
 def _reset(task: Any, episode: int, fixed: tuple[np.ndarray, np.ndarray | None] | None, seed: int | None):
     if fixed is None:
         return task.reset(seed=None if seed is None else seed + episode), None
@@ -96,8 +114,15 @@ class _LocalEnvs:
     """The :class:`~viola_rl.evaluation.engine.EnvBatch` of task envs in this process: worker ``i`` resets to
     the episode it is given (its fixed scene ``episode mod N``, or a random one seeded ``seed + episode``)."""
 
-    def __init__(self, envs: list[Any], fixed: tuple[np.ndarray, np.ndarray | None] | None, seed: int | None):
+    def __init__(
+        self,
+        envs: list[Any],
+        fixed: tuple[np.ndarray, np.ndarray | None] | None,
+        seed: int | None,
+        mappers: Sequence[Callable[[dict], dict] | None] = (),
+    ):
         self.envs, self.fixed, self.seed = envs, fixed, seed
+        self.mappers = list(mappers) or [None] * len(envs)
         self.action_dim = int(envs[0].action_dim)
         self.obs: list[dict | None] = [None] * len(envs)
         self.scene_of: dict[int, int | None] = {}
@@ -105,7 +130,11 @@ class _LocalEnvs:
     def reset(self, episodes: Sequence[int | None]) -> None:
         for i, ep in enumerate(episodes):
             if ep is not None:
-                self.obs[i], self.scene_of[ep] = _reset(self.envs[i], ep, self.fixed, self.seed)
+                obs, self.scene_of[ep] = _reset(self.envs[i], ep, self.fixed, self.seed)
+                self.obs[i] = self._map(i, obs)
+
+    def _map(self, i: int, obs: dict) -> dict:
+        return obs if self.mappers[i] is None else self.mappers[i](obs)
 
     def observation(self) -> dict[str, np.ndarray]:
         # a worker that never started (fewer episodes than envs) repeats another's observation: same batch size
@@ -115,7 +144,8 @@ class _LocalEnvs:
     def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
         out = {}
         for i in np.flatnonzero(active).tolist():
-            self.obs[i], _, terminated, truncated, info = self.envs[i].step(action[i])
+            obs, _, terminated, truncated, info = self.envs[i].step(action[i])
+            self.obs[i] = self._map(i, obs)
             success = bool(terminated or info.get("success", False))
             out[i] = (success, bool(info.get("sim_failure", False)), bool(truncated))
         return out
@@ -159,12 +189,14 @@ def evaluate_policy(
 
     from viola_rl.envs import check_render_quality
 
-    envs = [_task_env(e) for e in (env if isinstance(env, (list, tuple)) else [env])]
+    given = list(env) if isinstance(env, (list, tuple)) else [env]
+    mappers = [_mapper(e) for e in given]
+    envs = [_task_env(e) for e in given]
     for e in envs:
         quality = getattr(e, "render_quality", None)
         if quality is not None:
             check_render_quality(getattr(model, "render_quality", None), quality, allow=allow_render_mismatch)
-    batch = _LocalEnvs(envs, as_initial_states(initial_states), seed)
+    batch = _LocalEnvs(envs, as_initial_states(initial_states), seed, mappers)
     successes: dict[int, bool] = {}
     lengths: dict[int, int] = {}
     videos: dict[int, list[np.ndarray]] = {}
