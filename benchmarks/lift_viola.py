@@ -3,17 +3,22 @@
 Stages (each skipped when its output exists, so an interrupted run resumes):
 
 1. collect: ``--demos`` scripted Lift demos (:class:`viola_envs.foreign.LiftExpert`, OSC_POSE 7-D) at
-   ``--image-size`` px with robosuite's ``robosuite.make("Lift", ...)`` -> ``outputs/lift_viola/lift.hdf5``;
-2. propose: the shipped sim RPN's top-K boxes of every agentview frame (``viola-rl propose``);
-3. train: the ``--preset`` for ``--steps`` steps (84 px frames resized to the preset's size, K per run),
-   resumable from the run's ``last.pt`` -> ``outputs/lift_viola/model.pt``;
+   ``--image-size`` px with robosuite's ``robosuite.make("Lift", ...)`` -> ``<out>/lift.hdf5`` (or
+   ``--reuse-demos`` copies an earlier run's file, and its collect time);
+2. propose: the shipped sim RPN's top-K boxes of every agentview frame, on the file's frames (``viola-rl
+   propose``);
+3. train: the ``--preset`` for ``--steps`` steps (the frames resized to the preset's size, boxes scaled with
+   them, K per run), resumable from the run's ``last.pt`` -> ``<out>/model.pt`` (which records the frame size
+   the proposals were made on);
 4. evaluate: ``--episodes`` fixed seeds (0 ... N-1) in robosuite's Lift through the TorchRL env and the
-   resumable evaluator -> ``outputs/lift_viola/eval.jsonl``.
+   resumable evaluator; the env workers propose on the env's own frames, before the resize, as the demos'
+   proposals were made -> ``<out>/eval.jsonl``.
 
-    nice -n 5 python benchmarks/lift_viola.py --demos 30 --steps 500 --episodes 50
+    python benchmarks/lift_viola.py --demos 30 --steps 500 --episodes 50 --out outputs/lift_viola
 
-Writes results/lift_viola.json and .md (atomically): success over the seeds, seconds per stage (summed over
-resumed runs), the machine, and the commit.
+``--until STAGE`` stops after a stage; the same command without it resumes. Writes results/lift_viola.json and
+.md (atomically): success over the seeds, seconds per stage (summed over resumed runs), the machine, the commit
+and, with ``--notes FILE``, that file's findings.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -75,6 +81,19 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=60, help="policy steps per evaluation episode")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--checkpoint-every", type=int, default=100, help="training steps between selection checks"
+    )
+    p.add_argument("--snapshot-every", type=int, default=None, help="keep the weights every N steps (probes)")
+    p.add_argument(
+        "--reuse-demos", default=None,
+        help="copy this earlier run's lift.hdf5 instead of collecting (its folder's timing.json gives collect's s)",
+    )  # fmt: skip
+    p.add_argument(
+        "--until", choices=("collect", "propose", "train", "evaluate"), default="evaluate",
+        help="stop after this stage (a later run with the same --out resumes)",
+    )  # fmt: skip
+    p.add_argument("--notes", default=None, help="a Markdown file appended to the results (findings)")
     p.add_argument("--out", default="outputs/lift_viola")
     p.add_argument("--results", default="results/lift_viola")
     args = p.parse_args()
@@ -90,8 +109,19 @@ def main() -> None:
 
     from viola_rl.data.episodes import collect_robosuite_demos
 
+    if args.reuse_demos and not data.exists():
+        reused = Path(args.reuse_demos)
+        shutil.copyfile(reused, out / "lift.hdf5.part")
+        os.replace(out / "lift.hdf5.part", data)
+        earlier = reused.parent / "timing.json"
+        if earlier.exists():  # the collect seconds are those of the run that collected the file
+            stages.seconds["collect"] = json.loads(earlier.read_text())["collect"]
+        atomic_write_json(stages.path, stages.seconds, indent=2)
+        atomic_write_text(out / "demos_from.txt", f"{reused.resolve()}\n")
     stages.run("collect", data.exists(), lambda: collect_robosuite_demos(
         data, args.demos, image_size=args.image_size, seed=0, noise=0.1))  # fmt: skip
+    if args.until == "collect":
+        return
 
     def propose() -> None:
         from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
@@ -102,17 +132,22 @@ def main() -> None:
         proposed.write_text("ok\n")
 
     stages.run("propose", proposed.exists(), propose)
+    if args.until == "propose":
+        return
 
     def train() -> None:
         from viola_rl.agents.viola import VIOLA
 
         model = VIOLA(None, data, args.preset, log_dir=out / "runs", exp_name="lift", num_proposals=args.k,
                       total_steps=args.steps, batch_size=args.batch_size, lr=args.lr, num_demos=None,
-                      lr_schedule="cosine", checkpoint_every=100, checkpoint_batches=4)  # fmt: skip
+                      lr_schedule="cosine", checkpoint_every=args.checkpoint_every, checkpoint_batches=4,
+                      snapshot_every=args.snapshot_every)  # fmt: skip
         model.learn(progress_bar=False, resume=True)
         model.save(model_path)
 
     stages.run("train", model_path.exists(), train)
+    if args.until == "train":
+        return
 
     from viola_rl.agents.viola import VIOLA
     from viola_rl.evaluation.dataset_env import evaluate_in_dataset_env, seed_scenes
@@ -135,22 +170,51 @@ def main() -> None:
     write_results(args, agent, summary, stages.seconds, data)
 
 
-def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None:  # noqa: ANN001
+def _demo_counts(data: Path) -> tuple[list[int], int]:
+    """(steps of every demo, number of held-out demos in mask/valid)."""
     import h5py
 
+    with h5py.File(data, "r") as f:
+        lengths = [int(f["data"][k].attrs["num_samples"]) for k in f["data"] if k.startswith("demo_")]
+        valid = len(f["mask/valid"]) if "mask" in f and "valid" in f["mask"] else 0
+    return lengths, valid
+
+
+def _command(args) -> str:  # noqa: ANN001
+    cmd = (
+        f"python benchmarks/lift_viola.py --demos {args.demos} --preset {args.preset} --steps {args.steps} "
+        f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
+        f"--horizon {args.horizon} --out {args.out}"
+    )
+    for flag, value in (("--reuse-demos", args.reuse_demos), ("--snapshot-every", args.snapshot_every),
+                        ("--notes", args.notes)):  # fmt: skip
+        if value is not None:
+            cmd += f" {flag} {value}"
+    return cmd
+
+
+def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None:  # noqa: ANN001
     from viola_rl.hardware import machine_info
 
     s = summary["variants"]["seeds"]
     n = sum(s["episodes_per_run"].values())
-    with h5py.File(data, "r") as f:
-        lengths = [int(f["data"][k].attrs["num_samples"]) for k in f["data"] if k.startswith("demo_")]
+    lengths, valid = _demo_counts(data)
+    out = Path(args.out)
+    reused = (out / "demos_from.txt").read_text().strip() if (out / "demos_from.txt").exists() else None
+    episodes = [
+        json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines() if '"episode"' in line
+    ]
+    won = sorted(e["episode"] for e in episodes if e.get("type") == "episode" and e.get("success"))
     cfg = agent.policy_config
     record = {
         "env": "robosuite Lift (robosuite.make), Panda, OSC_POSE 7-D",
         "demos": len(lengths),
+        "heldout_demos": valid,
         "demo_steps": sum(lengths),
+        "demos_reused_from": reused,
         "collected_image_size": args.image_size,
         "policy_image_size": cfg.image_size,
+        "proposal_image_size": agent.proposal_image_size,
         "num_proposals": cfg.num_proposals,
         "history": cfg.history,
         "preset": args.preset,
@@ -160,44 +224,50 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "episodes": n,
         "horizon": args.horizon,
         "success_rate": s["success_mean"],
+        "successful_seeds": won,
         "mean_length": s["mean_length"],
         "seconds": {k: round(v, 1) for k, v in seconds.items()},
         "commit": _commit(),
         "machine": machine_info(),
-        "command": (
-            f"python benchmarks/lift_viola.py --demos {args.demos} --preset {args.preset} --steps {args.steps} "
-            f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
-            f"--horizon {args.horizon}"
-        ),  # fmt: skip
+        "command": _command(args),
     }
     atomic_write_json(f"{args.results}.json", record, indent=2, sort_keys=True)
     m = record["machine"]
+    collect_note = (
+        f" The demos were collected by an earlier run of this script ({reused}); its collect time is shown."
+        if reused
+        else ""
+    )
     lines = [
         "# VIOLA on robosuite's own Lift (a foreign env and layout)",
         "",
         f"`{record['command']}` (commit {record['commit']}; {m.get('cpu', '?')}, "
         f"{m.get('cpu_count', '?')} cores shared with other jobs).",
         "",
-        f'- Data: {record["demos"]} scripted demos ({record["demo_steps"]} steps) of `robosuite.make("Lift")`'
-        f" with OSC_POSE (7-D actions), {args.image_size} px agentview + eye-in-hand, robomimic layout.",
+        f"- Data: {record['demos']} scripted demos ({record['demo_steps']} steps; {valid} of them held out for"
+        f' checkpoint selection) of `robosuite.make("Lift")` with OSC_POSE (7-D actions), {args.image_size} px'
+        " agentview + eye-in-hand, robomimic layout.",
         f"- Policy: VIOLA, `{args.preset}` preset ({cfg.image_size} px: the {args.image_size} px frames resized),"
-        f" K = {cfg.num_proposals} sim-RPN proposals, history {cfg.history}, {args.steps} training steps of"
-        f" batch {args.batch_size}, lr {args.lr} (cosine), every demo.",
+        f" K = {cfg.num_proposals} sim-RPN proposals made on the {agent.proposal_image_size} px frames (training"
+        " and acting alike: the eval workers propose on the env's own frames before the resize), history"
+        f" {cfg.history}, {args.steps} training steps of batch {args.batch_size}, lr {args.lr} (cosine).",
         f"- Evaluation: {n} fixed seeds (0-{n - 1}), {args.horizon} policy steps after a 5-step warm-up, in"
-        " robosuite's Lift through the TorchRL env and the resumable evaluator.",
+        " robosuite's Lift through the TorchRL env and the resumable evaluator; actions sampled from the GMM"
+        " (the paper's protocol).",
         "",
         "| success | mean episode length | " + " | ".join(f"{k} (s)" for k in record["seconds"]) + " |",
         "|---|---|" + "---|" * len(record["seconds"]),
-        f"| {100 * record['success_rate']:.0f} % ({round(record['success_rate'] * n)}/{n}) | "
+        f"| {100 * record['success_rate']:.0f} % ({len(won)}/{n}) | "
         f"{record['mean_length']:.1f} | " + " | ".join(f"{v:.0f}" for v in record["seconds"].values()) + " |",
         "",
-        "Lift is easy; the point is that a dataset and env this project did not write work end to end. The",
-        f"training budget ({args.steps} steps of batch {args.batch_size}, the `{args.preset}` preset's small"
-        " network) was sized to fit the time left on a CPU shared with other jobs (load average"
-        f" {m.get('load_average', '?')} at the end): the success rate measures that budget, not what VIOLA can"
-        " reach on Lift. Times are wall-clock under that load (upper bounds); collect and propose include the"
-        " robosuite env builds. Evaluation samples the GMM (the paper's protocol).",
+        f"Successful seeds: {won}.",
+        "",
+        "Times are wall-clock on a CPU shared with other jobs (load average"
+        f" {m.get('load_average', '?')} at the end), so they are upper bounds; collect and propose include the"
+        f" robosuite env builds.{collect_note}",
     ]
+    if args.notes:
+        lines += ["", Path(args.notes).read_text().strip()]
     atomic_write_text(f"{args.results}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
