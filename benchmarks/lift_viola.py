@@ -77,6 +77,11 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=8, help="windows per step")
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate")
     p.add_argument("--k", type=int, default=6, help="proposals per frame (K, set per run)")
+    p.add_argument(
+        "--min-std", type=float, default=None,
+        help="the GMM's smallest std (default: the policy's 1e-4); Lift's scripted demos have constant rotation "
+        "and +-1 gripper actions, whose NLL then dominates the clipped gradient",
+    )  # fmt: skip
     p.add_argument("--episodes", type=int, default=50, help="fixed seeds 0..N-1 to evaluate on")
     p.add_argument("--horizon", type=int, default=60, help="policy steps per evaluation episode")
     p.add_argument("--workers", type=int, default=2)
@@ -141,7 +146,8 @@ def main() -> None:
         model = VIOLA(None, data, args.preset, log_dir=out / "runs", exp_name="lift", num_proposals=args.k,
                       total_steps=args.steps, batch_size=args.batch_size, lr=args.lr, num_demos=None,
                       lr_schedule="cosine", checkpoint_every=args.checkpoint_every, checkpoint_batches=4,
-                      snapshot_every=args.snapshot_every)  # fmt: skip
+                      snapshot_every=args.snapshot_every,
+                      **({} if args.min_std is None else {"min_std": args.min_std}))  # fmt: skip
         model.learn(progress_bar=False, resume=True)
         model.save(model_path)
 
@@ -186,8 +192,8 @@ def _command(args) -> str:  # noqa: ANN001
         f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
         f"--horizon {args.horizon} --out {args.out}"
     )
-    for flag, value in (("--reuse-demos", args.reuse_demos), ("--snapshot-every", args.snapshot_every),
-                        ("--notes", args.notes)):  # fmt: skip
+    for flag, value in (("--min-std", args.min_std), ("--reuse-demos", args.reuse_demos),
+                        ("--snapshot-every", args.snapshot_every), ("--notes", args.notes)):  # fmt: skip
         if value is not None:
             cmd += f" {flag} {value}"
     return cmd
@@ -217,6 +223,7 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "proposal_image_size": agent.proposal_image_size,
         "num_proposals": cfg.num_proposals,
         "history": cfg.history,
+        "min_std": cfg.min_std,
         "preset": args.preset,
         "train_steps": args.steps,
         "batch_size": args.batch_size,
