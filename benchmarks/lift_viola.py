@@ -87,6 +87,10 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(
+        "--proprio-norm", action="store_true",
+        help="normalise the arm and gripper inputs by the demos' statistics (the cpu preset does; quick does not)",
+    )  # fmt: skip
+    p.add_argument(
         "--checkpoint-every", type=int, default=100, help="training steps between selection checks"
     )
     p.add_argument("--snapshot-every", type=int, default=None, help="keep the weights every N steps (probes)")
@@ -147,6 +151,7 @@ def main() -> None:
                       total_steps=args.steps, batch_size=args.batch_size, lr=args.lr, num_demos=None,
                       lr_schedule="cosine", checkpoint_every=args.checkpoint_every, checkpoint_batches=4,
                       snapshot_every=args.snapshot_every,
+                      proprio_norm=args.proprio_norm,
                       **({} if args.min_std is None else {"min_std": args.min_std}))  # fmt: skip
         model.learn(progress_bar=False, resume=True)
         model.save(model_path)
@@ -192,6 +197,8 @@ def _command(args) -> str:  # noqa: ANN001
         f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
         f"--horizon {args.horizon} --out {args.out}"
     )
+    if args.proprio_norm:
+        cmd += " --proprio-norm"
     for flag, value in (("--min-std", args.min_std), ("--reuse-demos", args.reuse_demos),
                         ("--snapshot-every", args.snapshot_every), ("--notes", args.notes)):  # fmt: skip
         if value is not None:
@@ -224,6 +231,7 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "num_proposals": cfg.num_proposals,
         "history": cfg.history,
         "min_std": cfg.min_std,
+        "proprio_norm": cfg.proprio_norm,
         "preset": args.preset,
         "train_steps": args.steps,
         "batch_size": args.batch_size,
