@@ -10,14 +10,14 @@ import pytest
 
 from viola_rl.evaluation.open_loop import _finger_rule_accuracy, open_loop_errors
 
-from ._helpers import K, make_agent, make_dataset
+from ._helpers import SIZE, K, make_agent, make_dataset
 
 
 class _EchoPolicy:
     """Acts as a function of the current frame's joints, so its exact answer is known; records restarts."""
 
     uses_proposals = True
-    policy_config = SimpleNamespace(num_proposals=K)
+    policy_config = SimpleNamespace(num_proposals=K, image_size=SIZE)
 
     def __init__(self, flip_gripper: bool = False) -> None:
         self.flip, self.starts, self.calls = flip_gripper, [], 0

@@ -54,38 +54,40 @@ def open_loop_errors(
     "steps"}``; the means are over all steps of all replayed demos.
     """
     from viola_rl.data.hdf5 import demo_names, open_dataset
+    from viola_rl.data.inputs import load_policy_inputs
+    from viola_rl.keys import ObsKeys
 
     with open_dataset(dataset) as f:
         names = demo_names(f, split)[:max_demos]
-        if not names:
-            raise ValueError(f"{dataset}: no demos in split {split!r}")
-        keys = list(OBS_KEYS) + (["proposals"] if agent.uses_proposals else [])
-        per_demo, all_err, all_hit, all_open, all_grip = [], [], [], [], []
-        for name in names:
-            g = f["data"][name]
-            missing = [k for k in keys if k not in g["obs"]]
-            if missing:
-                raise KeyError(f"{dataset}/{name}: no obs {missing}; run `viola-rl propose` for proposals")
-            obs = {k: g["obs"][k][()] for k in keys}
-            if "proposals" in obs:
-                obs["proposals"] = obs["proposals"][:, : agent.policy_config.num_proposals]
-            actions = g["actions"][()].astype(np.float32)
-            state = None
-            pred = np.empty_like(actions)
-            for t in range(len(actions)):
-                frame = {k: v[t : t + 1] for k, v in obs.items()}
-                a, state = agent.predict(frame, state=state, episode_start=np.array([t == 0]),
-                                         deterministic=deterministic)  # fmt: skip
-                pred[t] = a[0]
-            err = (pred - actions) ** 2
-            hit = np.sign(pred[:, -1]) == np.sign(actions[:, -1])
-            per_demo.append({"demo": name, "steps": len(actions), "mse_per_dim": err.mean(0).tolist(),
-                             "gripper_sign_accuracy": float(hit.mean())})  # fmt: skip
-            all_err.append(err)
-            all_hit.append(hit)
-            q = obs["robot0_gripper_qpos"].astype(np.float64)
-            all_open.append(np.abs(q[:, 0] - q[:, -1]))
-            all_grip.append(actions[:, -1])
+    if not names:
+        raise ValueError(f"{dataset}: no demos in split {split!r}")
+    cfg = agent.policy_config
+    keys = list(OBS_KEYS) + (["proposals"] if agent.uses_proposals else [])
+    obs_keys = getattr(agent, "obs_keys", None) or ObsKeys()
+    per_demo, all_err, all_hit, all_open, all_grip = [], [], [], [], []
+    for name in names:
+        # the training path: the file's keys mapped, frames resized to the policy's size, boxes scaled
+        td = load_policy_inputs(dataset, [name], obs_keys, cfg.image_size, proposals=agent.uses_proposals)
+        obs = {k: td[k].numpy() for k in keys}
+        if "proposals" in obs:
+            obs["proposals"] = obs["proposals"][:, : cfg.num_proposals]
+        actions = td["action"].numpy().astype(np.float32)
+        state = None
+        pred = np.empty_like(actions)
+        for t in range(len(actions)):
+            frame = {k: v[t : t + 1] for k, v in obs.items()}
+            a, state = agent.predict(frame, state=state, episode_start=np.array([t == 0]),
+                                     deterministic=deterministic)  # fmt: skip
+            pred[t] = a[0]
+        err = (pred - actions) ** 2
+        hit = np.sign(pred[:, -1]) == np.sign(actions[:, -1])
+        per_demo.append({"demo": name, "steps": len(actions), "mse_per_dim": err.mean(0).tolist(),
+                         "gripper_sign_accuracy": float(hit.mean())})  # fmt: skip
+        all_err.append(err)
+        all_hit.append(hit)
+        q = obs["robot0_gripper_qpos"].astype(np.float64)
+        all_open.append(np.abs(q[:, 0] - q[:, -1]))
+        all_grip.append(actions[:, -1])
     err, hit = np.concatenate(all_err), np.concatenate(all_hit)
     return {
         "dataset": str(dataset),
