@@ -195,7 +195,7 @@ def _command(args) -> str:  # noqa: ANN001
     cmd = (
         f"python benchmarks/lift_viola.py --demos {args.demos} --preset {args.preset} --steps {args.steps} "
         f"--batch-size {args.batch_size} --lr {args.lr} --k {args.k} --episodes {args.episodes} "
-        f"--horizon {args.horizon} --out {args.out}"
+        f"--horizon {args.horizon} --checkpoint-every {args.checkpoint_every} --out {args.out}"
     )
     if args.proprio_norm:
         cmd += " --proprio-norm"
