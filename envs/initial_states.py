@@ -48,6 +48,7 @@ __all__ = [
     "N_EPISODES",
     "N_RUNS",
     "InitialStates",
+    "as_initial_states",
     "episode_seed",
     "generate",
     "load",
@@ -379,3 +380,33 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def as_initial_states(
+    initial_states: Any,
+) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """Normalises ``initial_states`` (array ``(N, S)``, sequence of states, or an object with
+    ``states``/``episode_index`` such as :class:`viola_envs.initial_states.InitialStates`)."""
+    if initial_states is None:
+        return None
+    episode_index = None
+    if hasattr(initial_states, "states"):
+        episode_index = getattr(initial_states, "episode_index", None)
+        initial_states = initial_states.states
+    states = np.asarray(initial_states, dtype=np.float64)
+    if states.ndim == 1:
+        states = states[None]
+    if states.ndim == 3:  # (runs, episodes, S): runs one after the other
+        states = states.reshape(-1, states.shape[-1])
+    if states.ndim != 2 or states.shape[0] == 0:
+        raise ValueError(
+            f"initial_states must be a non-empty (N, state_dim) or (runs, N, state_dim) array of flat "
+            f"MuJoCo states, got shape {states.shape}."
+        )
+    if episode_index is not None:
+        episode_index = np.asarray(episode_index, dtype=np.int64).reshape(-1)
+        if episode_index.shape[0] != states.shape[0]:
+            raise ValueError(
+                f"initial_states has {states.shape[0]} states but {episode_index.shape[0]} episode indices."
+            )
+    return states, episode_index

@@ -57,7 +57,9 @@ from torchrl.envs import EnvBase
 
 from viola_envs.core import IMAGE_KEYS, TaskEnv, make_task
 from viola_envs.core import PROPRIO_KEYS as TASK_PROPRIO_KEYS
-from viola_rl.keys import ObsKeys
+from viola_envs.initial_states import as_initial_states
+from viola_envs.meshes import check_render_quality  # the check lives with the render qualities
+from viola_rl.keys import PROPOSALS, ObsKeys
 from viola_rl.proposals.transform import ProposalTransform  # noqa: F401  (the env's transform, one home)
 
 logger = logging.getLogger(__name__)
@@ -67,42 +69,14 @@ __all__ = [
     "IMAGE_KEYS",
     "ProposalTransform",
     "ViolaEnv",
+    "as_initial_states",
+    "check_render_quality",
     "make_env",
     "make_env_from_args",
 ]
 
 #: the proprioception the TorchRL env delivers unless told otherwise (the policies read the first two)
 DEFAULT_PROPRIO_KEYS: tuple[str, ...] = TASK_PROPRIO_KEYS[:4]
-
-
-def as_initial_states(
-    initial_states: Any,
-) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """Normalises ``initial_states`` (array ``(N, S)``, sequence of states, or an object with
-    ``states``/``episode_index`` such as :class:`viola_envs.initial_states.InitialStates`)."""
-    if initial_states is None:
-        return None
-    episode_index = None
-    if hasattr(initial_states, "states"):
-        episode_index = getattr(initial_states, "episode_index", None)
-        initial_states = initial_states.states
-    states = np.asarray(initial_states, dtype=np.float64)
-    if states.ndim == 1:
-        states = states[None]
-    if states.ndim == 3:  # (runs, episodes, S): runs one after the other
-        states = states.reshape(-1, states.shape[-1])
-    if states.ndim != 2 or states.shape[0] == 0:
-        raise ValueError(
-            f"initial_states must be a non-empty (N, state_dim) or (runs, N, state_dim) array of flat "
-            f"MuJoCo states, got shape {states.shape}."
-        )
-    if episode_index is not None:
-        episode_index = np.asarray(episode_index, dtype=np.int64).reshape(-1)
-        if episode_index.shape[0] != states.shape[0]:
-            raise ValueError(
-                f"initial_states has {states.shape[0]} states but {episode_index.shape[0]} episode indices."
-            )
-    return states, episode_index
 
 
 class ViolaEnv(EnvBase):
@@ -139,11 +113,20 @@ class ViolaEnv(EnvBase):
         warmup_steps: int = 0,
         obs_keys: ObsKeys | None = None,
         image_size: int | None = None,
+        proposal_module: torch.nn.Module | None = None,
+        proposal_image_size: int | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
         if obs_keys is not None and image_size is None:
             raise ValueError("ViolaEnv(obs_keys=...) needs image_size, the policy's frame size")
+        if proposal_module is not None and obs_keys is None:
+            raise ValueError(
+                "ViolaEnv(proposal_module=...) proposes on a foreign env's frames before they are resized and "
+                "needs obs_keys; for the project's tasks add viola_rl.envs.ProposalTransform instead"
+            )
         self.obs_keys, self.image_size = obs_keys, image_size
+        self.proposal_module = None if proposal_module is None else proposal_module.eval()
+        self.proposal_image_size = None if proposal_image_size is None else int(proposal_image_size)
         if int(warmup_steps) < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps!r}")
         self.warmup_steps = int(warmup_steps)
@@ -183,7 +166,18 @@ class ViolaEnv(EnvBase):
                 f"it has {sorted(obs)}"
             )
         arrays = {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in self.obs_keys.file_keys()}
+        if self.proposal_module is not None:
+            arrays[PROPOSALS] = self._propose(arrays[self.obs_keys.workspace])
         return policy_inputs(arrays, self.obs_keys, int(self.image_size))
+
+    def _propose(self, frame: torch.Tensor) -> torch.Tensor:
+        """(K, 4) boxes of the env's own (H, W, 3) workspace frame, before it is resized to the policy's size
+        (:func:`~viola_rl.proposals.transform.propose_frame`; :class:`ProposalTransform` does not fit here: it
+        runs on the env's output, which is already resized)."""
+        from viola_rl.proposals.transform import propose_frame
+
+        where = f"env {self._task.task!r}'s {self.obs_keys.workspace!r}"
+        return propose_frame(self.proposal_module, frame, self.proposal_image_size, where)
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self, obs: dict[str, np.ndarray]) -> None:
@@ -236,6 +230,10 @@ class ViolaEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ conversions
+    def map_observation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """A raw observation of the wrapped task as this env delivers it (the policy's keys and sizes)."""
+        return self._read_obs(obs)
+
     def _read_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         if self.obs_keys is not None:
             return self._mapped(obs)
@@ -346,25 +344,6 @@ class ViolaEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
-def check_render_quality(
-    trained: str | None, env: str, *, allow: bool = False, what: str = "the policy"
-) -> None:
-    """Refuse to pair ``what`` (made from frames of render quality ``trained``) with an env of quality ``env``.
-
-    Frames of the two qualities differ slightly (decimated meshes, coarser primitives: `viola_envs.meshes`),
-    and a policy is only evaluated on the images it was trained on. ``trained=None`` (unknown) passes.
-    ``allow=True`` turns the refusal into a warning, for deliberate cross-quality experiments."""
-    if trained is None or trained == env:
-        return
-    msg = (
-        f"{what} was made from render_quality={trained!r} frames but the env renders {env!r}; build the env "
-        f"with render_quality={trained!r} (or pass allow_render_mismatch=True to do this on purpose)"
-    )
-    if not allow:
-        raise ValueError(msg)
-    logger.warning(msg)
-
-
 def make_env(
     task: str,
     variant: str = "canonical",
@@ -424,27 +403,47 @@ def make_env_from_args(
     seed: int | None = None,
     initial_states: Any = None,
     warmup_steps: int = 0,
+    proposal_module: torch.nn.Module | None = None,
+    proposal_image_size: int | None = None,
+    num_proposals: int | None = None,
     **env_kwargs: Any,
-) -> ViolaEnv:
+) -> EnvBase:
     """The TorchRL env of the simulator a dataset's ``env_args`` (robomimic's ``env_meta``) name.
 
     One of the project's tasks (``env_kwargs["task"]`` set) is built by :func:`make_env`; any other name is a
     robosuite env (``robosuite.make``, :mod:`viola_envs.foreign`), whose observations are mapped onto the
     policy's inputs by ``obs_keys`` (default: robosuite's names) and resized to ``image_size``. ``horizon``
-    counts policy steps; ``warmup_steps`` are added to it. ``env_kwargs`` replace entries of the file's."""
+    counts policy steps; ``warmup_steps`` are added to it. ``env_kwargs`` replace entries of the file's.
+
+    ``proposal_module`` (e.g. ``agent.get_proposal_module()``) adds ``proposals`` to every observation, made
+    as the training demos' were: on a foreign env's own workspace frame, before the resize, which must be
+    ``proposal_image_size`` px (the policy's :attr:`~viola_rl.VIOLA.proposal_image_size`); for one of the
+    project's tasks, on its frames through :class:`ProposalTransform` (``num_proposals`` boxes)."""
     kwargs = dict(env_args.get("env_kwargs") or {})
     if kwargs.get("task") is not None:
-        return make_env(
+        size = int(proposal_image_size or image_size)
+        if proposal_module is not None and (num_proposals is None or size != int(image_size)):
+            raise ValueError(
+                f"task {kwargs['task']!r}: proposals on its frames need num_proposals (K) and the policy's "
+                f"image_size ({image_size}) equal to the frames the proposals were made on ({size})"
+            )
+        env = make_env(
             kwargs["task"], kwargs.get("variant", "canonical"), image_size=image_size,
             controller=kwargs.get("controller", "OSC_POSITION"), proprio_keys=TASK_PROPRIO_KEYS[:2],
             device=device, seed=seed, initial_states=initial_states, warmup_steps=warmup_steps,
             horizon=horizon, render_quality=kwargs.get("render_quality", "fast"),
         )  # fmt: skip
+        if proposal_module is None:
+            return env
+        from torchrl.envs import TransformedEnv
+
+        return TransformedEnv(env, ProposalTransform(proposal_module, int(num_proposals)))
     from viola_envs.foreign import make_robosuite_task
 
     total = None if horizon is None else int(horizon) + int(warmup_steps)
     task = make_robosuite_task(env_args, horizon=total, **env_kwargs)
     return ViolaEnv(
         task, obs_keys=obs_keys or ObsKeys(), image_size=image_size, device=device, seed=seed,
-        initial_states=initial_states, warmup_steps=warmup_steps,
+        initial_states=initial_states, warmup_steps=warmup_steps, proposal_module=proposal_module,
+        proposal_image_size=proposal_image_size,
     )  # fmt: skip

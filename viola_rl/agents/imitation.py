@@ -36,12 +36,13 @@ from viola_rl.agents.dataset_info import read_dataset_info
 from viola_rl.agents.model_file import (
     read_model_file,
     read_policy_weights,
+    saved_proposal_image_size,
     saved_render_quality,
     write_model_file,
 )
-from viola_rl.agents.observations import episode_starts, is_single, prepare_observation
+from viola_rl.agents.observations import episode_starts, is_single, prepare_observation, propose_boxes
 from viola_rl.agents.presets import TrainConfig, get_preset
-from viola_rl.agents.runtime import make_logger, resolve_device
+from viola_rl.agents.runtime import default_eval_env, make_logger, resolve_device
 from viola_rl.agents.settings import fix_family, make_policy_config, split_hyperparameters
 from viola_rl.agents.trainer import Trainer
 from viola_rl.agents.training import demo_windows, fill_proprio_norms, make_trainer, training_names
@@ -126,6 +127,10 @@ class ImitationAgent:
         #: where the training demos' proposals came from (``viola-rl propose``'s ``proposal_source``, e.g.
         #: ``"sim_rpn:<weights digest>"``); acting proposes with the same weights (:meth:`get_proposal_module`)
         self.proposal_source: str | None = self.info.get("proposal_source")
+        #: the side of the workspace frames those proposals were made on (the file's frames, before they are
+        #: resized to the policy's ``image_size``); acting proposes on frames of this size (None: unknown, the
+        #: frames acting gets)
+        self.proposal_image_size: int | None = self.info.get("proposal_image_size")
         #: render quality of the training demos' frames (``viola_envs.meshes``); envs it acts in must match
         self.render_quality: str | None = self.info.get("render_quality")
         self.logger_kind, self.log_dir = logger, Path(log_dir)
@@ -279,26 +284,23 @@ class ImitationAgent:
         self._state = None
 
     def get_proposal_module(self) -> torch.nn.Module:
-        """The module that proposes boxes for observations without ``proposals`` (``agentview_image`` in,
-        ``proposals`` out): the one given to the constructor, else the shipped sim RPN, with the weights that
-        proposed the training demos (:attr:`proposal_source`; older shipped versions are kept for this, the
-        current default when the source is unknown), configured for this
-        policy's image size and K (frames below the RPN's training size are upsampled for it, as
-        ``viola-rl propose`` does for the training demos). Built once, and shared by whoever acts with this
-        policy (:class:`viola_rl.OnlineFinetuner` too)."""
+        """The module that proposes boxes for observations without ``proposals``: the one given to the
+        constructor, else the shipped sim RPN with the weights that proposed the training demos
+        (:attr:`proposal_source`), for K and the frames those proposals were made on (:attr:`proposal_image_size`,
+        else this policy's image size; upsampled below the RPN's 128 px, as ``viola-rl propose`` does). Built
+        once, and shared by whoever acts with this policy (:class:`viola_rl.OnlineFinetuner` too)."""
         if self.proposal_module is None:
             from viola_rl.proposals.rpn import proposal_module_for
 
-            cfg = self.policy_config
-            self.proposal_module = proposal_module_for(
-                self.proposal_source, cfg.image_size, cfg.num_proposals, self.device
+            size, k = (
+                self.proposal_image_size or self.policy_config.image_size,
+                self.policy_config.num_proposals,
             )
+            self.proposal_module = proposal_module_for(self.proposal_source, size, k, self.device)
         return self.proposal_module
 
     def _proposals_for(self, agentview: torch.Tensor) -> torch.Tensor:
-        module = self.get_proposal_module()
-        out = module(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
-        return out.get("proposals") if isinstance(out, TensorDictBase) else out
+        return propose_boxes(agentview, self.get_proposal_module, self.proposal_image_size)
 
     def prepare_observation(self, observation: Any) -> TensorDict:
         """Validate and convert an observation (:mod:`viola_rl.agents.observations`) to a (N,) TensorDict on the
@@ -367,6 +369,7 @@ class ImitationAgent:
             best=best,
             obs_keys=self.obs_keys.to_dict(),
             env_args=self.env_args,
+            proposal_image_size=self.proposal_image_size,
         )
 
     @classmethod
@@ -401,6 +404,7 @@ class ImitationAgent:
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])
         agent.proposal_source = saved_proposal_source(data)
+        agent.proposal_image_size = saved_proposal_image_size(data)
         agent.render_quality = saved_render_quality(data)
         agent.obs_keys = ObsKeys.from_dict(data.get("obs_keys"))
         agent.env_args = data.get("env_args")
@@ -422,20 +426,13 @@ class ImitationAgent:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_eval_episodes: int | None = None, variant: str = "canonical", **kwargs: Any):
-        """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task)."""
+        """:func:`viola_rl.evaluation.evaluate_policy` on this agent's env (or a fresh one of its task, or of
+        the robosuite env its foreign dataset names, proposing on that env's frames as the demos were)."""
         from viola_rl.evaluation.rollout import evaluate_policy
 
+        if self.env is None:
+            self.env = default_eval_env(self, variant)
         env = self.env
-        if env is None:
-            import viola_envs
-
-            env = viola_envs.make_task(
-                self.task,
-                variant=variant,
-                image_size=self.policy_config.image_size,
-                render_quality=self.render_quality or "fast",
-            )
-            self.env = env
         n = self.config.eval_episodes if n_eval_episodes is None else n_eval_episodes
         kwargs.setdefault("horizon", self.config.eval_horizon)
         return evaluate_policy(self, env, n, **kwargs)

@@ -130,3 +130,23 @@ def prepare_observation(
         else:
             out["proposals"] = propose(out[IMAGE_KEYS[0]]).float().to(device)
     return TensorDict(out, batch_size=[n], device=device)
+
+
+def propose_boxes(
+    agentview: torch.Tensor, get_module: Callable[[], torch.nn.Module], proposal_image_size: int | None
+) -> torch.Tensor:
+    """Proposals (N, K, 4) for (N, 3, H, W) workspace frames from ``get_module()``'s module. Refused when the
+    training demos' proposals were made on frames of another size (``proposal_image_size``): the boxes would
+    differ from the ones training saw."""
+    size = int(agentview.shape[-1])
+    if proposal_image_size is not None and proposal_image_size != size:
+        raise ValueError(
+            f"this policy's training proposals were made on {proposal_image_size} px workspace frames, "
+            f"but the observation has {size} px frames and no 'proposals'; proposing on these would give "
+            "other boxes than training saw. Act through an env that proposes on its own "
+            f"{proposal_image_size} px frames (viola_rl.envs.make_env_from_args(..., "
+            "proposal_module=agent.get_proposal_module(), proposal_image_size=agent.proposal_image_size), "
+            "as `viola-rl eval-env` does), or pass 'proposals' made on them, scaled to the policy's frames"
+        )
+    out = get_module()(TensorDict({"agentview_image": agentview}, batch_size=agentview.shape[:1]))
+    return out.get("proposals") if isinstance(out, TensorDictBase) else out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from typing import Any
 
 import torch
 
@@ -55,3 +56,23 @@ def make_logger(kind: str | None, log_dir: str | os.PathLike, exp_name: str, sta
     if kind == "wandb" and importlib.util.find_spec("wandb") is None:
         raise ImportError("logger='wandb' needs W&B: pip install 'viola_rl[wandb]'")
     return get_logger(kind, str(log_dir), exp_name, state_dict=state)
+
+
+def default_eval_env(agent: Any, variant: str = "canonical") -> Any:
+    """The env an agent evaluates in when given none: the robosuite env its foreign dataset names (proposing on
+    that env's own frames, as the demos' proposals were made), else a fresh one of its task, in the render
+    quality of its demos."""
+    cfg = agent.policy_config
+    if agent.task is None and agent.env_args:  # a foreign dataset's env (robosuite.make)
+        from viola_rl.envs import make_env_from_args
+
+        return make_env_from_args(
+            agent.env_args, obs_keys=agent.obs_keys, image_size=cfg.image_size,
+            proposal_module=agent.get_proposal_module() if agent.uses_proposals else None,
+            proposal_image_size=agent.proposal_image_size, num_proposals=cfg.num_proposals,
+        )  # fmt: skip
+    import viola_envs
+
+    return viola_envs.make_task(
+        agent.task, variant=variant, image_size=cfg.image_size, render_quality=agent.render_quality or "fast"
+    )

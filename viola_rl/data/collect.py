@@ -3,8 +3,8 @@
 How: worker processes (spawn, or Ray actors) each own one env built WITHOUT cameras; attempt ``k`` resets
 with a seed from ``(seed, k)``, runs ``drop_first`` unstored zero-motion steps, gripper open (as evaluation
 does after reset; the paper dropped the first 5, docs/tasks.md), then the expert until success or the
-horizon, recording states, proprio and actions. Failures are only counted. A success's images are rendered
-afterwards from its recorded states (``render="after"``: none wasted on failures) or during the episode.
+horizon, recording states, proprio and actions (each demo's ``source``: ``scripted:<expert class>``). Failures
+are only counted. A success's images are rendered afterwards from its recorded states (``render="after"``).
 
 Crash safety and resumption: each kept demo is an atomic shard in ``<path>.parts/`` (see
 :mod:`viola_rl.data.writer`), each failure an empty ``.fail`` marker; the demos kept are the first
@@ -158,6 +158,7 @@ def _attempt(k: int, store: bool = True) -> dict[str, Any]:
             "dones": dones,
             "states": np.stack(rec["states"]),
             "model_file": env.model_xml(),
+            "attrs": {"source": f"scripted:{type(expert).__name__}"},
         }
     return _store(Path(cfg["parts_dir"]), result) if store else result
 
@@ -192,9 +193,8 @@ class _ProcessPool:
     def __init__(self, cfg: dict[str, Any], workers: int) -> None:
         require_main_guard(f"collect_demos(workers={workers})")
         self.workers, self.running = workers, {}
-        self.pool = ProcessPoolExecutor(
-            workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(cfg,)
-        )
+        spawn = get_context("spawn")
+        self.pool = ProcessPoolExecutor(workers, mp_context=spawn, initializer=_init_worker, initargs=(cfg,))
 
     @property
     def free(self) -> int:

@@ -20,7 +20,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
-__all__ = ["ProposalTransform"]
+__all__ = ["ProposalTransform", "propose_frame"]
 
 
 class ProposalTransform(Transform):
@@ -86,3 +86,24 @@ class ProposalTransform(Transform):
         if self.scores_key is not None:
             observation_spec[self.scores_key] = Unbounded((*lead, self.k), dtype=torch.float32, device=device)
         return observation_spec
+
+
+@torch.no_grad()
+def propose_frame(module: nn.Module, frame: torch.Tensor, size: int | None, where: str) -> torch.Tensor:
+    """(K, 4) boxes of one (H, W, 3) uint8 workspace frame as it was rendered, before any resize.
+
+    ``viola-rl propose`` made the training demos' proposals on the file's frames, of the side the policy
+    records (``size``); the caller scales the boxes with the frame afterwards
+    (:func:`~viola_rl.data.inputs.policy_inputs`), as it does for the demos. A frame of another size is refused
+    (``where`` names it in the message): its boxes would differ from the ones training saw."""
+    h, w = frame.shape[:2]
+    if size is not None and (h, w) != (size, size):
+        raise ValueError(
+            f"{where} frames are {h}x{w} px, but the policy's training proposals were made on {size}x{size} px "
+            f"frames; build the env with the dataset's camera size (camera_heights=camera_widths={size})"
+        )
+    param = next(module.parameters(), None)
+    x = frame.permute(2, 0, 1)[None]
+    x = x if param is None else x.to(param.device)
+    out = module(TensorDict({"agentview_image": x}, [1]))
+    return out.get("proposals")[0].float().cpu()
