@@ -166,9 +166,9 @@ class OnlineFinetuner(abc.ABC):
         """The method's own weights for :meth:`weights` (beyond the BC policy's)."""
         return {}
 
-    def _explore_when_predicting(self, deterministic: bool) -> bool:
-        """The acting policy's ``explore`` in :meth:`predict` (BC methods: sample unless deterministic)."""
-        return not deterministic
+    def _set_predict_mode(self, policy: WindowPolicy, deterministic: bool) -> None:
+        """How the acting policy samples in :meth:`predict` (BC methods: the GMM, unless deterministic)."""
+        policy.explore = not deterministic
 
     def _eval_mode(self, on: bool) -> None:  # noqa: B027 (an optional hook)
         """Put the method's own networks in acting mode (``on``: eval, no dropout) or training mode; the agent
@@ -404,9 +404,7 @@ class OnlineFinetuner(abc.ABC):
         if self._eval_policy is None:
             self._eval_policy = self.make_policy(explore=False)
         pol = self._eval_policy
-        pol.explore = self._explore_when_predicting(deterministic)
-        if hasattr(pol, "il_sample"):  # IBRL's BC proposal (BC acting samples by ``explore`` alone)
-            pol.il_sample = self.config.il_proposal == "sample" and not deterministic
+        self._set_predict_mode(pol, deterministic)
         td = self.bc.prepare_observation(observation)
         n = td.shape[0]
         starts = torch.ones(n, dtype=torch.bool) if episode_start is None else torch.as_tensor(

@@ -97,8 +97,9 @@ class IBRLFinetuner(OnlineFinetuner):
             rl_proposal=self.config.rl_proposal or mode != "ibrl",
         )  # fmt: skip
 
-    def _explore_when_predicting(self, deterministic: bool) -> bool:
-        return False  # the RL actor's mean; the BC proposal's sampling follows il_sample
+    def _set_predict_mode(self, policy: IBRLPolicy, deterministic: bool) -> None:
+        policy.explore = False  # the RL actor's mean; the BC proposal is a GMM sample unless deterministic
+        policy.il_sample = self.config.il_proposal == "sample" and not deterministic
 
     def _eval_mode(self, on: bool) -> None:
         self.actor.train(not on)  # dropout only in updates: IBRL acts with the actor in eval mode
