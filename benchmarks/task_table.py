@@ -24,7 +24,10 @@ VIOLA-Patch more seeds. ``results/<task>_ablations.{md,json}`` is rebuilt with t
 weights (after BC and VIOLA-Patch, before the ablations), which decides the weights the project ships.
 
 Resuming: a training run continues from its ``last.pt`` (exact: the trainer checkpoints its RNG states); a
-results file skips the episodes it holds. Training runs that do not depend on each other (the learning rates
+results file skips the episodes it holds. On a new machine (an empty ``--out``) the committed
+``results/<task>_tuning.json`` and ``results/<task>_table.json`` of the same grid and dataset name are taken
+back: a tuned method is not re-tuned, a finished cell is not re-run, and a partial cell's episodes go back into
+its results file once its model is rebuilt (kept only if the rebuilt model has the same sha256). Training runs that do not depend on each other (the learning rates
 of one method's grid, the seeds of one method) run as ``--train-jobs`` parallel processes of one torch thread
 each: on the 2-core AMD EPYC of 2026-12-17 two 1-thread VIOLA runs made 1.08 steps/s together (1.73 and
 1.98 s/step) against 0.81 for one 2-thread run (1.24 s/step). Evaluation uses the whole machine; nothing else
@@ -176,6 +179,39 @@ class Table:
                       "patch": args.baseline_seeds}  # fmt: skip
         self.commit = _git_commit_of(REPO)
         self.dataset = Path(args.dataset)
+        self.committed = self._committed_episodes()
+        self._restore_tuning()
+
+    # ---- what earlier machines committed (the job's own folder does not outlive a machine; results/ does)
+    def _committed(self, name: str) -> dict | None:
+        f = self.results / f"{self.task}_{name}.json"
+        if not f.exists():
+            return None
+        data = json.loads(f.read_text())
+        return data if data.get("task", self.task) == self.task else None
+
+    def _committed_episodes(self) -> dict[str, list[dict]]:
+        """Episode records of the committed table, by ``<method>_seed<seed>``, when they were made on a dataset
+        of the same name (the same collection settings). A cell they complete is done without its model; a
+        partial one is put back into its results file once its model is rebuilt (``evaluate``)."""
+        data = self._committed("table")
+        if not data or Path(data.get("dataset", "")).name != self.dataset.name:
+            return {}
+        kept = {**data.get("other_episodes", {}), **data.get("episodes", {})}
+        return {k: v for k, v in kept.items() if v}
+
+    def _restore_tuning(self) -> None:
+        """Put the committed tuning choice of a method back into ``--out`` when it is missing there and was
+        made on the same grid: the choice read held-out demos only, so it is not redone on another machine."""
+        data = self._committed("tuning") or {}
+        for method, record in data.get("methods", {}).items():
+            f = self.tuning_file(method)
+            if f.exists() or record.get("grid") != self.grid.to_dict():
+                continue
+            source = str(self.results / f"{self.task}_tuning.json")
+            atomic_write_json(f, {**record, "restored_from": source}, indent=1)
+            log.info("%s: tuning restored from %s (lr %g, step %d)", method, source,
+                     record["chosen"]["lr"], record["chosen"]["step"])  # fmt: skip
 
     # ---- data
     def dataset_of(self, method: str) -> Path:
@@ -333,6 +369,17 @@ class Table:
                 return
         agent, path = self.model(method, seed)
         f.parent.mkdir(parents=True, exist_ok=True)
+        kept = self.committed.get(f"{method}_seed{seed}")
+        if kept and not f.exists():
+            from viola_rl.evaluation.results import restore_results
+
+            try:
+                n = restore_results(f, agent, kept, task=self.task, model_path=path)
+                log.info("%s seed %d: %d committed episodes put back into %s", method, seed, n, f)
+            except ValueError as e:  # the rebuilt model is not the one those episodes came from
+                log.warning(
+                    "%s seed %d: committed episodes not reused, evaluating afresh: %s", method, seed, e
+                )
         evaluate_parallel(
             agent, self.task, [variant], runs=runs, episodes=self.args.episodes, results_path=f,
             num_workers=self.args.workers, model_path=path, progress_bar=not self.args.no_progress,
@@ -348,9 +395,9 @@ class Table:
         from viola_rl.evaluation.results import ResultsFile
 
         f = self.eval_path(item.method, item.seeds[0])
-        if not f.exists():
-            return False
-        n = sum(1 for r in ResultsFile(f).episodes if r["variant"] == item.variant)
+        eps = (ResultsFile(f).episodes if f.exists()
+               else self.committed.get(f"{item.method}_seed{item.seeds[0]}", []))  # fmt: skip
+        n = sum(1 for r in eps if r["variant"] == item.variant)
         return n >= len(runs_of("test")) * self.args.episodes
 
     def _runs_of(self, item: Item) -> list[tuple[str, float, int]]:
@@ -389,10 +436,9 @@ class Table:
         for m in (*METHODS, *ABLATION_METHODS, RPN_METHOD):
             for s in range(max(self.seeds.values())):
                 f = self.eval_path(m, s)
-                if f.exists():
-                    eps = ResultsFile(f).episodes
-                    if eps:
-                        out.setdefault(m, {})[s] = eps
+                eps = ResultsFile(f).episodes if f.exists() else self.committed.get(f"{m}_seed{s}", [])
+                if eps:
+                    out.setdefault(m, {})[s] = eps
         return out
 
     def write(self, plan: list[Item]) -> list[Path]:
@@ -461,6 +507,9 @@ class Table:
             "pairs": {v: [p.to_dict() for p in pooled_pairs(eps, v, ("viola", "bc_rnn", "patch", "bc"))]
                       for v in VARIANTS},
             "episodes": {f"{m}_seed{s}": e for m, by_seed in eps.items() for s, e in by_seed.items()},
+            # the ablations' and the RPN retest's episodes, kept here so that a job on a new machine resumes them
+            "other_episodes": {f"{m}_seed{s}": e for m, by_seed in all_eps.items() if m not in METHODS
+                               for s, e in by_seed.items()},
         }  # fmt: skip
         atomic_write_json(base.with_suffix(".json"), data, indent=1, sort_keys=True)
         written += [base.with_suffix(".md"), base.with_suffix(".json")]

@@ -174,6 +174,46 @@ def test_the_table_reports_seeds_pairs_and_targets_and_says_what_is_missing(load
         table.write(tt.work_plan(table.seeds))
 
 
+def test_a_job_on_a_new_machine_resumes_from_the_committed_results(load_script, tmp_path):
+    """The job's ``--out`` does not outlive a machine; ``results/`` is committed. A fresh ``--out`` must take
+    the committed tuning choice (not re-tune) and the committed episodes (a finished cell is not re-run, and
+    rebuilding the table keeps it), and only when they were made on the same grid and dataset."""
+    tt = load_script("benchmarks/task_table.py")
+
+    def args(out, lrs=(1e-3,), dataset="d.hdf5"):
+        return argparse.Namespace(
+            task="sorting", out=str(tmp_path / out), results_dir=str(tmp_path / "results"), lrs=list(lrs),
+            steps=1000, snapshot_every=1000, seeds=1, baseline_seeds=1, dataset=str(tmp_path / dataset),
+            episodes=2, preset="cpu",
+        )  # fmt: skip
+
+    first = tt.Table(args("machine1"))
+    first.tuning_file("viola").parent.mkdir(parents=True)
+    tt.atomic_write_json(first.tuning_file("viola"), {
+        "method": "viola", "grid": first.grid.to_dict(), "chosen": {"lr": 1e-3, "step": 1000, "heldout_loss": -1.0},
+        "candidates": [{"lr": 1e-3, "step": 1000, "heldout_loss": -1.0}], "commit": "x", "criterion": "c"})  # fmt: skip
+    both = {("canonical", 1): [1, 0], ("canonical", 2): [1, 1]}
+    _results(tmp_path / "machine1/eval/viola_seed0.jsonl", "VIOLA", 0, both)
+    _results(tmp_path / "machine1/eval/viola-random_erasing_seed0.jsonl", "VIOLA -random_erasing", 0, both)
+    plan = tt.work_plan(first.seeds)
+    first.write(plan)
+    canonical = next(i for i in plan if str(i) == "eval viola seed 0 canonical")
+    ablation = next(i for i in plan if str(i) == "eval viola-random_erasing seed 0 canonical")
+
+    second = tt.Table(args("machine2"))  # an empty --out, the same results/
+    assert json.loads(second.tuning_file("viola").read_text())["chosen"]["lr"] == 1e-3
+    assert second.item_done(plan[0]) and second.item_done(canonical) and second.item_done(ablation)
+    assert not second.item_done(next(i for i in plan if str(i) == "eval viola seed 0 placement"))
+    second.write(plan)
+    data = json.loads((tmp_path / "results/sorting_table.json").read_text())
+    assert data["cells"]["viola"]["canonical"]["seeds"] == {"0": 0.75}  # kept, not wiped by the rebuild
+    assert len(data["other_episodes"]["viola-random_erasing_seed0"]) == 4
+
+    other = tt.Table(args("machine3", lrs=(1e-3, 3e-4), dataset="other.hdf5"))  # another grid and dataset
+    assert not other.tuning_file("viola").exists()
+    assert not other.item_done(canonical)
+
+
 def test_paired_eval_compares_within_the_split_it_is_told(load_script, tmp_path, monkeypatch):
     pe = load_script("benchmarks/paired_eval.py")
     _results(tmp_path / "a.jsonl", "A", 0, {("canonical", 0): [1, 1, 1, 0]})
