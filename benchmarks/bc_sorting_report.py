@@ -52,7 +52,9 @@ def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dic
         "command": "python examples/bc_sorting.py",
         "commit": commit,
         "note": note,
-        "scenes": f"{res['variant']}, fixed scenes run 0 (val), episodes 0-{len(episodes) - 1}",
+        # results.json files from before the pipeline evaluated on test recorded no split: they are run 0
+        "scenes": f"{res['variant']}, fixed scenes of the {res.get('eval_split', 'val')} split (runs "
+        f"{', '.join(map(str, res.get('eval_runs', [0])))}), {len(episodes)} episodes",
         "success_rate": res["success_rate"],
         "successes": int(sum(bool(e["success"]) for e in episodes)),
         "n_episodes": len(episodes),
@@ -69,7 +71,7 @@ def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dic
         "render_quality": (env_args or {}).get("env_kwargs", {}).get("render_quality"),
         "train_config": res["train_config"],
         "model_sha256": hashlib.sha256(model.read_bytes()).hexdigest() if model.exists() else None,
-        "episodes": [{k: e.get(k) for k in ("episode", "success", "length")} for e in episodes],
+        "episodes": [{k: e.get(k) for k in ("run", "episode", "success", "length")} for e in episodes],
         "machine": machine_info(),
     }
 

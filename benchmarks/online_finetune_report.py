@@ -72,9 +72,14 @@ def _command(folder: str, run: dict) -> str:
         if a.get(k):
             opts[k] = a[k]
     # the example's protocol arguments, where the run did not use its default (frames, evaluation size ...)
-    for k, default in (("frames", 8000), ("eval_episodes", 50), ("horizon", 600), ("workers", 2)):
+    # (runs made before the example moved to the test scenes and the paper's horizon recorded no split: run 0)
+    for k, default in (("frames", 8000), ("eval_episodes", 50), ("horizon", 1000), ("workers", 2)):
         if a.get(k, default) != default:
             opts[k] = a[k]
+    if a.get("split", "val") != "test":
+        opts["split"] = a.get("split", "val")
+    if a.get("eval_points", 1) != 1:
+        opts["eval_points"] = a["eval_points"]
     if a.get("seed", 0):
         opts["seed"] = a["seed"]
     if a.get("awr_beta", 1.0) != 1.0:

@@ -5,9 +5,12 @@ advantage under a learned state value), the one that improved the policy here; `
 which lost every episode at this budget (``results/online_finetune_sorting.md``).
 
 Reads the checkpoint that examples/bc_sorting.py wrote (named in its ``results.json``; a quick one is trained
-when there is none),
-evaluates on fixed Canonical initial states, fine-tunes, evaluates on the same states again, and writes
-``results.json`` and ``success_vs_steps.png`` (with the ``plots`` extra, matplotlib) into ``--out``.
+when there is none), evaluates it on the fixed Canonical ``test`` scenes (runs 1 and 2: reported numbers only;
+every setting here was chosen on ``val``, run 0; ``docs/evaluation.md``), fine-tunes each method from it at the
+same env-step budget, evaluates each on the same scenes ``--eval-points`` times along the way, and writes
+``results.json``, ``results.md`` (gains with McNemar's paired test over the scenes, the methods against each
+other at equal env steps) and ``success_vs_steps.png`` (with the ``plots`` extra, matplotlib) into ``--out``.
+Episodes last the task's Canonical horizon (1000 steps) while collecting and evaluating.
 
     python examples/online_finetune.py --quick        # smoke run
     python examples/online_finetune.py                # the default budget for a 2-core CPU
@@ -33,7 +36,9 @@ from viola_rl.args import help_field, parse_dataclass
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
-from viola_rl.evaluation.stats import wilson_interval
+from viola_rl.evaluation.scenes import task_horizon
+from viola_rl.evaluation.splits import runs_of
+from viola_rl.evaluation.stats import format_p, paired_comparison, read_successes, wilson_interval
 
 
 @dataclass
@@ -54,16 +59,25 @@ class Args:
     )
     frames: int = help_field(
         8_000,
-        "env steps of fine-tuning per method. With 50 evaluation episodes the whole run (3 evaluations, 2 "
-        "fine-tunings) is sized for about 90 min on 2 CPU cores: AWR and filtered BC collect and update at "
-        "about 19 frames/s, IBRL at about 8 (results/finetune_throughput.md, results/online_finetune_sorting.md)",
+        "env steps of fine-tuning per method. AWR and filtered BC collect and update at about 19 frames/s on 2 "
+        "CPU cores, IBRL at about 8 (results/finetune_throughput.md); an evaluation of 50 episodes of up to 1000 "
+        "steps runs at about 22 env steps/s (results/eval_throughput.md). The 'before' evaluation is "
+        "bc_sorting.py's own when it used the same scenes and horizon (its default)",
     )
     eval_episodes: int = help_field(
-        50, "episodes on fixed Canonical initial states (run 0, scenes 0..N-1), before and after"
+        50, "episodes on the fixed Canonical scenes of --split at each evaluation, shared out over its runs "
+        "(50 on test: scenes 0-24 of runs 1 and 2)",
+    )  # fmt: skip
+    split: Literal["test", "val"] = help_field(
+        "test", "stored scenes to evaluate on: test (runs 1, 2) for reported numbers, val (run 0) for choices"
     )
-    horizon: int = help_field(
-        600, "episode length in env steps while collecting and evaluating (the cpu-preset BC policy's "
-        "successes take 260-600)",
+    eval_points: int = help_field(
+        1, "evaluations of each method during fine-tuning, equally spaced up to --frames (1: at the end only; "
+        "4 or more draw a curve, each costs one evaluation)",
+    )  # fmt: skip
+    horizon: int | None = help_field(
+        None, "episode length in env steps while collecting and evaluating (default: Sorting's Canonical "
+        "horizon, 1000)",
     )  # fmt: skip
     workers: int = help_field(2, "environment worker processes, for collection and for evaluation")
     methods: str = help_field(
@@ -130,7 +144,19 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
     if args.quick:
         args.frames, args.eval_episodes, args.horizon = 200, 2, 40
+    if args.horizon is None:
+        args.horizon = task_horizon("sorting", "canonical")
+    for name in ("frames", "eval_episodes", "eval_points", "horizon"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.eval_points > args.frames:
+        raise SystemExit(f"--eval-points {args.eval_points} is more than --frames {args.frames}")
     return args
+
+
+def eval_frames(args: Args) -> list[int]:
+    """The fine-tuning env steps after which each method is evaluated: --eval-points equal steps to --frames."""
+    return [args.frames * k // args.eval_points for k in range(1, args.eval_points + 1)]
 
 
 def _eval_point(x: float, result: dict, label: str) -> plots.Series:
@@ -146,16 +172,20 @@ def draw_curve(results: dict, path: Path) -> Path | None:
     evaluation on the fixed scenes before (step 0) and after as points with 95 % Wilson intervals. None
     without matplotlib."""
     before = results["bc_before"]
-    lines, points = {}, {"BC": _eval_point(0.0, before, "BC policy before fine-tuning (fixed-scene eval)")}
+    split = results.get("args", {}).get("split", "val")
+    lines, points = {}, {"BC": _eval_point(0.0, before, f"BC policy before fine-tuning ({split} scenes)")}
     for name, v in results["methods"].items():
         x, y = v["train_curve"]["frames"], v["train_curve"]["success"]
         if x:
             lines[name] = plots.Series(
                 x, plots.running_mean(y, 20), label=f"{name}: online episodes (mean of 20)"
             )
+        evals = v.get("evals") or [{"frames": v["frames"], **v["after"]}]
+        each = [_eval_point(float(e["frames"]), e, "") for e in evals]
         after = v["after"]["success_rate"]
-        label = f"{name}: fixed-scene eval, {100 * before['success_rate']:.0f}% -> {100 * after:.0f}%"
-        points[name] = _eval_point(float(v["frames"]), v["after"], label)
+        label = f"{name}: {split}-scene evals, {100 * before['success_rate']:.0f}% -> {100 * after:.0f}%"
+        points[name] = plots.Series([p.x[0] for p in each], [p.y[0] for p in each], [p.lo[0] for p in each],
+                                    [p.hi[0] for p in each], label=label)  # fmt: skip
     return plots.success_curve(lines, path, points=points, xlabel="env steps of fine-tuning",
                                title="Online fine-tuning on Sorting Canonical")  # fmt: skip
 
@@ -163,8 +193,10 @@ def draw_curve(results: dict, path: Path) -> Path | None:
 def markdown(results: dict) -> str:
     """The before/after table of one run."""
     a, b = results["args"], results["bc_before"]
+    split = a.get("split", "val")
     rows = [
-        f"# Online fine-tuning on Sorting Canonical ({a['eval_episodes']} fixed scenes, horizon {a['horizon']})",
+        f"# Online fine-tuning on Sorting Canonical ({a['eval_episodes']} fixed {split} scenes, horizon "
+        f"{a['horizon']})",
         "",
         f"From `{a['bc_checkpoint']}`; {a['frames']} env steps of fine-tuning per method, {a['workers']} workers;"
         f" {'greedy' if a['deterministic'] else 'sampled'} actions in every evaluation (IBRL: sampled BC proposal vs RL actor"
@@ -183,8 +215,34 @@ def markdown(results: dict) -> str:
             f"({v['after']['n_episodes']} eps) | {v['gain_points']:+.0f} | {'-' if fps is None else f'{fps:.2f}'} "
             f"| {'-' if eps is None else f'{eps:.1f}'} |"
         )
+    curve = [(name, e) for name, v in results["methods"].items() for e in v.get("evals", [])]
+    if curve:
+        rows += ["", f"Every evaluation on the same {split} scenes, paired with the BC policy's episodes on them "
+                 "(McNemar's exact test on the scenes only one of the two solved):", "",
+                 "| method | env steps | success | gain (points) | only after | only before | p |",
+                 "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+        for name, e in curve:
+            c = e["vs_before"]
+            rows.append(f"| {name} | {e['frames']} | {100 * e['success_rate']:.0f}% ({e['n_episodes']}) "
+                        f"| {c['gain_points']:+.0f} | {c['only_after']} | {c['only_before']} "
+                        f"| {format_p(c['p'])} |")  # fmt: skip
+    for pair in results.get("at_equal_steps", {}).get("pairs", []):
+        if "before" in (pair["a"], pair["b"]):
+            continue
+        rows += ["", f"At {results['at_equal_steps']['frames']} env steps: {pair['a']} solved "
+                 f"{pair['only_a']} scenes {pair['b']} did not, {pair['b']} {pair['only_b']} the other way "
+                 f"(McNemar p {format_p(pair['mcnemar_p'])})."]  # fmt: skip
     rows += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in results["times_s"].items()), ""]
     return "\n".join(rows)
+
+
+def vs_before(before: Path, after: Path) -> dict:
+    """One evaluation against the BC policy's on the scenes both have: gain and McNemar's exact test."""
+    cmp = paired_comparison({"before": read_successes(before, "canonical"),
+                             "after": read_successes(after, "canonical")}, baseline="before")  # fmt: skip
+    pair = cmp["pairs"][0]
+    return {"scenes": len(cmp["scenes"]), "gain_points": cmp["methods"]["after"]["gain_points"],
+            "only_before": pair["only_a"], "only_after": pair["only_b"], "p": pair["mcnemar_p"]}  # fmt: skip
 
 
 def bc_starting_point(args: Args) -> tuple[str, str]:
@@ -205,13 +263,14 @@ def bc_starting_point(args: Args) -> tuple[str, str]:
 
 
 def evaluate(agent, args: Args, results: Path, model_path: str | None = None) -> dict:
-    """Success on the fixed Canonical scenes, resumable (one JSONL line per episode in ``results``).
+    """Success on the fixed Canonical scenes of ``--split``, resumable (one JSONL line per episode in ``results``).
 
     The same action mode on both sides of the comparison: sampled by default (the paper's protocol), the BC
     policy before, and after fine-tuning IBRL's pick between a sampled BC proposal and the RL actor's mean
     (no exploration noise) and filtered BC's samples; ``--deterministic`` takes the mixture mode everywhere."""
+    runs = runs_of(args.split)
     summary = evaluate_parallel(
-        agent, "sorting", ["canonical"], runs=[0], episodes=args.eval_episodes, results_path=results,
+        agent, "sorting", ["canonical"], runs=runs, episodes=-(-args.eval_episodes // len(runs)), results_path=results,
         num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic, model_path=model_path,
         progress_bar=True,
     )  # fmt: skip
@@ -227,12 +286,18 @@ def evaluate(agent, args: Args, results: Path, model_path: str | None = None) ->
 
 def reuse_bc_evaluation(args: Args, bc: VIOLA, target: Path) -> None:
     """Start from examples/bc_sorting.py's own evaluation of the same checkpoint when it used this protocol
-    (same scenes from 0, sampled, same horizon, same evaluator and seed): it is the 'before' column."""
-    source = Path(args.bc_results).with_name(f"eval_canonical_h{args.horizon}_sampled.jsonl")
+    (same split and scenes, sampled, same horizon, same evaluator and seed): it is the 'before' column."""
+    source = Path(args.bc_results).with_name(f"eval_canonical_{args.split}_h{args.horizon}_sampled.jsonl")
     if target.exists() or args.deterministic or not source.exists():
         return
-    head = ResultsFile(source).header or {}
-    if head.get("model_sha256") == model_record(bc, args.bc_checkpoint)["model_sha256"]:
+    kept = ResultsFile(source)
+    per_run = -(-args.eval_episodes // len(runs_of(args.split)))
+    scenes = {(r, e) for r in runs_of(args.split) for e in range(per_run)}
+    same_scenes = {(int(r["run"]), int(r["episode"])) for r in kept.episodes} == scenes
+    if (
+        same_scenes
+        and (kept.header or {}).get("model_sha256") == model_record(bc, args.bc_checkpoint)["model_sha256"]
+    ):
         shutil.copyfile(source, target)
         logging.info("reusing %s as the evaluation before fine-tuning", source)
 
@@ -243,7 +308,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     args.bc_checkpoint, args.dataset = bc_starting_point(args)
-    tag = f"{'greedy' if args.deterministic else 'sampled'}_h{args.horizon}"
+    tag = f"{args.split}_{'greedy' if args.deterministic else 'sampled'}_h{args.horizon}"
     # stage times add up over re-runs (a resumed stage costs only what is left); speeds of earlier calls are kept
     previous = json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else {}
     # (kept in stage_times.json as each stage ends, so a killed call's finished stages keep their times)
@@ -292,25 +357,43 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             agent.warm_start()
             timed(f"warm_start_{method}_s", t0)
-        start_frames, t0 = agent.frames, time.perf_counter()
-        agent.learn(args.frames, checkpoint_dir=ckpt, checkpoint_every=max(args.frames // 8, 1))
-        learn_s = timed(f"finetune_{method}_s", t0)
-        if agent.frames > start_frames:
+        start_frames, learn_s, evals = agent.frames, 0.0, []
+        for target in eval_frames(args):  # fine-tune up to each evaluation point, then evaluate there
+            record = ckpt / f"eval_{target}.json"  # written once the point's evaluation is complete
+            if record.exists():  # a re-run: the agent may already be past this point
+                evals.append(json.loads(record.read_text()))
+                continue
+            t0 = time.perf_counter()
+            agent.learn(target, checkpoint_dir=ckpt, checkpoint_every=max(args.frames // 8, 1))
+            learn_s += timed(f"finetune_{method}_s", t0)
             agent.save(ckpt)
-        t0 = time.perf_counter()
-        after = evaluate(agent, args, out / f"after_{method}_{agent.frames}frames_{tag}.jsonl")
-        timed(f"eval_{method}_s", t0)
+            t0 = time.perf_counter()
+            file = out / f"after_{method}_{target}frames_{tag}.jsonl"
+            e = {"frames": agent.frames, **evaluate(agent, args, file)}
+            e["vs_before"] = vs_before(out / f"before_bc_{tag}.jsonl", file)
+            timed(f"eval_{method}_s", t0)
+            atomic_write_json(record, e)
+            evals.append(e)
+        after = evals[-1]
         earlier = previous.get("methods", {}).get(method, {})
         after["env_steps_per_s"] = after["env_steps_per_s"] or earlier.get("after", {}).get("env_steps_per_s")
         new = agent.frames - start_frames
         fps = new / learn_s if new else earlier.get("finetune_frames_per_s")
         results["methods"][method] = {
-            "after": after, "gain_points": 100 * (after["success_rate"] - before["success_rate"]),
+            "after": after, "evals": evals, "gain_points": 100 * (after["success_rate"] - before["success_rate"]),
             "frames": agent.frames, "updates": agent.updates, "online_episodes": agent.episodes,
             "online_successes": int(sum(agent.curve["success"])), "warm_start": agent.pretrain_metrics,
             # collection + updates, measured in the call that collected the frames (demo encoding not counted)
             "finetune_frames_per_s": fps, "train_curve": agent.curve,
         }  # fmt: skip
+    # the methods against each other (and the BC policy) on the scenes they share, at the same env steps
+    last = {m: Path(v["after"]["results_file"]) for m, v in results["methods"].items()}
+    results["at_equal_steps"] = {
+        "frames": args.frames,
+        **paired_comparison({"before": read_successes(out / f"before_bc_{tag}.jsonl", "canonical"),
+                             **{m: read_successes(f, "canonical") for m, f in last.items()}},
+                            baseline="before"),
+    }  # fmt: skip
     results["times_s"] = times
 
     # ---- 3. report

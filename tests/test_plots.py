@@ -147,7 +147,9 @@ def test_the_examples_draw_their_curves_and_handle_a_missing_matplotlib(tmp_path
     results = {
         "bc_before": {"success_rate": 0.4, "n_episodes": 50},
         "methods": {
-            "awr": {"frames": 1200, "after": {"success_rate": 0.6, "n_episodes": 50}, "train_curve": curve},
+            "awr": {"frames": 1200, "after": {"success_rate": 0.6, "n_episodes": 50}, "train_curve": curve,
+                    "evals": [{"frames": f, "success_rate": r, "n_episodes": 50}
+                              for f, r in ((400, 0.45), (800, 0.5), (1200, 0.6))]},  # a curve of evaluations
             "filtered_bc": {"frames": 1200, "after": {"success_rate": 0.5, "n_episodes": 50},
                             "train_curve": {"frames": [], "success": []}},  # no online episode yet
         },

@@ -5,6 +5,8 @@ from __future__ import annotations
 import shlex
 import sys
 
+import pytest
+
 SCRIPT = "benchmarks/online_finetune_report.py"
 EXAMPLE = "examples/online_finetune.py"
 
@@ -14,7 +16,7 @@ def test_command_keeps_every_non_default_protocol_argument(monkeypatch, load_scr
     example = load_script(EXAMPLE)
     args = {
         "methods": "awr,filtered_bc", "frames": 24000, "eval_episodes": 100, "horizon": 600, "workers": 2,
-        "awr_beta": 0.5, "deterministic": True, "seed": 3,
+        "awr_beta": 0.5, "deterministic": True, "seed": 3, "split": "val", "eval_points": 4,
     }  # fmt: skip
     cmd = report._command("outputs/x", {"args": args, "methods": {}})
     argv = shlex.split(cmd)[2:]
@@ -28,10 +30,31 @@ def test_command_keeps_every_non_default_protocol_argument(monkeypatch, load_scr
 
 def test_command_of_a_default_run_is_the_bare_example(load_script):
     report = load_script(SCRIPT)
-    args = {"methods": "awr,filtered_bc", "frames": 8000, "eval_episodes": 50, "horizon": 600, "workers": 2}
-    assert report._command("outputs/y", {"args": args, "methods": {}}) == (
+    example = load_script(EXAMPLE)
+    defaults = vars(example.parse_args([]))  # what the example records for a bare run
+    assert defaults["split"] == "test" and defaults["horizon"] == 1000 and defaults["eval_points"] == 1
+    assert report._command("outputs/y", {"args": defaults, "methods": {}}) == (
         "python examples/online_finetune.py --out outputs/y"
     )
+
+
+def test_a_run_made_before_the_test_split_is_reproduced_on_its_own_scenes(load_script):
+    """Runs recorded before the example evaluated on the test scenes at the paper's horizon (no ``split``
+    key, horizon 600) get the flags that give back run 0 at 600 steps."""
+    report = load_script(SCRIPT)
+    args = {"methods": "awr,filtered_bc", "frames": 8000, "eval_episodes": 50, "horizon": 600, "workers": 2}
+    assert report._command("outputs/y", {"args": args, "methods": {}}) == (
+        "python examples/online_finetune.py --out outputs/y --horizon 600 --split val"
+    )
+
+
+def test_the_example_evaluates_at_equal_steps_and_refuses_bad_budgets(load_script):
+    example = load_script(EXAMPLE)
+    args = example.parse_args(["--frames", "50000", "--eval-points", "4"])
+    assert example.eval_frames(args) == [12500, 25000, 37500, 50000]
+    for bad in (["--eval-points", "0"], ["--frames", "3", "--eval-points", "4"], ["--eval-episodes", "-1"]):
+        with pytest.raises(SystemExit):
+            example.parse_args(bad)
 
 
 def test_runs_recorded_with_the_old_greedy_flag_rebuild_as_deterministic(load_script):

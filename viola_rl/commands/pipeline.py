@@ -1,5 +1,7 @@
 """``viola-rl pipeline``: one task end to end -- demos -> proposals -> behavioural cloning -> evaluation on the
-fixed scenes -- as ``examples/bc_sorting.py``, ``bc_stacking.py`` and ``bc_kitchen.py`` run it.
+fixed scenes -- as ``examples/bc_sorting.py``, ``bc_stacking.py`` and ``bc_kitchen.py`` run it. The success rate
+it reports is on the ``test`` scenes (runs 1 and 2, ``docs/evaluation.md``); ``--split val`` evaluates on run 0,
+the scenes for choices.
 
     viola-rl pipeline --task kitchen            # the cpu preset; the paper's horizon for the variant
     viola-rl pipeline --task stacking --quick   # the whole pipeline in a few minutes (success meaningless)
@@ -34,6 +36,7 @@ from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
 from viola_rl.evaluation.scenes import task_horizon
+from viola_rl.evaluation.splits import runs_of
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
@@ -64,7 +67,14 @@ class Args:
     )
     total_steps: int | None = help_field(None, "training steps (default: the preset's)")
     eval_episodes: int | None = help_field(
-        None, "evaluation episodes on the fixed initial states (default: the preset's, 50 for cpu)"
+        None,
+        "evaluation episodes on the fixed initial states, shared out over the split's runs (default: the "
+        "preset's, 50 for cpu: 25 in each test run)",
+    )
+    split: Literal["test", "val"] = help_field(
+        "test",
+        "stored scenes to evaluate on: test (runs 1 and 2) for a number to report, val (run 0) for a choice "
+        "(docs/evaluation.md)",
     )
     eval_horizon: int | None = help_field(
         None,
@@ -182,7 +192,7 @@ def run(args: Args) -> int:
     # interrupted evaluation resumes where it stopped
     t0 = time.perf_counter()
     mode = "det" if args.deterministic else "sampled"
-    results_path = out / f"eval_{args.variant}_h{cfg.eval_horizon}_{mode}.jsonl"
+    results_path = out / f"eval_{args.variant}_{args.split}_h{cfg.eval_horizon}_{mode}.jsonl"
     if (
         results_path.exists()
         and ResultsFile(results_path).header.get("model_sha256")
@@ -190,8 +200,9 @@ def run(args: Args) -> int:
     ):
         log.info("%s belongs to an older model; starting it over", results_path)
         results_path.replace(results_path.with_suffix(".stale.jsonl"))
+    runs = runs_of(args.split)
     summary_eval = evaluate_parallel(
-        model, task, [args.variant], runs=[0], episodes=n_eval, results_path=results_path,
+        model, task, [args.variant], runs=runs, episodes=-(-n_eval // len(runs)), results_path=results_path,
         num_workers=args.workers, horizon=cfg.eval_horizon, deterministic=args.deterministic, seed=args.seed,
         model_path=model_path, video_dir=out / "videos", video_episodes=[0], progress_bar=True,
     )  # fmt: skip
@@ -203,7 +214,7 @@ def run(args: Args) -> int:
         "mean_episode_length": variant_summary["mean_length"],
         "successes": [bool(r["success"]) for r in episodes],
     }
-    video = out / "videos" / f"{task}_{args.variant}_run0_ep0.mp4"
+    video = out / "videos" / f"{task}_{args.variant}_run{runs[0]}_ep0.mp4"
     if video.exists():
         shutil.copyfile(video, out / "rollout.mp4")
     times["eval_s"] = time.perf_counter() - t0
@@ -220,6 +231,8 @@ def run(args: Args) -> int:
         "n_episodes": result["n_episodes"],
         "mean_episode_length": result["mean_episode_length"],
         "eval_horizon": cfg.eval_horizon,
+        "eval_split": args.split,
+        "eval_runs": list(runs),
         "best_selection_loss": float(last["best_loss"]),
         "best_step": int(last["best_step"]),
         "train_config": cfg.to_dict(),
@@ -234,7 +247,8 @@ def run(args: Args) -> int:
     atomic_write_json(out / "results.json", summary)  # examples/online_finetune.py reads it
     tag = " (quick smoke run: not meaningful)" if args.quick else ""
     print(
-        f"{task.capitalize()}/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes{tag}"
+        f"{task.capitalize()}/{args.variant}: success rate {result['success_rate']:.3f} over {result['n_episodes']} episodes "
+        f"({args.split} scenes, runs {', '.join(map(str, runs))}){tag}"
     )
     print(
         f"results: {out / 'results.json'}  curve: {curve_png or f'not drawn ({plots.INSTALL_HINT})'}  "
