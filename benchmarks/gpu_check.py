@@ -56,20 +56,20 @@ def forward_equality(out: Path) -> dict:
     import torch
 
     from viola_rl.agents.presets import get_preset
-    from viola_rl.modules import PolicyConfig, make_viola_actor
+    from viola_rl.modules import VIOLAConfig, make_viola_actor
 
     if not torch.cuda.is_available():
         raise SystemExit("forward equality needs a CUDA device")
     model = dict(get_preset("paper").model)
     torch.manual_seed(0)
-    fp32 = make_viola_actor(PolicyConfig(**model, cnn_autocast=False, action_dim=7))
+    fp32 = make_viola_actor(VIOLAConfig(**model, cnn_autocast=False, action_dim=7))
     bf16 = copy.deepcopy(fp32)
     from viola_rl.modules.encoder import _CnnRunner  # the module that runs a trunk in its precision
 
     bf16_cfg_trunks = [m for m in bf16.modules() if isinstance(m, _CnnRunner)]
     for trunk in bf16_cfg_trunks:
         trunk.autocast = None  # the hardware decides: bf16 on CUDA
-    batch = _batch(PolicyConfig(**model))
+    batch = _batch(VIOLAConfig(**model))
     cpu = _outputs(copy.deepcopy(fp32), batch, "cpu")
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False

@@ -73,7 +73,7 @@ PAPER = {
         ("bc_rnn", "canonical"): 62.8,
     },
 }
-#: the paper's Table 2 rows: VIOLA with one switch of ``PolicyConfig`` / ``TrainConfig`` off, same setting as VIOLA
+#: the paper's Table 2 rows: VIOLA with one switch of ``VIOLAConfig`` / ``TrainConfig`` off, same setting as VIOLA
 ABLATIONS = {
     "temporal_window": "w/o temporal observation (each step attends to its own tokens)",
     "temporal_code": "w/o temporal positional code",

@@ -26,7 +26,7 @@ from tensordict import TensorDict
 
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.hardware import machine_info, machine_line
-from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, find_module, make_viola_actor
+from viola_rl.modules import ObjectCentricEncoder, VIOLAConfig, find_module, make_viola_actor
 from viola_rl.objectives import ViolaBCLoss
 
 log = logging.getLogger("train_throughput")
@@ -57,7 +57,7 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _trainer(cfg: PolicyConfig, device: str):
+def _trainer(cfg: VIOLAConfig, device: str):
     torch.manual_seed(7)
     actor = make_viola_actor(cfg).to(device)
     loss_fn = ViolaBCLoss(actor)
@@ -80,7 +80,7 @@ def _train_step(trainer, batch: TensorDict, device: str, amp: bool) -> float:
 
 
 def time_training(
-    cfgs: dict[str, PolicyConfig], batch: TensorDict, iters: int, device: str, amp: bool = False
+    cfgs: dict[str, VIOLAConfig], batch: TensorDict, iters: int, device: str, amp: bool = False
 ) -> dict[str, list[float]]:
     """Seconds per training step for each config; steps are interleaved so that both variants see the same
     load on a shared machine. The first step of each is a warm-up and is dropped."""
@@ -95,7 +95,7 @@ def time_training(
 
 
 @torch.no_grad()
-def cached_latency(cfg: PolicyConfig, iters: int) -> dict[str, float]:
+def cached_latency(cfg: VIOLAConfig, iters: int) -> dict[str, float]:
     """Median ms of one closed-loop step (batch 1): encode the new frame, shift the window, aggregate."""
     actor = make_viola_actor(cfg).eval()
     enc = find_module(actor, ObjectCentricEncoder)
@@ -130,8 +130,8 @@ def main() -> None:
     batch = make_batch(b, t, k, size, "cpu")
     res: dict = {"batch": b, "T": t, "K": k, "image_size": size, "threads": args.threads, "iters": args.iters}
     variants = {
-        "ours": PolicyConfig(),
-        "naive": PolicyConfig(channels_last=False, cnn_autocast=False, roi_impl="torchvision"),
+        "ours": VIOLAConfig(),
+        "naive": VIOLAConfig(channels_last=False, cnn_autocast=False, roi_impl="torchvision"),
     }
     if not args.cuda_only:
         for name, times in time_training(variants, batch, args.iters, "cpu").items():
@@ -139,11 +139,11 @@ def main() -> None:
             res[f"cpu_{name}"] = {"step_s": med, "predictions_per_s": b * t / med, "times": times}
             log.info("cpu %s: %.2f s/step, %.1f predictions/s", name, med, b * t / med)
         res["speedup"] = res["cpu_naive"]["step_s"] / res["cpu_ours"]["step_s"]
-        res["cached_step_batch1"] = cached_latency(PolicyConfig(), 10)
+        res["cached_step_batch1"] = cached_latency(VIOLAConfig(), 10)
         log.info("speed-up %.2fx; cached step %s", res["speedup"], res["cached_step_batch1"])
     if torch.cuda.is_available():
         for bb in (16, 64):
-            cfg = PolicyConfig(cnn_autocast=False)  # the whole step under CUDA AMP instead
+            cfg = VIOLAConfig(cnn_autocast=False)  # the whole step under CUDA AMP instead
             cuda_batch = make_batch(bb, t, k, size, "cuda")
             times = time_training({"ours": cfg}, cuda_batch, args.iters, "cuda", amp=True)["ours"]
             med = statistics.median(times)

@@ -35,7 +35,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from viola_rl.args import help_field, parse_dataclass
 from viola_rl.envs import make_env
-from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, grid_boxes
+from viola_rl.modules import ObjectCentricEncoder, VIOLAConfig, grid_boxes
 from viola_rl.modules.actor_critic import QNet
 from viola_rl.modules.compose import (
     EncoderEmbedding,
@@ -100,7 +100,7 @@ def make_encoder(args: Args) -> tuple[ObjectCentricEncoder, nn.Module | None]:
                 f"the checkpoint's encoder takes {cfg.image_size} px images: --image-size {cfg.image_size}"
             )
     else:
-        cfg = PolicyConfig(
+        cfg = VIOLAConfig(
             image_size=args.image_size, history=args.history, num_proposals=args.num_proposals, embed_dim=64,
             num_layers=2, num_heads=4, head_dim=16, ff_dim=128, action_dim=4, cnn_autocast=False,
         )  # fmt: skip

@@ -24,7 +24,7 @@ from viola_rl.agents.runtime import resolve_precision
 from viola_rl.data.hdf5 import load_demos
 from viola_rl.data.synthetic import write_synthetic
 from viola_rl.hardware import cnn_autocast_for
-from viola_rl.modules import PolicyConfig
+from viola_rl.modules import POLICY_CONFIGS, VIOLAConfig
 from viola_rl.modules.encoder import ObjectCentricEncoder, _CnnRunner, set_cnn_autocast
 from viola_rl.modules.trunks import ResNet18Trunk
 
@@ -164,10 +164,11 @@ def test_machine_line_names_the_cpu_its_flags_and_the_precision():
 
 
 def test_precision_maps_to_cnn_autocast():
-    assert PolicyConfig().cnn_autocast is None  # the hardware decides
+    for cls in POLICY_CONFIGS.values():  # every family's, from the common base
+        assert cls().cnn_autocast is None  # the hardware decides
+        with pytest.raises(ValueError, match=f"{cls.__name__}.cnn_autocast"):
+            cls(cnn_autocast="yes")
     assert [cnn_autocast_for(p) for p in ("auto", "fp32", "bf16", "fp16")] == [None, False, True, False]
-    with pytest.raises(ValueError, match="cnn_autocast"):
-        PolicyConfig(cnn_autocast="yes")
 
 
 # ---------------------------------------------------------------------------------------------- the trunks
@@ -177,7 +178,7 @@ def tiny_encoder(**kw) -> ObjectCentricEncoder:
         ff_dim=32, mlp_dims=(32,), action_dim=4,
     )  # fmt: skip
     cfg.update(kw)
-    return ObjectCentricEncoder(PolicyConfig(**cfg))
+    return ObjectCentricEncoder(VIOLAConfig(**cfg))
 
 
 def encoder_batch() -> TensorDict:

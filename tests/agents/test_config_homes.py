@@ -1,5 +1,5 @@
-"""One home per setting (issue 25): the network's settings live in PolicyConfig only, a preset sets them in its
-``model`` dict, and configs written when TrainConfig held five of them too still load."""
+"""One home per setting (issue 25): the network's settings live in the family's policy config only, a preset
+sets them in its ``model`` dict, and configs written when TrainConfig held five of them too still load."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.presets import MOVED_TO_MODEL, PRESETS, TrainConfig, get_preset
 from viola_rl.agents.settings import make_policy_config, split_hyperparameters
 from viola_rl.data.synthetic import write_synthetic
-from viola_rl.modules import PolicyConfig
+from viola_rl.modules import PolicyConfig, policy_config_class
+from viola_rl.modules.config import all_policy_fields
 
 POLICIES = ("viola", "patch", "bc", "bc_rnn")
 #: the settings the issue names, and the one derived from them
@@ -47,19 +48,25 @@ OLD_FIELDS = (
 ).split()
 
 
+def _read(names: set[str]) -> list[str]:
+    """The settings of NETWORK a family's network reads: its fields, and random erasing (off where it has none)."""
+    return [k for k in NETWORK if k in names or k == "random_erasing"]
+
+
 def old_network_settings(old: dict) -> dict:
     """What the code before the change built from an old-layout config (its ``make_policy_config``): the
-    ``model`` dict first, else the top-level setting; random erasing only for VIOLA and VIOLA-Patch."""
+    ``model`` dict first, else the top-level setting; random erasing only for VIOLA and VIOLA-Patch. Only the
+    settings the family reads (a BC network read no ``num_proposals``)."""
     kw = dict(old["model"])
     for key in ("image_size", "num_proposals", "history", "channels_last"):
         kw.setdefault(key, old[key])
     kw.setdefault("rnn_horizon", old["history"])
     kw.setdefault("random_erasing", old["random_erasing"] and old["policy"] in ("viola", "patch"))
-    return {k: kw[k] for k in NETWORK}
+    return {k: kw[k] for k in _read(policy_config_class(old["policy"]).field_names())}
 
 
 def network_settings(config: PolicyConfig) -> dict:
-    return {k: getattr(config, k) for k in NETWORK}
+    return {k: getattr(config, k) for k in _read(config.field_names())}
 
 
 def test_fixtures_are_the_old_field_set():
@@ -68,8 +75,8 @@ def test_fixtures_are_the_old_field_set():
 
 def test_each_setting_has_one_home():
     train = {f.name for f in dataclasses.fields(TrainConfig)}
-    assert not train & {f.name for f in dataclasses.fields(PolicyConfig)}
-    assert set(MOVED_TO_MODEL) <= {f.name for f in dataclasses.fields(PolicyConfig)}
+    assert not train & all_policy_fields()
+    assert set(MOVED_TO_MODEL) <= all_policy_fields()
     assert get_preset("cpu").model["image_size"] == 64
     assert get_preset("quick").policy_setting("channels_last") is True  # PolicyConfig's default
     # a PolicyConfig name given to a preset goes into its model dict
@@ -132,7 +139,6 @@ def test_saved_model_and_checkpoint_round_trip_in_both_layouts(tmp_path: Path):
     assert loaded.policy_config == agent.policy_config and loaded.config == agent.config
     assert network_settings(loaded.policy_config) == {
         "image_size": 32, "num_proposals": 4, "history": 2, "random_erasing": False, "channels_last": False,
-        "rnn_horizon": 2,
     }  # fmt: skip
     assert loaded.window_length == 2 and _weights_equal(loaded.policy, agent.policy)
 

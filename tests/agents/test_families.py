@@ -17,9 +17,15 @@ SMALL = dict(image_size=32, history=3, embed_dim=16, num_layers=1, num_heads=2, 
 FAMILIES = {"viola": "VIOLA", "patch": "VIOLAPatch", "bc": "BC", "bc_rnn": "BCRNN"}
 
 
+def small(policy: str = "viola") -> viola_rl.agents.TrainConfig:
+    """The quick preset with SMALL in its model dict: a preset is shared by every family (each takes its own
+    settings), where an agent's keywords must be its family's."""
+    return viola_rl.agents.get_preset("quick", policy=policy, **SMALL)
+
+
 def _agent(cls: type[ImitationAgent], **kw) -> ImitationAgent:
     torch.manual_seed(0)
-    return cls("sorting", None, "quick", logger=None, **{**SMALL, **kw})
+    return cls("sorting", None, small(), logger=None, **kw)
 
 
 @pytest.mark.parametrize("family", sorted(FAMILIES))
@@ -41,12 +47,12 @@ def test_a_family_class_refuses_another_policy() -> None:
     with pytest.raises(ValueError, match=r"BCRNN trains the 'bc_rnn' policy, not policy='patch'.*VIOLAPatch"):
         _agent(viola_rl.BCRNN, policy="patch")
     # a TrainConfig's policy field (default "viola") does not override the class
-    config = viola_rl.agents.get_preset("quick")
+    config = small()
     assert config.policy == "viola"
     torch.manual_seed(0)
-    assert viola_rl.BC("sorting", None, config, logger=None, **SMALL).config.policy == "bc"
+    assert viola_rl.BC("sorting", None, config, logger=None).config.policy == "bc"
     with pytest.raises(ValueError, match="the TrainConfig says policy='bc_rnn'"):
-        viola_rl.BC("sorting", None, config.replace(policy="bc_rnn"), logger=None, **SMALL)
+        viola_rl.BC("sorting", None, config.replace(policy="bc_rnn"), logger=None)
 
 
 @pytest.mark.parametrize("family", sorted(FAMILIES))
@@ -69,8 +75,7 @@ def test_the_generic_class_builds_the_family_named() -> None:
     agent = _agent(ImitationAgent, policy="bc_rnn")
     assert type(agent) is viola_rl.BCRNN and agent.window_length == agent.policy_config.rnn_horizon
     assert type(_agent(ImitationAgent)) is viola_rl.VIOLA  # the presets' policy
-    config = viola_rl.agents.get_preset("quick", policy="patch")
-    assert type(ImitationAgent("sorting", None, config, logger=None, **SMALL)) is viola_rl.VIOLAPatch
+    assert type(ImitationAgent("sorting", None, small("patch"), logger=None)) is viola_rl.VIOLAPatch
     with pytest.raises(
         ValueError, match=r"unknown policy 'rnn'; valid: \['bc', 'bc_rnn', 'patch', 'viola'\]"
     ):

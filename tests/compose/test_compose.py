@@ -14,7 +14,7 @@ from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 from viola_rl.agents.imitation import ImitationAgent
-from viola_rl.modules import GMM, ObjectCentricEncoder, PolicyConfig
+from viola_rl.modules import GMM, ObjectCentricEncoder, VIOLAConfig
 from viola_rl.modules.compose import EncoderEmbedding, add_next_embedding, load_encoder
 from viola_rl.modules.encoder import EMBEDDING_KEY
 
@@ -63,7 +63,7 @@ def composed_actor(embed: EncoderEmbedding) -> TensorDictSequential:
 def test_composed_actor_gradients_reach_encoder_only_when_unfrozen(frozen: bool) -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    encoder = ObjectCentricEncoder(PolicyConfig(**TINY, cnn_autocast=False))
+    encoder = ObjectCentricEncoder(VIOLAConfig(**TINY, cnn_autocast=False))
     policy = composed_actor(EncoderEmbedding(encoder, frozen=frozen))
     policy.train()
     seq = frames(5)
@@ -114,7 +114,7 @@ def test_embedding_without_proposals_names_the_env_transform(tmp_path: Path) -> 
     """Proposals come from the env (``history_transform(..., proposal_module=...)``): the embedding never
     proposes boxes itself, a VIOLA encoder's window without them is a KeyError, and neither
     ``EncoderEmbedding`` nor ``load_encoder`` takes a proposal module."""
-    embed = EncoderEmbedding(ObjectCentricEncoder(PolicyConfig(**TINY, cnn_autocast=False)))
+    embed = EncoderEmbedding(ObjectCentricEncoder(VIOLAConfig(**TINY, cnn_autocast=False)))
     seq = frames(4)
     assert embed(window(seq, 0, 2))[EMBEDDING_KEY].shape == (D,)
     bare = window(seq, 0, 2).exclude("proposals")
@@ -129,7 +129,7 @@ def test_embedding_without_proposals_names_the_env_transform(tmp_path: Path) -> 
 def test_add_next_embedding_matches_recomputing() -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    embed = EncoderEmbedding(ObjectCentricEncoder(PolicyConfig(**TINY, cnn_autocast=False)))
+    embed = EncoderEmbedding(ObjectCentricEncoder(VIOLAConfig(**TINY, cnn_autocast=False)))
     seq = frames(9, seed=2)
     # episode 0: frames 0..4 (rows t = 0..3, done at t = 3 -> next is frame 4); episode 1: frames 5..8
     rows = [(0, t) for t in range(4)] + [(5, t) for t in range(5, 8)]

@@ -7,18 +7,18 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from viola_rl.modules import ObjectCentricEncoder, PolicyConfig, box_position_code
+from viola_rl.modules import ObjectCentricEncoder, VIOLAConfig, box_position_code
 
 B, T, K, S = 2, 3, 4, 32
 
 
-def tiny(**kw) -> PolicyConfig:
+def tiny(**kw) -> VIOLAConfig:
     base = dict(
         image_size=S, num_proposals=K, history=T, embed_dim=16, num_layers=1, num_heads=2, head_dim=8,
         ff_dim=32, mlp_dims=(32,), action_dim=4,
     )  # fmt: skip
     base.update(kw)
-    return PolicyConfig(**base)
+    return VIOLAConfig(**base)
 
 
 def batch(seed: int = 0) -> TensorDict:

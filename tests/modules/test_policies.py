@@ -15,18 +15,20 @@ from viola_rl.modules import (
     make_bc_rnn_actor,
     make_patch_actor,
     make_viola_actor,
+    policy_config_class,
 )
 
 B, T, S = 2, 3, 32
 
 
-def tiny(**kw) -> PolicyConfig:
+def tiny(family: str = "viola", **kw) -> PolicyConfig:
+    """A small config of ``family``: the sizes below that it has, and ``kw`` (checked by its class)."""
+    cls = policy_config_class(family)
     base = dict(
         image_size=S, num_proposals=4, history=T, embed_dim=16, num_layers=1, num_heads=2, head_dim=8,
         ff_dim=32, mlp_dims=(32,), action_dim=4, rnn_hidden=16, rnn_layers=2, patch_grid=2,
     )  # fmt: skip
-    base.update(kw)
-    return PolicyConfig(**base)
+    return cls(**{**cls.own_values(base), **kw})
 
 
 def batch(seed: int = 0) -> TensorDict:
@@ -46,9 +48,17 @@ def batch(seed: int = 0) -> TensorDict:
     )
 
 
-@pytest.mark.parametrize("builder", [make_viola_actor, make_patch_actor, make_bc_actor, make_bc_rnn_actor])
-def test_actor_outputs_per_step_gmm(builder) -> None:
-    actor = builder(tiny())
+BUILDERS = {
+    "viola": make_viola_actor,
+    "patch": make_patch_actor,
+    "bc": make_bc_actor,
+    "bc_rnn": make_bc_rnn_actor,
+}
+
+
+@pytest.mark.parametrize("family", sorted(BUILDERS))
+def test_actor_outputs_per_step_gmm(family) -> None:
+    actor = BUILDERS[family](tiny(family))
     out = actor(batch())
     assert out["action"].shape == (B, T, 4)
     assert out["loc"].shape == out["scale"].shape == (B, T, 5, 4) and out["logits"].shape == (B, T, 5)
@@ -63,7 +73,7 @@ def test_actor_outputs_per_step_gmm(builder) -> None:
 
 
 def test_patch_actor_ignores_proposals() -> None:
-    actor = make_patch_actor(tiny()).eval()
+    actor = make_patch_actor(tiny("patch")).eval()
     td = batch()
     td2 = td.clone()
     td2["proposals"] += 5.0
@@ -78,7 +88,7 @@ def test_bc_uses_current_frame_only_and_rnn_uses_history() -> None:
     td = batch()
     td2 = td.clone()
     td2["robot0_joint_pos"][:, 1] += 3.0
-    bc, rnn = make_bc_actor(tiny()).eval(), make_bc_rnn_actor(tiny()).eval()
+    bc, rnn = make_bc_actor(tiny("bc")).eval(), make_bc_rnn_actor(tiny("bc_rnn")).eval()
     with torch.no_grad():
         torch.testing.assert_close(bc(td.clone())["loc"][:, 2], bc(td2.clone())["loc"][:, 2])
         assert not torch.allclose(rnn(td.clone())["loc"][:, 2], rnn(td2.clone())["loc"][:, 2])
@@ -90,7 +100,7 @@ def test_bc_uses_current_frame_only_and_rnn_uses_history() -> None:
 
 def test_bc_rnn_stepper_matches_window_and_resets() -> None:
     torch.manual_seed(0)
-    actor = make_bc_rnn_actor(tiny()).eval()
+    actor = make_bc_rnn_actor(tiny("bc_rnn")).eval()
     td = batch()
     del td["mask"]
     net = find_module(actor, BCRNNNet)
@@ -110,16 +120,23 @@ def test_bc_rnn_stepper_matches_window_and_resets() -> None:
 
 
 @pytest.mark.parametrize(
-    "kw,match",
+    "family,kw,match",
     [
-        ({"image_size": 30}, "image_size"),
-        ({"num_proposals": 0}, "num_proposals"),
-        ({"dropout": 1.5}, "dropout"),
-        ({"roi_impl": "fast"}, "'fast'"),
-        ({"embed_dim": 12}, "12"),
-        ({"mlp_dims": (32, -1)}, "mlp_dims"),
+        ("viola", {"image_size": 30}, "VIOLAConfig.image_size"),
+        ("bc", {"image_size": 30}, "BCConfig.image_size"),
+        ("viola", {"num_proposals": 0}, "VIOLAConfig.num_proposals"),
+        ("viola", {"dropout": 1.5}, "VIOLAConfig.dropout"),
+        ("patch", {"dropout": 1.5}, "VIOLAPatchConfig.dropout"),
+        ("patch", {"patch_grid": 0}, "VIOLAPatchConfig.patch_grid"),
+        ("viola", {"roi_impl": "fast"}, "'fast'"),
+        ("viola", {"embed_dim": 12}, "12"),
+        ("viola", {"mlp_dims": (32, -1)}, "VIOLAConfig.mlp_dims"),
+        ("bc", {"mlp_dims": (32, -1)}, "BCConfig.mlp_dims"),
+        ("bc", {"bc_trunk_depth": "layer3"}, "BCConfig.bc_trunk_depth"),
+        ("bc_rnn", {"rnn_hidden": 0}, "BCRNNConfig.rnn_hidden"),
+        ("bc_rnn", {"rnn_horizon": -2}, "BCRNNConfig.rnn_horizon"),
     ],
 )
-def test_config_validation_quotes_bad_value(kw, match) -> None:
+def test_config_validation_names_class_and_field(family, kw, match) -> None:
     with pytest.raises(ValueError, match=match):
-        tiny(**kw)
+        tiny(family, **kw)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from viola_rl.modules import PolicyConfig, make_viola_actor
+from viola_rl.modules import VIOLAConfig, make_viola_actor
 from viola_rl.objectives import ViolaBCLoss
 
 B, T, K, S = 2, 3, 4, 32
@@ -28,7 +28,7 @@ def tiny_batch() -> TensorDict:
 
 
 def tiny_actor():
-    cfg = PolicyConfig(
+    cfg = VIOLAConfig(
         image_size=S, num_proposals=K, history=T, embed_dim=16, num_layers=1, num_heads=2, head_dim=8,
         ff_dim=32, mlp_dims=(64,), action_dim=4,
     )  # fmt: skip

@@ -6,8 +6,9 @@
     model = BCRNN("sorting", dataset="data/sorting.hdf5", preset="cpu")
     model.learn()
 
-Both are :class:`~viola_rl.agents.imitation.ImitationAgent` with the policy family fixed; the networks are in
-:mod:`viola_rl.modules.policies`.
+Both are :class:`~viola_rl.agents.imitation.ImitationAgent` with the policy family fixed by their config class
+(:class:`~viola_rl.modules.BCConfig`, :class:`~viola_rl.modules.BCRNNConfig`); the networks and their configs
+are in :mod:`viola_rl.modules.policies`.
 """
 
 from __future__ import annotations
@@ -18,9 +19,10 @@ from tensordict import TensorDict
 from viola_rl.agents.acting import PolicyState, step_frame, step_rnn
 from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.modules import (
+    BCConfig,
+    BCRNNConfig,
     BCRNNNet,
     ImageProprioNet,
-    PolicyConfig,
     find_module,
     make_bc_actor,
     make_bc_rnn_actor,
@@ -33,9 +35,9 @@ class BC(ImitationAgent):
     """BC (robomimic): ResNet-18 spatial-softmax features of both cameras and proprioception of the current
     step, an MLP and a 5-mode GMM head. Trained without random erasing, as the paper's baseline was."""
 
-    policy_family = "bc"
+    config_class = BCConfig  # policy "bc"
 
-    def build_policy(self, config: PolicyConfig) -> torch.nn.Module:
+    def build_policy(self, config: BCConfig) -> torch.nn.Module:
         return make_bc_actor(config)
 
     def _bind_parts(self) -> None:
@@ -52,9 +54,9 @@ class BCRNN(ImitationAgent):
     """BC-RNN (robomimic): BC's per-step features through an LSTM; it trains on windows as long as the
     chunks it acts in (``rnn_horizon``), with its hidden state reset at each chunk."""
 
-    policy_family = "bc_rnn"
+    config_class = BCRNNConfig  # policy "bc_rnn"
 
-    def build_policy(self, config: PolicyConfig) -> torch.nn.Module:
+    def build_policy(self, config: BCRNNConfig) -> torch.nn.Module:
         return make_bc_rnn_actor(config)
 
     def _bind_parts(self) -> None:

@@ -84,7 +84,9 @@ class ImitationAgent:
             (:class:`viola_rl.keys.ObsKeys` or its dict; default: detected from the file).
         logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or None; logs go to ``log_dir/exp_name``.
         **hyperparameters: any :class:`TrainConfig` field (``lr``, ``total_steps``, ``batch_size``, ...) or
-            :class:`viola_rl.modules.PolicyConfig` field (``image_size``, ``history``, ``num_layers``, ...).
+            field of the family's config class (:attr:`config_class`: ``image_size``, ``history``, ...). A
+            setting the family lacks is refused (``BC(..., num_proposals=10)``, or in ``model=``), while a
+            preset's shared ``model`` dict gives the family its own entries only.
     """
 
     def __init__(
@@ -109,6 +111,10 @@ class ImitationAgent:
         self.task = env_or_task if isinstance(env_or_task, str) else getattr(env_or_task, "task", None)
         self.dataset = None if dataset is None else Path(dataset)
         train_hp, model_hp = split_hyperparameters(hyperparameters)
+        # what the user sets must be the family's own settings (a preset, shared by every family, is filtered)
+        where = f"{type(self).__name__}(...)"
+        self.config_class.check_fields(train_hp.get("model") or {}, f"{where}'s model=")
+        self.config_class.check_fields(model_hp, where)
         self.config = get_preset(preset, task=self.task, **train_hp)
         keys = obs_keys if isinstance(obs_keys, ObsKeys) or obs_keys is None else ObsKeys.from_dict(obs_keys)
         self.info = read_dataset_info(self.dataset, keys) if self.dataset is not None else {}
@@ -118,7 +124,7 @@ class ImitationAgent:
         self.env_args: dict | None = self.info.get("env_args") or None
         self.task = self.task or self.info.get("task")
         self.policy_config = make_policy_config(
-            self.config, model_hp, self.info, env=self.env, dataset=self.dataset
+            self.config, model_hp, self.info, env=self.env, dataset=self.dataset, where=where
         )
         self.device = resolve_device(self.config.device)
         torch.manual_seed(self.config.seed)
@@ -143,12 +149,16 @@ class ImitationAgent:
         if self.policy_config.proprio_norm and self.dataset is not None:
             self._set_proprio_stats()
 
-    #: the policy family a subclass trains (None: this class, which takes ``policy=``)
+    #: the config class of the family a subclass trains (its registered type is the family's name,
+    #: :data:`viola_rl.modules.POLICY_CONFIGS`); None: this class, which takes ``policy=``
+    config_class: type[PolicyConfig] | None = None
+    #: the policy family a subclass trains (``config_class.policy_type``; None: this class)
     policy_family: str | None = None
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        if cls.policy_family is not None:
+        if "config_class" in cls.__dict__ and cls.config_class is not None:
+            cls.policy_family = cls.config_class.policy_type
             _FAMILIES[cls.policy_family] = cls
 
     def __new__(cls, *args: Any, **kwargs: Any) -> ImitationAgent:
@@ -292,10 +302,10 @@ class ImitationAgent:
         if self.proposal_module is None:
             from viola_rl.proposals.rpn import proposal_module_for
 
-            size, k = (
-                self.proposal_image_size or self.policy_config.image_size,
-                self.policy_config.num_proposals,
-            )
+            size = self.proposal_image_size or self.policy_config.image_size
+            k = self.policy_config.num_proposals
+            if k is None:
+                raise ValueError(f"a {type(self).__name__} policy reads no proposals (no num_proposals)")
             self.proposal_module = proposal_module_for(self.proposal_source, size, k, self.device)
         return self.proposal_module
 
@@ -388,18 +398,19 @@ class ImitationAgent:
         train = dict(data["train_config"])
         if device is not None:
             train["device"] = device
-        family = train.get("policy", "viola")
-        classes = _FAMILIES
+        family, classes = train.get("policy", "viola"), _FAMILIES
         if cls.policy_family is not None and family != cls.policy_family:
             raise ValueError(
                 f"{path} holds a policy={family!r} model, not {cls.policy_family!r}: load it with "
                 f"viola_rl.{classes[family].__name__}.load or viola_rl.ImitationAgent.load"
             )
+        saved = saved_policy_config(data)  # the family's fields and "type" (read_model_file: any format)
+        saved.pop("type", None)
         agent = classes.get(family, cls)(
             env if env is not None else data.get("task"),
             None,
             TrainConfig.from_dict(train),
-            **{**saved_policy_config(data), **kwargs},
+            **{**saved, **kwargs},
         )
         agent.policy.load_state_dict(data["policy"])
         agent.dataset = None if data.get("dataset") is None else Path(data["dataset"])

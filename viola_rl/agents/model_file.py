@@ -2,19 +2,21 @@
 :meth:`~viola_rl.VIOLA.load_weights` read.
 
 One ``torch.save`` dict of plain tensors and containers (``torch.load(weights_only=True)`` reads it), tagged
-``"format": FORMAT``: ``policy`` (the state dict on the CPU), ``policy_config`` and ``train_config`` (as plain
-dicts, enough to rebuild the network), ``task``, ``dataset`` (its path), ``proposal_source`` and
+``"format": FORMAT``: ``policy`` (the state dict on the CPU), ``policy_config`` (the family's config with its
+``"type"``, :meth:`viola_rl.modules.PolicyConfig.to_dict`) and ``train_config`` (as plain dicts, enough to
+rebuild the network), ``task``, ``dataset`` (its path), ``proposal_source`` and
 ``render_quality`` (what acting must match), ``proposal_image_size`` (the side of the workspace frames the
 training demos' proposals were made on: acting proposes on frames of that size), ``obs_keys`` and ``env_args`` (the dataset's input keys and the env
 it names), ``cnn_autocast_at_runtime`` (see
 :func:`viola_rl.hardware.saved_policy_config`) and ``best`` (the selected training step and its loss, or None).
 Files written before a key existed still load: the readers here and in :mod:`viola_rl.hardware` /
-:mod:`viola_rl.proposals.rpn` fall back for each missing one.
+:mod:`viola_rl.proposals.rpn` fall back for each missing one. Files of format 1 (one ``policy_config`` dict of
+every family's fields) are read as format 2 by :func:`~viola_rl.modules.saved.read_model_file`, which keeps the
+fields of the file's family.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,9 +42,9 @@ __all__ = [
 
 
 def policy_config_dict(config: PolicyConfig) -> dict[str, Any]:
-    """``config`` as a plain dict (tuples as lists), as model files and trainer checkpoints store it."""
-    d = dataclasses.asdict(config)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+    """``config`` as a plain dict (its fields, tuples as lists, and ``"type"``), as model files and trainer
+    checkpoints store it."""
+    return config.to_dict()
 
 
 def write_model_file(
@@ -112,7 +114,8 @@ def read_policy_weights(
     built from ``policy_config``: a model file, or a trainer checkpoint (``best.pt``, ``last.pt``,
     ``checkpoints/step_<N>.pt``, whose ``extra`` holds the policy config). ``ValueError`` when it holds no
     weights, was made by another policy type or records another architecture (``cnn_autocast`` is a runtime
-    choice and may differ)."""
+    choice and may differ). Files written before each family had its own config record every family's fields
+    and no ``"type"``: only the fields of ``policy_config``'s family are compared."""
     data = load_weights_only(path, "policy weights file", "pass a VIOLA.save or Trainer checkpoint file")
     if not isinstance(data, dict) or not isinstance(data.get("policy"), Mapping):
         raise CheckpointError(f"{path} holds no policy weights (expected a VIOLA.save or Trainer checkpoint)")
@@ -125,10 +128,10 @@ def read_policy_weights(
     saved = data.get("policy_config") or (data.get("extra") or {}).get("policy_config")
     if saved is not None:
         mine = policy_config_dict(policy_config)
-        differ = sorted(
-            k for k in set(saved) | set(mine)
-            if k != "cnn_autocast" and saved.get(k) != mine.get(k)
-        )  # fmt: skip
+        skip = {"cnn_autocast"} | ({"type"} if "type" not in saved else set())
+        differ = sorted(k for k in set(mine) - skip if saved.get(k) != mine[k])
+        if "type" in saved:  # a file of this layout: a field only one side has differs too
+            differ = sorted({*differ, *(set(saved) - set(mine))})
         if differ:
             raise CheckpointError(
                 f"{path} was trained with another policy config ({', '.join(differ)} differ); "

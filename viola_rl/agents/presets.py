@@ -4,16 +4,23 @@ A preset is a :class:`TrainConfig`. ``get_preset(name, task=..., **overrides)`` 
 unknown override names raise ``TypeError`` listing the valid ones.
 
 One home per setting. The network's sizes and switches (``image_size``, ``num_proposals``, ``history``,
-``channels_last``, ``random_erasing``, ...) are :class:`viola_rl.modules.PolicyConfig` fields and nothing else:
-they fix the weights' shapes or are recorded with the weights, so the model file's ``policy_config`` is their
-record, and every reader after the build (sampler window, acting history, augmentation, proposal module)
-reads ``agent.policy_config``. ``random_erasing`` is a training augmentation, but the ablation it names is a
-property of the trained policy (results tables read it from the model), so it lives with the network too,
-as what the trainer applies: on for VIOLA and VIOLA-Patch unless switched off, never for BC / BC-RNN
-(:func:`~viola_rl.agents.settings.make_policy_config`). A preset sets them in its ``model`` dict (``get_preset("cpu").model["image_size"]
-== 64``); :meth:`TrainConfig.policy_setting` reads one with PolicyConfig's default. ``TrainConfig`` keeps what
+``channels_last``, ``random_erasing``, ...) are fields of the policy family's config class
+(:data:`viola_rl.modules.POLICY_CONFIGS`: ``VIOLAConfig``, ``VIOLAPatchConfig``, ``BCConfig``, ``BCRNNConfig``)
+and nothing else: they fix the weights' shapes or are recorded with the weights, so the model file's
+``policy_config`` is their record, and every reader after the build (sampler window, acting history,
+augmentation, proposal module) reads ``agent.policy_config``. ``random_erasing`` is a training augmentation, but
+the ablation it names is a property of the trained policy (results tables read it from the model), so it lives
+with the network too, as what the trainer applies: a VIOLA / VIOLA-Patch setting (on unless switched off); BC and
+BC-RNN have no such setting and train without it.
+
+A preset is shared by every family, so its ``model`` dict is too: it may hold any family's settings (a name no
+family has is refused), and an agent takes the entries of its own family only (``quick`` sets ``num_proposals``
+for VIOLA and ``rnn_hidden`` for BC-RNN). A setting the user gives explicitly (an agent keyword, ``model=``,
+``--set``) is checked against the family instead: one it lacks is refused
+(:meth:`viola_rl.modules.PolicyConfig.check_fields`). ``get_preset("cpu").model["image_size"] == 64``;
+:meth:`TrainConfig.policy_setting` reads one as this config's family builds it. ``TrainConfig`` keeps what
 only a training run has (optimiser, length, checkpoints, crop shift, precision, device, evaluation budget).
-A PolicyConfig name given to :meth:`TrainConfig.replace` / :func:`get_preset` goes into ``model``;
+A policy setting given to :meth:`TrainConfig.replace` / :func:`get_preset` goes into ``model``;
 :meth:`TrainConfig.from_dict` moves the five keys that configs written before this layout held at the top level
 (:data:`MOVED_TO_MODEL`) into ``model``, so old model files and trainer checkpoints load unchanged.
 
@@ -45,7 +52,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from viola_rl.modules.config import PolicyConfig
+from viola_rl.modules.config import all_policy_fields, check_known_fields, policy_config_class
 
 __all__ = ["TrainConfig", "PRESETS", "get_preset", "LONG_HORIZON_TASKS", "MOVED_TO_MODEL"]
 
@@ -55,10 +62,10 @@ LONG_HORIZON_TASKS = ("kitchen",)
 Schedule = Literal["cosine", "cosine_restarts", "constant"]
 Precision = Literal["auto", "bf16", "fp16", "fp32"]
 
-#: network settings that were TrainConfig fields too before they had one home (PolicyConfig); a config dict
+#: network settings that were TrainConfig fields too before they had one home (the policy config); a config dict
 #: written then holds them at the top level, and :meth:`TrainConfig.from_dict` moves them into ``model``.
 MOVED_TO_MODEL = ("image_size", "num_proposals", "history", "random_erasing", "channels_last")
-_MODEL_FIELDS = frozenset(f.name for f in dataclasses.fields(PolicyConfig))
+_MODEL_FIELDS = all_policy_fields()
 
 
 @dataclass
@@ -98,24 +105,23 @@ class TrainConfig:
     precision: Precision = "auto"
     """"auto": chosen from the hardware (:mod:`viola_rl.hardware`): on CUDA bf16 autocast (fp16 + grad scaler
     where bf16 is unsupported); on CPU no outer autocast, and the CNN trunks run bf16 only where the CPU has
-    bf16 kernels (AMX / AVX-512-bf16), else fp32 (``PolicyConfig.cnn_autocast=None``, decided at run time).
+    bf16 kernels (AMX / AVX-512-bf16), else fp32 (the policy config's ``cnn_autocast=None``, decided at run
+    time).
     "bf16"/"fp16"/"fp32" force it (the trunks: bf16 / under the step's fp16 autocast / fp32)."""
     compile: bool = False
     """Wrap the loss module in torch.compile."""
     device: str = "auto"
     """"auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:1", ..."""
     model: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments for `viola_rl.modules.PolicyConfig`: the network's settings (image size, K, history,
-    token size, layers, random erasing, ...); PolicyConfig's defaults for the rest."""
+    """The network's settings (image size, K, history, token size, layers, random erasing, ...), shared by every
+    family: an agent takes the entries its family's config class has; the class's defaults for the rest."""
     eval_horizon: int | None = None
     """Horizon used by the example's evaluation (None: the task's evaluation horizon)."""
     eval_episodes: int = 50
     """Episodes the example evaluates."""
 
     def __post_init__(self) -> None:
-        unknown = sorted(set(self.model) - _MODEL_FIELDS)
-        if unknown:
-            raise TypeError(f"TrainConfig.model has unknown PolicyConfig setting(s) {unknown}")
+        check_known_fields(self.model, "TrainConfig.model")
         checks = {
             "batch_size": (self.batch_size >= 1, ">= 1"),
             "lr": (self.lr > 0, "> 0"),
@@ -167,27 +173,27 @@ class TrainConfig:
         return cls(**data)
 
     def replace(self, **overrides: Any) -> TrainConfig:
-        """A copy with ``overrides``; a :class:`~viola_rl.modules.PolicyConfig` name goes into ``model``."""
+        """A copy with ``overrides``; a policy setting (any family's) goes into ``model``."""
         valid = {f.name for f in dataclasses.fields(self)}
         network = {k: overrides.pop(k) for k in list(overrides) if k not in valid and k in _MODEL_FIELDS}
         unknown = sorted(set(overrides) - valid)
         if unknown:
             raise TypeError(
-                f"unknown training setting(s) {unknown}; valid: {sorted(valid)} and the PolicyConfig fields"
+                f"unknown training setting(s) {unknown}; valid: {sorted(valid)} and the policies' settings"
             )
         if network:
             overrides["model"] = {**overrides.get("model", self.model), **network}
         return dataclasses.replace(self, **overrides)
 
     def policy_setting(self, name: str) -> Any:
-        """The network setting ``name`` this config builds (its ``model`` entry, else PolicyConfig's default),
-        e.g. the image size to collect demos at. An agent's settings are ``agent.policy_config``, which also
-        holds what the agent was given beside the preset and what the dataset decides."""
-        if name not in _MODEL_FIELDS:
-            raise AttributeError(f"PolicyConfig has no setting {name!r}")
-        if name in self.model:
-            return self.model[name]
-        return next(f.default for f in dataclasses.fields(PolicyConfig) if f.name == name)
+        """The network setting ``name`` this config builds for its family (``policy``): its ``model`` entry, else
+        the family's default, e.g. the image size to collect demos at. ``AttributeError`` when the family has
+        no such setting. An agent's settings are ``agent.policy_config``, which also holds what the agent was
+        given beside the preset and what the dataset decides."""
+        cls = policy_config_class(self.policy)
+        if name not in cls.field_names():
+            raise AttributeError(f"{cls.__name__} (policy {self.policy!r}) has no setting {name!r}")
+        return getattr(cls(**cls.own_values(self.model)), name)
 
 
 PRESETS: dict[str, TrainConfig] = {

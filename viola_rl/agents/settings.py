@@ -1,10 +1,12 @@
 """How :class:`viola_rl.VIOLA`'s keyword arguments become its two configs.
 
-An agent is built from a preset (:class:`~viola_rl.agents.presets.TrainConfig`, the run) and a
-:class:`~viola_rl.modules.PolicyConfig` (the network). :func:`split_hyperparameters` sorts the constructor's
+An agent is built from a preset (:class:`~viola_rl.agents.presets.TrainConfig`, the run) and its family's
+config (the network: ``VIOLAConfig``, ``VIOLAPatchConfig``, ``BCConfig`` or ``BCRNNConfig``,
+:data:`viola_rl.modules.POLICY_CONFIGS`). :func:`split_hyperparameters` sorts the constructor's
 ``**hyperparameters`` into the two (each name has one home: a network setting such as ``image_size`` or
-``history`` is a PolicyConfig field, which a preset sets in its ``model`` dict); :func:`make_policy_config`
-fills the network's settings from the preset's ``model`` dict, the demo file
+``history`` is a policy config field, which a preset sets in its ``model`` dict); :func:`make_policy_config`
+fills the family's config from the preset's ``model`` dict (the entries the family has: a preset is shared by
+every family), the explicit settings (refused where the family lacks them), the demo file
 (:func:`~viola_rl.agents.dataset_info.read_dataset_info`) and the env, and refuses a dataset the network cannot
 train on.
 """
@@ -18,16 +20,16 @@ from typing import Any
 from viola_rl.agents.presets import TrainConfig
 from viola_rl.hardware import cnn_autocast_for
 from viola_rl.modules import PolicyConfig
+from viola_rl.modules.config import all_policy_fields, policy_config_class
 
 __all__ = ["fix_family", "make_policy_config", "split_hyperparameters"]
 
-_DEFAULTS = PolicyConfig()
-
 
 def split_hyperparameters(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``hp`` as (TrainConfig fields, PolicyConfig fields); a name that is neither raises ``TypeError``."""
+    """``hp`` as (TrainConfig fields, policy settings of any family); a name that is neither raises
+    ``TypeError`` (whether the agent's family has a policy setting is :func:`make_policy_config`'s check)."""
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    model_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    model_fields = all_policy_fields()
     train, model = {}, {}
     for key, value in hp.items():
         if key in train_fields:
@@ -49,22 +51,21 @@ def make_policy_config(
     *,
     env: Any = None,
     dataset: Any = None,
+    where: str = "",
 ) -> PolicyConfig:
-    """The network's config: each setting from ``model_hp``, else the preset's ``model`` dict (image size, K,
-    history, ...), else PolicyConfig's default; action and proprio sizes from the dataset (``info``, empty
-    without one), else the env's action size, else OSC_POSITION's. ``random_erasing`` records what the
-    trainer applies: the setting (default on) for VIOLA and VIOLA-Patch, off for BC / BC-RNN.
+    """The network's config, of the class of ``cfg.policy``'s family: each setting from ``model_hp`` (the
+    explicit ones: a setting the family lacks raises ``TypeError``, ``where`` says where it was given), else
+    the preset's ``model`` dict (its entries the family has), else the class's default; action and proprio
+    sizes from the dataset (``info``, empty without one), else the env's action size, else OSC_POSITION's.
+    ``random_erasing`` (VIOLA and VIOLA-Patch) records what the trainer applies; BC / BC-RNN have none and
+    train without it; BC-RNN's ``rnn_horizon`` defaults to ``history``.
 
     A dataset's frames of another size than ``image_size`` are resized to it when windows are loaded.
     Raises ``ValueError`` when the dataset (``dataset`` names it in the message) has fewer proposals per frame
     than a VIOLA policy needs (K is set per run: ``num_proposals``)."""
-    kwargs: dict[str, Any] = {**cfg.model, **model_hp}
-    # BC-RNN trains on windows as long as the chunks it acts in (robomimic: seq_length = rnn.horizon); one
-    # number, the window length T, unless rnn_horizon is set on purpose
-    kwargs.setdefault("rnn_horizon", kwargs.get("history", _DEFAULTS.history))
-    # the paper used random erasing for VIOLA and its variants only (it hurt BC-RNN); record what is applied
-    erasing = bool(kwargs.get("random_erasing", _DEFAULTS.random_erasing))
-    kwargs["random_erasing"] = erasing and cfg.policy in ("viola", "patch")
+    cls = policy_config_class(cfg.policy)
+    cls.check_fields(model_hp, where)
+    kwargs: dict[str, Any] = {**cls.own_values(cfg.model), **model_hp}
     kwargs.setdefault("cnn_autocast", cnn_autocast_for(cfg.precision))
     for key in ("action_dim", "joint_dim", "gripper_dim"):
         if info.get(key) is not None:
@@ -73,15 +74,14 @@ def make_policy_config(
         kwargs["action_dim"] = int(getattr(env, "task_env", env).action_dim)
     if "action_dim" not in kwargs:
         kwargs["action_dim"] = 4  # OSC_POSITION, the authors' controller
-    kwargs.setdefault("image_size", _DEFAULTS.image_size)  # other frame sizes: resized (viola_rl.data.inputs)
-    k = kwargs.setdefault("num_proposals", _DEFAULTS.num_proposals)
-    k_data = info.get("num_proposals")
-    if cfg.policy == "viola" and info and (k_data is None or k_data < k):
+    config = cls(**kwargs)  # frames of another size than image_size: resized (viola_rl.data.inputs)
+    k, k_data = config.num_proposals, info.get("num_proposals")  # K: VIOLA only (None for the others)
+    if k is not None and info and (k_data is None or k_data < k):
         raise ValueError(
             f"dataset {dataset} has {k_data} proposals per frame, the policy needs "
             f"{k}; run `viola-rl propose` on it or lower num_proposals"
         )
-    return PolicyConfig(**kwargs)
+    return config
 
 
 def fix_family(

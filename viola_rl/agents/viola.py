@@ -9,8 +9,9 @@
     model = VIOLA.load("sorting_viola.pt")
     action, state = model.predict(obs)
 
-Both are :class:`~viola_rl.agents.imitation.ImitationAgent` with the policy family fixed; training, acting and
-the model file are that class's.
+Both are :class:`~viola_rl.agents.imitation.ImitationAgent` with the policy family fixed by their config class
+(:class:`~viola_rl.modules.VIOLAConfig`, :class:`~viola_rl.modules.VIOLAPatchConfig`: what each network reads,
+beside its builder in :mod:`viola_rl.modules.policies`); training, acting and the model file are that class's.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from viola_rl.agents.acting import PolicyState, step_window
 from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.modules import (
     ObjectCentricEncoder,
-    PolicyConfig,
+    VIOLAConfig,
+    VIOLAPatchConfig,
     find_module,
     make_patch_actor,
     make_viola_actor,
@@ -52,9 +54,9 @@ class VIOLA(_WindowAgent):
     Arguments are :class:`~viola_rl.agents.imitation.ImitationAgent`'s; ``policy=`` other than ``"viola"`` is
     refused (build that family's class instead)."""
 
-    policy_family = "viola"
+    config_class = VIOLAConfig  # policy "viola"
 
-    def build_policy(self, config: PolicyConfig) -> torch.nn.Module:
+    def build_policy(self, config: VIOLAConfig) -> torch.nn.Module:
         return make_viola_actor(config)
 
 
@@ -62,7 +64,7 @@ class VIOLAPatch(_WindowAgent):
     """VIOLA-Patch, the paper's ablation: the same transformer over a fixed grid of image patches instead of
     object proposals (``patch_grid`` x ``patch_grid``), so it needs no RPN."""
 
-    policy_family = "patch"
+    config_class = VIOLAPatchConfig  # policy "patch"
 
-    def build_policy(self, config: PolicyConfig) -> torch.nn.Module:
+    def build_policy(self, config: VIOLAPatchConfig) -> torch.nn.Module:
         return make_patch_actor(config)

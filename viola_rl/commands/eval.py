@@ -28,7 +28,7 @@ def load_agent_for_eval(
     task = task or agent.task
     if task is None:
         raise SystemExit(f"{model} does not record its task; pass --task")
-    if rpn is not None:
+    if rpn is not None and agent.uses_proposals:  # only a VIOLA policy reads proposals
         from viola_rl.proposals.rpn import rpn_proposal_module
 
         cfg = agent.policy_config

@@ -18,7 +18,6 @@ file is cut back to its last complete line.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -44,7 +43,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: PolicyConfig switches of the ablation ladder (MODEL.md), recorded with every result.
+#: VIOLA's config switches of the ablation ladder (MODEL.md), recorded with every result.
 ABLATION_FLAGS = ("temporal_window", "temporal_code", "region_visual", "region_position", "random_erasing")
 METHOD_NAMES = {"viola": "VIOLA", "patch": "VIOLA-Patch", "bc": "BC", "bc_rnn": "BC-RNN"}
 #: policies the trainer applies random erasing to (viola_rl.agents.imitation.ImitationAgent._make_trainer).
@@ -77,12 +76,13 @@ def model_record(agent: Any, model_path: str | os.PathLike | None = None, method
     # an OnlineFinetuner acts with its BC agent's policy (plus its RL actor and critics): the policy kind and
     # the training configuration are the BC agent's, the online configuration is recorded beside them
     base = getattr(agent, "bc", agent)
-    policy_config = dataclasses.asdict(base.policy_config)
+    policy_config = base.policy_config.to_dict()  # the family's fields and "type"
     train_config = base.config.to_dict()
     policy = train_config["policy"]
-    ablation = {k: bool(policy_config[k]) for k in ABLATION_FLAGS}
-    # the trainer erases only for VIOLA and VIOLA-Patch, whatever a (hand-made) config flag says
-    ablation["random_erasing"] = bool(policy_config["random_erasing"]) and policy in ERASING_POLICIES
+    # a switch the family has no setting for is not ablated (True); random erasing: BC / BC-RNN train without
+    # it (their configs have no such setting and read as False)
+    ablation = {k: bool(getattr(base.policy_config, k, True)) for k in ABLATION_FLAGS}
+    ablation["random_erasing"] = bool(base.policy_config.random_erasing) and policy in ERASING_POLICIES
     if model_path is not None:
         model_id = _file_sha256(model_path)
     else:  # an unsaved agent, or a fine-tuner (its checkpoint is a folder): hash the weights it acts with

@@ -1,4 +1,6 @@
-"""Networks of viola_rl: VIOLA's object-centric encoder, its parts, the GMM head and the policy builders."""
+"""Networks of viola_rl: VIOLA's object-centric encoder, its parts, the GMM head, and each policy family as
+configuration + builder (:mod:`viola_rl.modules.policies`, settings shared by the families in
+:mod:`viola_rl.modules.config`)."""
 
 from __future__ import annotations
 
@@ -13,6 +15,14 @@ from viola_rl.modules.actor_critic import (
     make_critic,
     make_rl_actor,
 )
+from viola_rl.modules.config import (
+    POLICY_CONFIGS,
+    ImageProprioConfig,
+    ObjectCentricConfig,
+    PolicyConfig,
+    policy_config_class,
+    policy_config_from_dict,
+)
 from viola_rl.modules.encoder import (
     ImageProprioNet,
     ObjectCentricEncoder,
@@ -22,10 +32,14 @@ from viola_rl.modules.encoder import (
 )
 from viola_rl.modules.gmm import GMM, GMMHead
 from viola_rl.modules.policies import (
+    BCConfig,
+    BCRNNConfig,
     BCRNNNet,
     BCRNNStepper,
-    PolicyConfig,
+    VIOLAConfig,
+    VIOLAPatchConfig,
     find_module,
+    make_actor,
     make_bc_actor,
     make_bc_rnn_actor,
     make_patch_actor,
@@ -47,6 +61,8 @@ __all__ = [
     "IBRLPolicy",
     "BCPolicy",
     "WindowPolicy",
+    "BCConfig",
+    "BCRNNConfig",
     "BCRNNNet",
     "BCRNNStepper",
     "BoxPositionCode",
@@ -57,7 +73,15 @@ __all__ = [
     "ProprioNorm",
     "KeypointToken",
     "ObjectCentricEncoder",
+    "ImageProprioConfig",
+    "ObjectCentricConfig",
+    "POLICY_CONFIGS",
     "PolicyConfig",
+    "VIOLAConfig",
+    "VIOLAPatchConfig",
+    "make_actor",
+    "policy_config_class",
+    "policy_config_from_dict",
     "RegionTokens",
     "ResNet18Trunk",
     "RoIAlign",

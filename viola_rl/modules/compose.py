@@ -23,7 +23,7 @@ Contract of :class:`EncoderEmbedding` (the module other agents put in front of t
   Optionally ``step_count`` (*B, 1) (TorchRL's ``StepCounter``): the window's first ``T - min(step_count + 1,
   T)`` steps are padding of a young episode (copies of its first frame) and are masked out, exactly as VIOLA
   trains and acts.
-- Writes ``("viola", "embedding")`` (*B, D), D = ``PolicyConfig.embed_dim``: "the embedding" is the output of
+- Writes ``("viola", "embedding")`` (*B, D), D = ``embed_dim`` (VIOLAConfig): "the embedding" is the output of
   VIOLA's temporal transformer at the action token of the NEWEST step of the window (the same vector VIOLA's
   GMM head reads in :meth:`viola_rl.VIOLA.predict`).
 - Frozen (``frozen=True``, the default): the encoder's parameters get ``requires_grad=False``, it runs in eval
@@ -50,8 +50,9 @@ from torchrl.envs import CatFrames, Compose, InitTracker, StepCounter, Unsqueeze
 
 from viola_rl.hardware import saved_policy_config
 from viola_rl.keys import IMAGE_KEYS, OBS_KEYS, PROPOSALS, PROPRIO_KEYS
+from viola_rl.modules.config import policy_config_from_dict
 from viola_rl.modules.encoder import EMBEDDING_KEY, ObjectCentricEncoder, missing_proposals
-from viola_rl.modules.policies import PolicyConfig, find_module, make_patch_actor, make_viola_actor
+from viola_rl.modules.policies import find_module, make_actor
 from viola_rl.modules.saved import load_weights_only, read_model_file
 from viola_rl.proposals.transform import ProposalTransform
 
@@ -83,7 +84,8 @@ def load_encoder(
     ``bc.pt`` gives the architecture, its ``online.pt`` the possibly fine-tuned encoder weights).
     The encoder reads ``proposals`` from its input; :func:`default_proposal_module` with the same
     checkpoint gives the module that proposes them, for :func:`history_transform` on the env.
-    Its :class:`~viola_rl.modules.PolicyConfig` is ``encoder.net.config``. The encoder comes back in eval mode
+    Its config (a :class:`~viola_rl.modules.VIOLAConfig` or :class:`~viola_rl.modules.VIOLAPatchConfig`) is
+    ``encoder.net.config``. The encoder comes back in eval mode
     and trainable; freeze it with :class:`EncoderEmbedding` (``frozen=True``) or
     ``encoder.requires_grad_(False).eval()``.
     """
@@ -104,8 +106,8 @@ def load_encoder(
         raise ValueError(
             f"{path} holds a {kind!r} policy, which has no object-centric encoder; use a 'viola' or 'patch' one"
         )
-    config = PolicyConfig(**saved_policy_config(data))
-    actor = make_viola_actor(config) if kind == "viola" else make_patch_actor(config)
+    config = policy_config_from_dict(saved_policy_config(data), kind)
+    actor = make_actor(config)
     actor.load_state_dict(data["policy"])
     encoder = find_module(actor, ObjectCentricEncoder)
     if online is not None and online.exists():

@@ -19,7 +19,7 @@ from viola_rl.modules.transformer import TemporalTransformer
 from viola_rl.modules.trunks import ResNet18Trunk, SpatialSoftmax
 
 if TYPE_CHECKING:
-    from viola_rl.modules.config import PolicyConfig
+    from viola_rl.modules.config import ImageProprioConfig, ObjectCentricConfig
 
 __all__ = [
     "ObjectCentricEncoder",
@@ -144,7 +144,7 @@ class _CnnRunner(nn.Module):
         if images.shape[-3:] != (3, self.image_size, self.image_size):
             raise ValueError(
                 f"expected images (..., 3, {self.image_size}, {self.image_size}) (CHW), got "
-                f"{tuple(images.shape)}; set PolicyConfig.image_size to the dataset's image size"
+                f"{tuple(images.shape)}; set the policy config's image_size to the dataset's image size"
             )
         lead = images.shape[:-3]
         x = images.reshape(-1, *images.shape[-3:])
@@ -169,7 +169,7 @@ class _CnnRunner(nn.Module):
 def set_cnn_autocast(module: nn.Module, autocast: bool | None) -> int:
     """Set the precision of every CNN trunk inside ``module``: True = bf16 autocast, False = fp32, None =
     decided from the hardware (see :class:`_CnnRunner`). Returns how many trunks were set. Acting only: the
-    module's :class:`~viola_rl.modules.PolicyConfig` (and so what a checkpoint records) is left as it is."""
+    module's policy config (and so what a checkpoint records) is left as it is."""
     runners = [m for m in module.modules() if isinstance(m, _CnnRunner)]
     for runner in runners:
         runner.autocast = autocast
@@ -184,9 +184,14 @@ class ViolaEncoderNet(nn.Module):
     ``forward(...)`` -> (tokens, embedding).
     """
 
-    def __init__(self, config: PolicyConfig, fixed_boxes: torch.Tensor | None = None) -> None:
+    def __init__(self, config: ObjectCentricConfig, fixed_boxes: torch.Tensor | None = None) -> None:
         super().__init__()
         c, d = config, config.embed_dim
+        if fixed_boxes is None and not isinstance(getattr(c, "num_proposals", None), int):
+            raise ValueError(
+                f"{type(c).__name__} has no num_proposals: an encoder over proposals needs a VIOLAConfig "
+                "(or fixed_boxes, as VIOLA-Patch's grid)"
+            )
         self.config = c
         self.workspace = _CnnRunner(ResNet18Trunk("layer2"), c.image_size, c.channels_last, c.cnn_autocast)
         self.eye = _CnnRunner(ResNet18Trunk("layer2"), c.image_size, c.channels_last, c.cnn_autocast)
@@ -251,7 +256,7 @@ class ViolaEncoderNet(nn.Module):
             )
         if proposals.shape != (*lead, self.num_boxes, 4):
             raise ValueError(
-                f"proposals must be {(*lead, self.num_boxes, 4)} (K = PolicyConfig.num_proposals = "
+                f"proposals must be {(*lead, self.num_boxes, 4)} (K = VIOLAConfig.num_proposals = "
                 f"{self.num_boxes}), got {tuple(proposals.shape)}"
             )
         return proposals.reshape(n, self.num_boxes, 4)
@@ -304,7 +309,7 @@ class ObjectCentricEncoder(TensorDictModuleBase):
 
     def __init__(
         self,
-        config: PolicyConfig,
+        config: ObjectCentricConfig,
         *,
         fixed_boxes: torch.Tensor | None = None,
     ) -> None:
@@ -349,7 +354,7 @@ class ImageProprioNet(nn.Module):
     -> Linear(64, 64); concatenated with joint and gripper positions. (*lead, ...) -> (*lead, 128 + 7 + 2).
     """
 
-    def __init__(self, config: PolicyConfig) -> None:
+    def __init__(self, config: ImageProprioConfig) -> None:
         super().__init__()
         c = config
         self.cnns = nn.ModuleList(

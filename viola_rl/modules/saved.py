@@ -17,8 +17,11 @@ from typing import Any
 
 import torch
 
+from viola_rl.modules.config import check_known_fields, policy_config_class
+
 __all__ = [
     "FORMAT",
+    "FORMAT_V1",
     "CheckpointError",
     "load_weights_only",
     "newer_format",
@@ -26,8 +29,12 @@ __all__ = [
     "refuse_newer_format",
 ]
 
-#: the ``"format"`` entry of every model file
-FORMAT = "viola_rl.VIOLA/1"
+#: the ``"format"`` entry of every model file. 2: ``policy_config`` is the family's config
+#: (:meth:`viola_rl.modules.PolicyConfig.to_dict`: its own fields and ``"type"``).
+FORMAT = "viola_rl.VIOLA/2"
+#: 1: ``policy_config`` was one dict of every family's fields (no ``"type"``; the family was
+#: ``train_config["policy"]``); :func:`read_model_file` reads it as format 2
+FORMAT_V1 = "viola_rl.VIOLA/1"
 _REMAKE = "pass the model file written by `VIOLA.save` / `viola-rl train`"
 
 
@@ -100,9 +107,9 @@ def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
         )
     data = load_weights_only(path, "model file", _REMAKE)
     fmt = data.get("format") if isinstance(data, dict) else None
-    if fmt == FORMAT:
-        return data
-    refuse_newer_format(fmt, str(path), FORMAT)
+    if fmt in (FORMAT, FORMAT_V1):
+        return _family_config(data, path)
+    refuse_newer_format(fmt, str(path), FORMAT, FORMAT_V1)
     if isinstance(fmt, str) and fmt.startswith("viola_rl.online/"):
         raise CheckpointError(
             f"{path} is an OnlineFinetuner checkpoint, not a model file; load its folder with "
@@ -114,5 +121,25 @@ def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
             "run's model file, then agent.load_weights(path)"
         )
     raise CheckpointError(
-        f"{path} is not a VIOLA.save() file (format {fmt!r}, expected {FORMAT!r}); {_REMAKE}"
+        f"{path} is not a VIOLA.save() file (format {fmt!r}, expected {FORMAT!r} or {FORMAT_V1!r}); {_REMAKE}"
     )
+
+
+def _family_config(data: dict[str, Any], path: Path) -> dict[str, Any]:
+    """``data`` with its ``policy_config`` in format 2's layout: the family's fields and ``"type"``. A format 1
+    file's one dict of every family's fields keeps the fields of its family (``train_config["policy"]``) only;
+    the other families' fields were never read by its network. The values are not changed."""
+    config = dict(data.get("policy_config") or {})
+    family = dict(data.get("train_config") or {}).get("policy", "viola")
+    kind = config.pop("type", None) or family
+    if kind != family:
+        raise CheckpointError(
+            f"{path} is inconsistent: its policy_config is of type {kind!r} but its train_config trains "
+            f"policy={family!r}; {_REMAKE}"
+        )
+    try:
+        cls = policy_config_class(kind)
+        check_known_fields(config, f"{path}'s policy_config")
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{e}; {_REMAKE}") from e
+    return {**data, "policy_config": {"type": kind, **cls.own_values(config)}}
