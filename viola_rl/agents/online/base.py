@@ -192,7 +192,7 @@ class OnlineFinetuner(abc.ABC):
 
     @property
     def policy_config(self) -> Any:
-        """The BC agent's :class:`~viola_rl.modules.policies.PolicyConfig` (image size, history, ...)."""
+        """The BC agent's policy config (:class:`~viola_rl.modules.VIOLAConfig` or ``VIOLAPatchConfig``)."""
         return self.bc.policy_config
 
     @property
