@@ -1,14 +1,14 @@
-"""An episode in flight at a checkpoint goes on after a resume as if collection never stopped: the same buffers,
-counters, curve and weights as one uninterrupted run (the in-process collector). A fast deterministic stand-in
-task replaces the simulator here (building a Sorting env takes seconds); the kill -9 test of ``viola-rl
-finetune`` on the real env is ``tests/reliability/test_kill.py -k finetune``."""
+"""The episodes in flight at a checkpoint go on after a resume as if collection never stopped: the same buffers,
+counters, curve, optimiser states and weights as one uninterrupted run, with the in-process collector and with
+worker processes. A fast deterministic stand-in task (``stand_in.py``) replaces the simulator here; the kill -9
+test of ``viola-rl finetune`` on the real env is ``tests/reliability/test_kill.py -k finetune``."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
+from tests.online.stand_in import stand_in_env
 from tests.online.tiny import ONLINE, tiny_bc
 from tests.reliability.kill_harness import assert_same
 from viola_rl.agents.online import OnlineFinetuner, common
@@ -16,47 +16,9 @@ from viola_rl.agents.online.checkpoint import FORMAT, FORMAT_V2
 from viola_rl.agents.online.resume import ResumeError
 
 
-class ChaoticTask:
-    """The :class:`viola_envs.core.TaskEnv` interface ViolaEnv reads, deterministic given the seed and actions
-    (as the real tasks are): a state that each action moves, images and proprioception read from it."""
-
-    task, action_dim = "stand_in", 4
-
-    def __init__(self, horizon: int) -> None:
-        self.horizon = horizon
-        self._w = np.random.default_rng(123).normal(size=(9, 13)) * 0.7
-
-    def reset(self, seed=None, initial_state=None, episode_index=None) -> dict:
-        self._x, self._t = np.random.default_rng(seed).normal(size=9), 0
-        return self._obs()
-
-    def step(self, action) -> tuple:
-        self._x = np.tanh(self._w @ np.concatenate([self._x, np.asarray(action, dtype=np.float64)]))
-        self._t += 1
-        success = bool(self._x[0] > 0.95 and self._x[1] < -0.5)
-        return self._obs(), float(success), success, self._t >= self.horizon and not success, {}
-
-    def _obs(self) -> dict:
-        grid = np.outer(self._x, self._x)[:, :, None] * np.arange(1, 4)
-        image = ((np.tile(grid, (4, 4, 1))[:32, :32] + 3) * 40).astype(np.uint8)
-        return {"agentview_image": image, "robot0_eye_in_hand_image": image[::-1].copy(),
-                "robot0_joint_pos": self._x[:7].copy(), "robot0_gripper_qpos": self._x[7:].copy()}  # fmt: skip
-
-    def close(self) -> None:
-        pass
-
-
-def _stand_in_env(task, variant, image_size, horizon, seed, proprio_keys, *args):  # noqa: ANN001
-    from torchrl.envs import InitTracker, TransformedEnv
-
-    from viola_rl.envs import ViolaEnv
-
-    return TransformedEnv(ViolaEnv(ChaoticTask(horizon), proprio_keys=proprio_keys, seed=seed), InitTracker())
-
-
 @pytest.fixture
 def stand_in(monkeypatch):
-    monkeypatch.setattr(common, "make_collector_env", _stand_in_env)
+    monkeypatch.setattr(common, "make_collector_env", stand_in_env)
 
 
 def _state(ft: OnlineFinetuner) -> dict:
@@ -67,6 +29,7 @@ def _state(ft: OnlineFinetuner) -> dict:
         "online": online[: len(online)].to_dict() if len(online) else None,
         "success": success[: len(success)].to_dict() if len(success) else None,
         "weights": ft.weights(),
+        "optimizers": {k: opt.state_dict() for k, opt in ft.optimizers.items()},
     }
 
 
@@ -108,15 +71,60 @@ def test_a_format_2_checkpoint_loads_without_an_episode_in_flight(demos, tmp_pat
     assert_same(again.weights(), ft.weights())
 
 
-@pytest.mark.slow  # ~40 s: two env worker processes
-def test_worker_collectors_start_afresh_after_a_resume_and_say_so(stand_in, demos, tmp_path, caplog):
-    """Worker processes hold their envs: the checkpoint records the steps it drops, a resume warns and goes on."""
-    two = {**ONLINE, "num_workers": 2}
-    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **two)
-    ft.learn(16, progress_bar=False, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
-    dropped = ft._in_flight["dropped_steps"]
-    assert set(ft._in_flight) == {"dropped_steps"} and 0 < dropped == 16 - len(ft.replay.online_buffer)
+def test_a_checkpoint_without_its_envs_resumes_with_fresh_episodes_and_says_so(
+    stand_in, demos, tmp_path, caplog
+):
+    """Ray's checkpoints (and older versions' of worker processes) hold only the count of the steps they drop:
+    they load, a resume warns and goes on with fresh episodes, the frames counted."""
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **ONLINE)
+    ft.learn(8, progress_bar=False)
+    dropped = len(ft._in_flight["steps"]["action"])
+    ft._in_flight = {"dropped_steps": dropped}  # what they wrote
+    ft.save(tmp_path / "ck")
     with caplog.at_level("WARNING", logger="viola_rl.agents.online.resume"):
-        resumed = OnlineFinetuner.load(tmp_path / "ck").learn(24, progress_bar=False)
+        resumed = OnlineFinetuner.load(tmp_path / "ck").learn(16, progress_bar=False)
     assert f"{dropped} collected steps of unfinished episodes are not replayed" in caplog.text
+    assert resumed.frames == 16 and resumed.updates == 8
+
+
+TWO = {**ONLINE, "num_workers": 2}
+
+
+@pytest.mark.slow  # ~40 s: three runs of two env worker processes each
+def test_the_episodes_in_flight_of_worker_collectors_go_on_after_resume(stand_in, demos, tmp_path):
+    """``MultiSyncCollector`` (the default ``num_workers=2``): each worker's env, token window and RNGs go into the
+    checkpoint and come back in the new workers, so the resumed run equals the uninterrupted one."""
+    reference = OnlineFinetuner(tiny_bc(), dataset=demos, **TWO).learn(32, progress_bar=False)
+    # batches of 4 steps per worker, horizon 10: at frame 24 each worker is 2 steps into its second episode
+    # (or more, after an earlier success)
+    first = OnlineFinetuner(tiny_bc(), dataset=demos, **TWO)
+    first.learn(24, progress_bar=False, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
+    resumed = OnlineFinetuner.load(tmp_path / "ck").learn(32, progress_bar=False)
+    assert_same(_state(resumed), _state(reference))
+    assert_same(resumed._in_flight, reference._in_flight)  # and the episodes a longer run would go on with
+    assert reference.episodes >= 2
+    workers = torch.load(tmp_path / "ck" / "online.pt", weights_only=True)["collection"]["workers"]
+    in_flight = [0 if w["steps"] is None else len(w["steps"]["action"]) for w in workers]
+    assert len(workers) == 2 and 0 < sum(in_flight) == 24 - len(first.replay.online_buffer)
+    assert workers[0]["history"][0].shape[0] == 1 and not torch.equal(workers[0]["rng"]["torch"],
+                                                                      workers[1]["rng"]["torch"])  # fmt: skip
+
+
+@pytest.mark.slow  # ~30 s: two env worker processes, then the in-process collector
+def test_a_worker_checkpoint_resumed_with_another_collector_starts_afresh_and_says_so(
+    stand_in, demos, tmp_path, caplog
+):
+    """Worker processes' episodes go on only in as many workers: with the in-process collector a resume warns
+    and starts fresh episodes (the frames stay counted)."""
+    ft = OnlineFinetuner(tiny_bc(), dataset=demos, **TWO)
+    ft.learn(16, progress_bar=False, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
+    dropped = sum(len(w["steps"]["action"]) for w in ft._in_flight["workers"] if w["steps"] is not None)
+    assert 0 < dropped == 16 - len(ft.replay.online_buffer)
+    with caplog.at_level("WARNING", logger="viola_rl.agents.online.resume"):
+        resumed = OnlineFinetuner.load(tmp_path / "ck", num_workers=1).learn(24, progress_bar=False)
+    assert (
+        f"episodes in flight ({dropped} steps, of 2 collector worker processes) are not continued"
+        in caplog.text
+    )
+    assert "resume with num_workers=2" in caplog.text
     assert resumed.frames == 24 and resumed.updates == 12

@@ -10,6 +10,7 @@ several processes of 3-10 s each (an uninterrupted reference, the killed runs, t
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -240,15 +241,16 @@ def _finetune_outputs(folder: Path) -> dict:
     state = torch_file(folder / "ft/online.pt")
     print(f"finetune episodes finished in {folder.name}: {state['counters']['episodes']}")
     state["rng"] = _seeded_rng(state["rng"])
-    if state["collection"] is not None:  # the episode in flight at the end (a longer run would go on with it)
-        state["collection"]["rng"] = _seeded_rng(state["collection"]["rng"])
+    collection = state["collection"]  # the episodes in flight at the end (a longer run would go on with them)
+    if collection is not None and "rng" in collection:  # the in-process one's (worker processes seed all theirs)
+        collection["rng"] = _seeded_rng(collection["rng"])
     buffers = buffers_folder(folder / "ft", state)
     ft = OnlineFinetuner.load(folder / "ft")
     contents = {
         name: rb[: len(rb)].to_dict() if len(rb) else None
         for name, rb in zip(("demos", "online", "success"), ft.data.buffers())
     }
-    # one in-process collector: bit-equal weights, optimisers, curve and buffers as well as the counters
+    # bit-equal weights, optimisers, curve and buffers as well as the counters (one or two collector workers)
     return {"state": state, "buffers": (buffers.name, contents)}
 
 
@@ -275,8 +277,19 @@ FINETUNE = Job(
     timeout_s=600,
 )
 
+# the default collector: two worker processes (MultiSyncCollector), whose episodes in flight a checkpoint holds too
+FINETUNE_WORKERS = dataclasses.replace(
+    FINETUNE,
+    name="finetune_workers",
+    command=lambda folder: _viola(
+        "finetune model.pt --dataset demos.hdf5 --frames 24 --checkpoint-every 8 --out ft --workers 2 "
+        "--frames-per-batch 8 --batch-size 16 --horizon 10 --utd 0.5"
+    ),
+)
+
 QUICK_JOBS = {"collect": COLLECT, "propose": PROPOSE}
-SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune": FINETUNE}
+SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune": FINETUNE,
+             "finetune_workers": FINETUNE_WORKERS}  # fmt: skip
 
 
 def _run(job: Job, tmp_path: Path, n: int, seed: int) -> None:

@@ -121,7 +121,7 @@ class OnlineFinetuner(abc.ABC):
         self._eval_policy: WindowPolicy | None = None
         self._legacy_weights: dict[str, torch.Tensor] | None = None  # see checkpoint.upgrade
         self._in_flight: dict[str, Any] | None = None  # the episode where collection stopped (resume.py)
-        self._live: tuple[Any, WindowPolicy, dict] | None = None  # inside learn(): collector, policy, pending
+        self._live: tuple[Any, dict] | None = None  # inside learn(): the collector and the pending rows
 
     @classmethod
     def _resolve_config(cls, config: OnlineConfig | None, overrides: dict[str, Any]) -> OnlineConfig:
@@ -335,7 +335,7 @@ class OnlineFinetuner(abc.ABC):
 
         ``callback(self, metrics)`` runs after each collector batch; returning False stops. With
         ``checkpoint_dir`` the full state (buffers included) is saved every ``checkpoint_every`` frames. The
-        episode in flight where it stops is kept (and saved): a later ``learn`` goes on with it (``resume.py``).
+        episodes in flight where it stops are kept (and saved): a later ``learn`` goes on with them (``resume.py``).
         """
         from tqdm.auto import tqdm
 
@@ -358,8 +358,8 @@ class OnlineFinetuner(abc.ABC):
         )
         last_ckpt, metrics, started = self.frames, {}, False
         try:
-            pending = resume.restore(collector, policy, self._in_flight)
-            self._live = (collector, policy, pending)
+            pending = resume.restore(collector, self._in_flight)
+            self._live = (collector, pending)
             for batch in collector:
                 started = True
                 n = self._ingest(batch, pending)
@@ -380,7 +380,7 @@ class OnlineFinetuner(abc.ABC):
                     last_ckpt = self.frames
                 if callback is not None and callback(self, metrics) is False:
                     break
-            self._in_flight = resume.snapshot(collector, policy, pending)
+            self._in_flight = resume.snapshot(collector, pending)
         except BaseException:
             self._in_flight = None if started else self._in_flight  # mid-batch: the in-flight state is gone
             raise

@@ -11,7 +11,9 @@ Format 3 (``"viola_rl.online/3"``)::
     counters, curve, rng
     legacy_weights  None, or the inert tensors of a format-1 checkpoint (see :func:`upgrade`)
     collection      None, or the episode in flight where collection stopped (``resume.py``: its env's reset,
-                    its collected steps, the current observation, the policy's token history, the RNGs)
+                    its collected steps, the current observation, the policy's token history, the RNGs);
+                    with worker processes ``{"workers": [one such record per worker]}``; with Ray (and as
+                    older versions wrote it for worker processes) ``{"dropped_steps": n}``
 
 Crash safety of :func:`save`: the buffers are written completely into a fresh hidden folder with a marker
 (``counters.json``: the frames, updates and episodes they belong to), then ``online.pt`` is replaced
@@ -120,7 +122,7 @@ def finetuner_state(ft: OnlineFinetuner) -> dict[str, Any]:
         "curve": {k: list(v) for k, v in ft.curve.items()},
         "rng": get_rng_state(),
         "legacy_weights": ft._legacy_weights,
-        # inside learn() the live collector's episode in flight, else the one learn() stopped with (or loaded)
+        # inside learn() the live collector's episodes in flight, else the ones learn() stopped with (or loaded)
         "collection": resume.snapshot(*ft._live) if ft._live is not None else ft._in_flight,
     }
 

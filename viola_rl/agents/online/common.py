@@ -75,11 +75,14 @@ def make_collector(
     proposals: tuple[nn.Module, int] | None = None,
 ):
     """A TorchRL collector of ``config.num_workers`` envs of :func:`make_collector_env` (worker ``w`` seeded
-    ``seed + w``): the in-process ``Collector`` for one worker, else a ``MultiSyncCollector``; with
+    ``seed + w``): the in-process :class:`~viola_rl.agents.online.resume.ResumableCollector` (a TorchRL
+    ``Collector``) for one worker, else a ``MultiSyncCollector`` running one in each worker process; with
     ``config.collector == "ray"`` TorchRL's ``RayCollector`` (:mod:`.ray_collector`). ``proposals``
     (the policy's proposal module, K): every env proposes the boxes of its frames (the policy reads
     ``proposals``); None for a policy that reads none."""
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import MultiSyncCollector
+
+    from viola_rl.agents.online.resume import ResumableCollector
 
     cfg = config
     module, k = proposals if proposals is not None else (None, None)
@@ -93,17 +96,22 @@ def make_collector(
 
         return make_ray_collector(fns, policy, cfg.frames_per_batch, total_frames, cfg.ray_address)
     if cfg.num_workers == 1:
-        return Collector(fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames)
+        return ResumableCollector(
+            fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames
+        )
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     require_main_guard(f"an online collector with num_workers={cfg.num_workers}")
 
     # atomic: each worker acts with a private copy of the weights that changes only when learn() calls
     # update_policy_weights_() after its updates; the default (non-atomic, torchrl 0.15) lets workers read
-    # the weights in place while the optimiser writes them, so one action could mix two versions
+    # the weights in place while the optimiser writes them, so one action could mix two versions.
+    # collector_class: each worker runs a ResumableCollector (seeded RNGs; its episode in flight goes into the
+    # checkpoint and comes back on resume: resume.py)
     return MultiSyncCollector(
         fns, policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, num_threads=1,
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        collector_class=functools.partial(ResumableCollector, rng_seed=seed),
     )  # fmt: skip
 
 

@@ -8,7 +8,8 @@ each round of updates ``learn()`` calls ``update_policy_weights_()``, which puts
 object store once and has every remote collector load them before its next batch.
 
 A checkpoint does not hold the remote envs: a resume logs that the steps of the episodes in flight are not
-replayed and those envs start fresh episodes (``resume.py``; exact resume needs the in-process collector).
+replayed and those envs start fresh episodes (``resume.py``; exact resume needs the local collectors,
+``collector="local"``, in-process or worker processes).
 
 Two choices, both because of what torchrl 0.15.0 does:
 
