@@ -90,7 +90,7 @@ def test_a_checkpoint_without_its_envs_resumes_with_fresh_episodes_and_says_so(
 TWO = {**ONLINE, "num_workers": 2}
 
 
-@pytest.mark.slow  # ~40 s: three runs of two env worker processes each
+@pytest.mark.slow  # ~1 min: three runs of two env worker processes each
 def test_the_episodes_in_flight_of_worker_collectors_go_on_after_resume(stand_in, demos, tmp_path):
     """``MultiSyncCollector`` (the default ``num_workers=2``): each worker's env, token window and RNGs go into the
     checkpoint and come back in the new workers, so the resumed run equals the uninterrupted one."""
@@ -110,7 +110,7 @@ def test_the_episodes_in_flight_of_worker_collectors_go_on_after_resume(stand_in
                                                                       workers[1]["rng"]["torch"])  # fmt: skip
 
 
-@pytest.mark.slow  # ~30 s: two env worker processes, then the in-process collector
+@pytest.mark.slow  # ~25 s: two env worker processes, then the in-process collector
 def test_a_worker_checkpoint_resumed_with_another_collector_starts_afresh_and_says_so(
     stand_in, demos, tmp_path, caplog
 ):
