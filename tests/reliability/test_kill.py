@@ -241,8 +241,10 @@ def _finetune_outputs(folder: Path) -> dict:
     state = torch_file(folder / "ft/online.pt")
     print(f"finetune episodes finished in {folder.name}: {state['counters']['episodes']}")
     state["rng"] = _seeded_rng(state["rng"])
-    collection = state["collection"]  # the episodes in flight at the end (a longer run would go on with them)
-    if collection is not None and "rng" in collection:  # the in-process one's (worker processes seed all theirs)
+    # the episodes in flight at the end (a longer run would go on with them); the in-process collector's RNG
+    # record is the learner's (worker processes seed all of theirs)
+    collection = state["collection"]
+    if collection is not None and "rng" in collection:
         collection["rng"] = _seeded_rng(collection["rng"])
     buffers = buffers_folder(folder / "ft", state)
     ft = OnlineFinetuner.load(folder / "ft")
