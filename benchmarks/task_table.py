@@ -27,8 +27,10 @@ Resuming: a training run continues from its ``last.pt`` (exact: the trainer chec
 results file skips the episodes it holds. On a new machine (an empty ``--out``) the committed
 ``results/<task>_tuning.json`` and ``results/<task>_table.json`` of the same grid and dataset name are taken
 back: a tuned method is not re-tuned, a finished cell is not re-run, and a partial cell's episodes go back into
-its results file once its model is rebuilt (kept only if the rebuilt model has the same sha256). Training runs that do not depend on each other (the learning rates
-of one method's grid, the seeds of one method) run as ``--train-jobs`` parallel processes of one torch thread
+its results file once its model is rebuilt (kept only if the rebuilt model has the same sha256).
+
+Training runs that do not depend on each other (the learning rates of one method's grid, the seeds of one
+method) run as ``--train-jobs`` parallel processes of one torch thread
 each: on the 2-core AMD EPYC of 2026-12-17 two 1-thread VIOLA runs made 1.08 steps/s together (1.73 and
 1.98 s/step) against 0.81 for one 2-thread run (1.24 s/step). Evaluation uses the whole machine; nothing else
 should run beside it. Every output records the commit of the code that made it.

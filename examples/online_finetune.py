@@ -37,7 +37,7 @@ from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
 from viola_rl.evaluation.scenes import task_horizon
-from viola_rl.evaluation.splits import runs_of
+from viola_rl.evaluation.splits import episodes_per_run, runs_of
 from viola_rl.evaluation.stats import format_p, paired_comparison, read_successes, wilson_interval
 
 
@@ -270,7 +270,7 @@ def evaluate(agent, args: Args, results: Path, model_path: str | None = None) ->
     (no exploration noise) and filtered BC's samples; ``--deterministic`` takes the mixture mode everywhere."""
     runs = runs_of(args.split)
     summary = evaluate_parallel(
-        agent, "sorting", ["canonical"], runs=runs, episodes=-(-args.eval_episodes // len(runs)), results_path=results,
+        agent, "sorting", ["canonical"], runs=runs, episodes=episodes_per_run(args.eval_episodes, args.split), results_path=results,
         num_workers=args.workers, horizon=args.horizon, deterministic=args.deterministic, model_path=model_path,
         progress_bar=True,
     )  # fmt: skip
@@ -291,7 +291,7 @@ def reuse_bc_evaluation(args: Args, bc: VIOLA, target: Path) -> None:
     if target.exists() or args.deterministic or not source.exists():
         return
     kept = ResultsFile(source)
-    per_run = -(-args.eval_episodes // len(runs_of(args.split)))
+    per_run = episodes_per_run(args.eval_episodes, args.split)
     scenes = {(r, e) for r in runs_of(args.split) for e in range(per_run)}
     same_scenes = {(int(r["run"]), int(r["episode"])) for r in kept.episodes} == scenes
     if (

@@ -12,6 +12,7 @@ from viola_rl.evaluation.protocol import Candidate, TuningGrid, choose, pooled_p
 from viola_rl.evaluation.results import ResultsFile
 from viola_rl.evaluation.splits import (
     SplitError,
+    episodes_per_run,
     require_split,
     runs_for,
     runs_of,
@@ -34,6 +35,13 @@ def test_splits_partition_the_three_runs():
     assert runs_for("test", None) == [1, 2] and runs_for(None, None) == [0] and runs_for("test", [2]) == [2]
     with pytest.raises(ValueError, match=r"runs \[0, 1\] are not all in split 'test'"):
         runs_for("test", [0, 1])
+
+
+def test_a_total_of_episodes_is_shared_out_over_the_splits_runs():
+    assert episodes_per_run(50, "test") == 25 and episodes_per_run(50, "val") == 50
+    assert episodes_per_run(2, "test") == 1 and episodes_per_run(3, "test") == 2  # rounded up, never short
+    with pytest.raises(ValueError, match="unknown split"):
+        episodes_per_run(10, "train")
 
 
 def test_choices_never_read_test_episodes_and_tables_never_read_val_ones():

@@ -36,7 +36,7 @@ from viola_rl.data.collect import collect_demos
 from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
 from viola_rl.evaluation.scenes import task_horizon
-from viola_rl.evaluation.splits import runs_of
+from viola_rl.evaluation.splits import episodes_per_run, runs_of
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
@@ -202,7 +202,7 @@ def run(args: Args) -> int:
         results_path.replace(results_path.with_suffix(".stale.jsonl"))
     runs = runs_of(args.split)
     summary_eval = evaluate_parallel(
-        model, task, [args.variant], runs=runs, episodes=-(-n_eval // len(runs)), results_path=results_path,
+        model, task, [args.variant], runs=runs, episodes=episodes_per_run(n_eval, args.split), results_path=results_path,
         num_workers=args.workers, horizon=cfg.eval_horizon, deterministic=args.deterministic, seed=args.seed,
         model_path=model_path, video_dir=out / "videos", video_episodes=[0], progress_bar=True,
     )  # fmt: skip

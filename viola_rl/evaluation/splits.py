@@ -21,6 +21,7 @@ __all__ = [
     "SPLITS",
     "SplitError",
     "runs_of",
+    "episodes_per_run",
     "split_of",
     "require_split",
     "selection_episodes",
@@ -40,6 +41,12 @@ def runs_of(split: str) -> tuple[int, ...]:
         return SPLITS[split]
     except KeyError:
         raise ValueError(f"unknown split {split!r}; expected one of {sorted(SPLITS)}") from None
+
+
+def episodes_per_run(total: int, split: str) -> int:
+    """Scenes to play in each run of ``split`` so that ``total`` episodes are shared out over its runs (rounded
+    up: 50 on ``test`` is scenes 0-24 of runs 1 and 2)."""
+    return -(-int(total) // len(runs_of(split)))
 
 
 def split_of(run: int) -> str:
