@@ -59,10 +59,9 @@ class Args:
     )
     frames: int = help_field(
         8_000,
-        "env steps of fine-tuning per method. AWR and filtered BC collect and update at about 19 frames/s on 2 "
-        "CPU cores, IBRL at about 8 (results/finetune_throughput.md); an evaluation of 50 episodes of up to 1000 "
-        "steps runs at about 22 env steps/s (results/eval_throughput.md). The 'before' evaluation is "
-        "bc_sorting.py's own when it used the same scenes and horizon (its default)",
+        "env steps of fine-tuning per method (what they cost: results/finetune_throughput.md for collection and "
+        "updates, results/eval_throughput.md for each evaluation). The 'before' evaluation is bc_sorting.py's "
+        "own when it used the same scenes and horizon (its default)",
     )
     eval_episodes: int = help_field(
         50, "episodes on the fixed Canonical scenes of --split at each evaluation, shared out over its runs "
