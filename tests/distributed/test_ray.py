@@ -1,9 +1,11 @@
-"""Evaluation and demo collection on Ray (a local 2-CPU cluster): the same records as the local evaluator and
-collector for the same seeds, and an actor killed mid-episode loses nothing and counts nothing twice.
+"""Evaluation, demo collection and online roll-outs on Ray (a local 2-CPU cluster): the same records as the local
+evaluator and collector for the same seeds, an actor killed mid-episode loses nothing and counts nothing twice,
+and online fine-tuning's actors collect and resume as the local worker processes do.
 
 The Ray tests are ``slow`` (``pytest -m slow tests/distributed``): on the project's 2-core machine, beside a
-training job, the four took 170 s (a local cluster starts in about 7 s, each actor imports the stack and builds
-its env in 5-30 s). They skip where Ray is not installed; the last test needs no Ray and runs by default."""
+training job, the first four took 170 s (a local cluster starts in about 7 s, each actor imports the stack and
+builds its env in 5-30 s); the two online ones 2.5-3.5 min beside an evaluation. They skip where Ray is not
+installed; the test of the missing-Ray message needs no Ray and runs by default."""
 
 from __future__ import annotations
 
@@ -232,3 +234,30 @@ def test_online_ray_collector_syncs_the_policy_weights_each_round(ray_cluster, t
         4,
         8,
     ]  # 2 batches of 8 frames from the 2 actors, UTD 0.5 after each
+
+
+@pytest.mark.slow
+def test_online_ray_actors_collect_and_resume_as_worker_processes_do(ray_cluster, monkeypatch, tmp_path):
+    """collector="ray" collects what two local worker processes collect (actors seeded like the workers, each
+    with its own trajectory ids, so two actors' episodes are never joined into one), and its episodes in flight
+    at a checkpoint go on after a resume: the resumed run equals the uninterrupted worker-process run."""
+    from tests.online.stand_in import stand_in_env
+    from tests.online.test_resume import TWO, _state
+    from tests.online.tiny import tiny_bc
+    from tests.reliability.kill_harness import assert_same
+    from viola_rl.agents.online import OnlineFinetuner, common
+    from viola_rl.data.synthetic import write_synthetic
+
+    monkeypatch.setattr(common, "make_collector_env", stand_in_env)  # actors unpickle it from tests/online
+    demos = write_synthetic(tmp_path / "demos.hdf5", [12, 9], image_size=32, action_dim=4)
+    reference = OnlineFinetuner(tiny_bc(), dataset=demos, **TWO).learn(32, progress_bar=False)
+    assert reference.episodes >= 2
+    ray_run = {**TWO, "collector": "ray"}
+    first = OnlineFinetuner(tiny_bc(), dataset=demos, **ray_run)
+    first.learn(24, progress_bar=False, checkpoint_dir=tmp_path / "ck", checkpoint_every=8)
+    workers = first._in_flight["workers"]
+    in_flight = sum(len(w["steps"]["action"]) for w in workers if w["steps"] is not None)
+    assert len(workers) == 2 and in_flight == 24 - len(first.replay.online_buffer)  # both actors' episodes
+    resumed = OnlineFinetuner.load(tmp_path / "ck").learn(32, progress_bar=False)
+    assert_same(_state(resumed), _state(reference))
+    assert_same(resumed._in_flight, reference._in_flight)

@@ -11,6 +11,7 @@ several processes of 3-10 s each (an uninterrupted reference, the killed runs, t
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 from pathlib import Path
 
@@ -289,6 +290,18 @@ FINETUNE_WORKERS = dataclasses.replace(
     ),
 )
 
+# the same two envs on Ray actors (TorchRL's RayCollector) of the cluster `ray_cluster` starts (RAY_ADDRESS):
+# a cluster of its own, as users run one, so a kill -9 of the driver takes only the job's actors with it
+FINETUNE_RAY = dataclasses.replace(
+    FINETUNE,
+    name="finetune_ray",
+    command=lambda folder: _viola(
+        "finetune model.pt --dataset demos.hdf5 --frames 24 --checkpoint-every 8 --out ft --workers 2 "
+        "--collector ray --frames-per-batch 8 --batch-size 16 --horizon 10 --utd 0.5"
+    ),
+    timeout_s=900,
+)
+
 QUICK_JOBS = {"collect": COLLECT, "propose": PROPOSE}
 SLOW_JOBS = {"train": TRAIN, "rpn_pretrain": PRETRAIN, "eval": EVAL, "finetune": FINETUNE,
              "finetune_workers": FINETUNE_WORKERS}  # fmt: skip
@@ -321,3 +334,33 @@ def test_kill_two_points_slow_jobs(name: str, tmp_path: Path) -> None:
 def test_kill_twenty_points(name: str, tmp_path: Path) -> None:
     """kill -9 at 20 seeded points over the job's life, resumed after each: outputs as uninterrupted, rerun no-op."""
     _run({**QUICK_JOBS, **SLOW_JOBS}[name], tmp_path, SLOW_POINTS, seed=0)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A Ray cluster of 2 CPUs started with ``ray start`` (stopped after the module); the jobs join it through
+    ``RAY_ADDRESS``."""
+    pytest.importorskip("ray")
+    import socket
+    import subprocess
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    ray_cli = [python(), "-m", "ray.scripts.scripts"]
+    subprocess.run([*ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                    "--disable-usage-stats"], check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    old = os.environ.get("RAY_ADDRESS")
+    os.environ["RAY_ADDRESS"] = f"127.0.0.1:{port}"
+    try:
+        yield os.environ["RAY_ADDRESS"]
+    finally:
+        subprocess.run([*ray_cli, "stop", "--force"], capture_output=True)
+        os.environ.pop("RAY_ADDRESS") if old is None else os.environ.__setitem__("RAY_ADDRESS", old)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("points", [2, SLOW_POINTS])
+def test_kill_ray_finetune_then_resume_equals_uninterrupted(ray_cluster, points: int, tmp_path: Path) -> None:
+    """kill -9 of fine-tuning on Ray actors at seeded points, resumed: outputs as uninterrupted, rerun no-op."""
+    _run(FINETUNE_RAY, tmp_path, points, seed=1 if points == 2 else 0)

@@ -378,8 +378,8 @@ class OnlineFinetuner(abc.ABC):
                 if checkpoint_dir is not None and self.frames - last_ckpt >= (checkpoint_every or 1):
                     self.save(checkpoint_dir)
                     last_ckpt = self.frames
-                if callback is not None and callback(self, metrics) is False:
-                    break
+                if (callback is not None and callback(self, metrics) is False) or self.frames >= total_frames:
+                    break  # before the iterator ends: a RayCollector's end shuts down its actors (and states)
             self._in_flight = resume.snapshot(collector, pending)
         except BaseException:
             self._in_flight = None if started else self._in_flight  # mid-batch: the in-flight state is gone

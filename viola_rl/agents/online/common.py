@@ -94,7 +94,7 @@ def make_collector(
     if cfg.collector == "ray":
         from viola_rl.agents.online.ray_collector import make_ray_collector
 
-        return make_ray_collector(fns, policy, cfg.frames_per_batch, total_frames, cfg.ray_address)
+        return make_ray_collector(fns, policy, cfg.frames_per_batch, total_frames, cfg.ray_address, seed=seed)
     if cfg.num_workers == 1:
         return ResumableCollector(
             fns[0], policy, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames

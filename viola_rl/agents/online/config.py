@@ -31,9 +31,9 @@ class OnlineConfig:
     horizon: int | None = None
     """Episode length while collecting (None: the task's evaluation horizon)."""
     num_workers: int = 2
-    """Collector processes (1: in-process ``Collector``; more: a ``MultiSyncCollector``); a checkpoint holds every
-    local env's episode in flight and a resume with as many workers continues them exactly (``resume.py``);
-    with ``collector="ray"``, Ray actors (whose episodes in flight a resume starts afresh)."""
+    """Collector processes (1: in-process ``Collector``; more: a ``MultiSyncCollector``), or with
+    ``collector="ray"`` Ray actors; a checkpoint holds every env's episode in flight and a resume with as many
+    workers continues them exactly (``resume.py``)."""
     collector: Literal["local", "ray"] = "local"
     """``"local"``: TorchRL's ``Collector`` / ``MultiSyncCollector`` on this machine; ``"ray"``: its
     ``RayCollector`` on a Ray cluster (``pip install -e ".[distributed]"``), weights synced each round

@@ -7,9 +7,11 @@ in sync: a batch holds one slice of every worker) on the Ray cluster of
 each round of updates ``learn()`` calls ``update_policy_weights_()``, which puts the policy's weights in Ray's
 object store once and has every remote collector load them before its next batch.
 
-A checkpoint does not hold the remote envs: a resume logs that the steps of the episodes in flight are not
-replayed and those envs start fresh episodes (``resume.py``; exact resume needs the local collectors,
-``collector="local"``, in-process or worker processes).
+Each actor runs a :class:`~viola_rl.agents.online.resume.ResumableCollector`, as each worker process of the
+local ``MultiSyncCollector`` does: RNGs seeded from ``seed`` and the actor's index, trajectory ids from an
+offset of its own (an actor's counter is not shared as the worker processes' is), and its episode in flight
+goes into a checkpoint and comes back on resume (``resume.py``). So a run on Ray collects what the same run
+with ``num_workers`` local worker processes collects, and either resumes the other's checkpoint.
 
 Two choices, both because of what torchrl 0.15.0 does:
 
@@ -40,14 +42,14 @@ def make_ray_collector(
     frames_per_batch: int,
     total_frames: int,
     address: str | None = None,
+    *,
+    seed: int = 0,
 ) -> Any:
-    """A sync :class:`~torchrl.collectors.distributed.RayCollector` of one remote ``Collector`` per env factory
-    (``frames_per_batch`` over all of them, so a multiple of their number), weights synced through Ray's
-    object store by ``update_policy_weights_()``."""
-    connect(address)  # before TorchRL's own ray.init, which would start a cluster with its defaults
-    from torchrl.collectors import Collector
-    from torchrl.collectors.distributed import RayCollector
-    from torchrl.collectors.weight_update import RayWeightUpdater
+    """A sync :class:`~torchrl.collectors.distributed.RayCollector` of one remote
+    :class:`~viola_rl.agents.online.resume.ResumableCollector` per env factory (``frames_per_batch`` over all
+    of them, so a multiple of their number; actor ``w`` seeds its RNGs from ``seed`` and ``w``), weights
+    synced through Ray's object store by ``update_policy_weights_()``."""
+    from viola_rl.agents.online.resume import TRAJ_IDS_PER_ACTOR, ResumableCollector
 
     n = len(env_fns)
     if frames_per_batch % n:
@@ -55,10 +57,17 @@ def make_ray_collector(
             f"collector='ray' deals frames_per_batch={frames_per_batch} over num_workers={n} remote "
             "collectors; make it a multiple of num_workers"
         )
+    if n > 2**31 // TRAJ_IDS_PER_ACTOR - 1:
+        raise ValueError(f"collector='ray' takes at most {2**31 // TRAJ_IDS_PER_ACTOR - 1} workers, got {n}")
+    connect(address)  # before TorchRL's own ray.init, which would start a cluster with its defaults
+    from torchrl.collectors.distributed import RayCollector
+    from torchrl.collectors.weight_update import RayWeightUpdater
+
     updater = RayWeightUpdater(TensorDict.from_module(policy).data, remote_collectors=[])
     collector = RayCollector(
         list(env_fns), policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-        collector_class=Collector, sync=True, weight_updater=updater,
+        collector_class=ResumableCollector, sync=True, weight_updater=updater,
+        collector_kwargs=[{"rng_seed": seed, "traj_id_start": w * TRAJ_IDS_PER_ACTOR} for w in range(n)],
         remote_configs={"num_cpus": 1, "num_gpus": 0},
     )  # fmt: skip
     # the remote collectors exist only now: the updater passed in learns them here

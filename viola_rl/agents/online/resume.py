@@ -24,18 +24,23 @@ given the scene seed and the actions), checks that the replayed observation equa
 (a clear error if not: another simulator or rendering build), puts it in the carrier, gives the policy its
 window back and sets the RNG states, so collection goes on as if never stopped.
 
-Both local collectors are :class:`ResumableCollector` s: the in-process one (``num_workers=1``) is one itself,
-and ``MultiSyncCollector`` (``num_workers > 1``) runs one in each worker process (its ``collector_class``).
-For the workers :func:`snapshot` and :func:`restore` call the two methods in every worker through the
-collector's ``map_fn``, TorchRL's own request to its workers (the ``cascade_execute`` pipe message), so the
-states travel through the collector's pipes; ``collection`` is then ``{"workers": [state of worker 0, ...]}``.
+Every collector of :func:`viola_rl.agents.online.common.make_collector` runs :class:`ResumableCollector` s: the
+in-process one (``num_workers=1``) is one itself, ``MultiSyncCollector`` (``num_workers > 1``) runs one in each
+worker process and TorchRL's ``RayCollector`` (``collector="ray"``) one in each Ray actor (their
+``collector_class``). For workers and actors :func:`snapshot` and :func:`restore` call the two methods in each
+of them through the collector's ``map_fn``, TorchRL's own request to them (``cascade_execute``: a pipe message
+to a worker process, a remote call to a Ray actor), so the states travel the collector's own channels;
+``collection`` is then ``{"workers": [state of worker 0, ...]}``. ``RayCollector`` in sync mode asks its actors
+for the next batch only when the learner asks for it, so between two batches they too stand still.
 A checkpoint taken between batches is of a consistent moment: ``MultiSyncCollector`` sends its workers
 ``"continue"`` only when the next batch is asked for and a worker waits for a message after sending its part,
 so between two batches no worker steps its env, and the workers of the resumed run collect the next batch from
 the same states with the weights of the checkpoint (the learner's, which the uninterrupted run had sent them
 with ``update_policy_weights_()`` before that batch). Each worker seeds its own RNGs at start
 (``rng_seed``, from the collector's seed and the worker's index): unseeded, a spawned worker's torch RNG
-starts from a random seed, and no two runs would act alike.
+starts from a random seed, and no two runs would act alike. The workers of ``MultiSyncCollector`` draw
+trajectory ids from one shared counter; each Ray actor has its own, so each starts at its own offset
+(``traj_id_start``), else two actors' episodes would carry the same ids and ``learn`` would join them.
 
 Why not TorchRL's ``state_dict()`` / ``load_state_dict()`` of the collectors (torchrl 0.15.0): a collector's
 ``state_dict`` holds its env's *transform* state only (``env.transform.state_dict()`` for a ``TransformedEnv``,
@@ -45,11 +50,11 @@ episode in flight needs the env stepped again and the carrier replaced, which is
 
 The restored env's scene generator replaces the one ``_make_collector`` seeded (``seed + 1000 * episodes``,
 which only old checkpoints without ``collection`` still go by). Where the envs cannot be put back, the
-checkpoint records only how many pending steps it drops (``{"dropped_steps": n}``) and a resume logs a warning
-that they are not replayed (the frames stay counted; those envs start fresh episodes): with Ray
-(``collector="ray"``: remote ``Collector`` actors, not covered here), for checkpoints written that way by
-older versions for worker processes too, and when a checkpoint is resumed with another number of local workers
-(or the in-process one's with Ray) than wrote it.
+checkpoint records only how many pending steps it drops (``{"dropped_steps": n}``, as older versions wrote
+for worker processes and for Ray, and for a collector of another class) and a resume logs a warning that
+they are not replayed (the frames stay counted; those envs start fresh episodes); so does a resume with
+another number of workers than wrote the checkpoint, or with the in-process collector from workers' (or
+back). Worker processes' and Ray actors' states are alike: either kind resumes the other's.
 """
 
 from __future__ import annotations
@@ -64,7 +69,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from viola_rl.agents.rng import get_rng_state, seed_all, set_rng_state
 from viola_rl.distributed import rank_seed
 
-__all__ = ["ResumableCollector", "ResumeError", "restore", "snapshot"]
+__all__ = ["TRAJ_IDS_PER_ACTOR", "ResumableCollector", "ResumeError", "restore", "snapshot"]
 
 log = logging.getLogger(__name__)
 
@@ -78,16 +83,28 @@ class ResumableCollector(Collector):
     out its episode in flight between two batches and takes it back in a new collector (module docstring).
 
     Args:
-        rng_seed: for a worker process of ``MultiSyncCollector``: seed this process's global RNGs (the policy
-            samples from them) with a stream of the worker's own, from ``rng_seed`` and ``worker_idx``, before
-            anything is built. None (the in-process collector): leave them, they are the learner's.
+        rng_seed: for a worker process or Ray actor: seed this process's global RNGs (the policy samples from
+            them) with a stream of the worker's own, from ``rng_seed`` and ``worker_idx``, before anything is
+            built. None (the in-process collector): leave them, they are the learner's.
+        traj_id_start: the first trajectory id of a collector with its own counter (a Ray actor: ``worker_idx *
+            TRAJ_IDS_PER_ACTOR``); None: TorchRL's (0, or the ``traj_pool`` a ``MultiSyncCollector`` shares).
         args, kwargs: the ``Collector``'s.
     """
 
-    def __init__(self, *args: Any, rng_seed: int | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self, *args: Any, rng_seed: int | None = None, traj_id_start: int | None = None, **kwargs: Any
+    ) -> None:
         # a stream other than the learner's (seeded with config.seed) and the other workers'
         if rng_seed is not None:
             seed_all(rank_seed(rng_seed, int(kwargs.get("worker_idx") or 0), 1))
+        if traj_id_start is not None:
+            # torchrl 0.15 has no public argument for it: Collector takes a private ``traj_pool`` (what
+            # MultiSyncCollector hands its workers), and _TrajectoryPool's counter is int32
+            from torchrl.collectors.utils import _TrajectoryPool
+
+            pool = _TrajectoryPool()
+            pool.load_state_dict({"traj_id": torch.tensor(int(traj_id_start), dtype=torch.int)})
+            kwargs["traj_pool"] = pool
         super().__init__(*args, **kwargs)
 
     def in_flight_state(self) -> dict[str, Any]:
@@ -128,24 +145,27 @@ class ResumableCollector(Collector):
         return int(self._carrier.get(("collector", "traj_ids")).reshape(-1)[0])
 
 
+#: trajectory ids each Ray actor may use (the counter is int32: 127 actors of 2**24 episodes each)
+TRAJ_IDS_PER_ACTOR = 2**24
+
+
 def _resumable_workers(collector: Any) -> bool:
-    """A ``MultiSyncCollector`` whose workers run :class:`ResumableCollector` s."""
+    """A ``MultiSyncCollector`` or ``RayCollector`` whose workers (actors) run :class:`ResumableCollector` s."""
     cls = getattr(collector, "collector_class", None)
-    # make_collector passes functools.partial(ResumableCollector, rng_seed=...)
+    # make_collector passes functools.partial(ResumableCollector, rng_seed=...) to MultiSyncCollector
     cls = getattr(cls, "func", cls)
-    return isinstance(collector, MultiSyncCollector) and isinstance(cls, type) and issubclass(
-        cls, ResumableCollector
-    )  # fmt: skip
+    workers = isinstance(collector, MultiSyncCollector) or hasattr(collector, "remote_collectors")
+    return workers and isinstance(cls, type) and issubclass(cls, ResumableCollector)
 
 
 def snapshot(collector: Any, pending: dict[int, list[TensorDictBase]]) -> dict[str, Any] | None:
     """The in-flight state between two batches of ``collector`` (see the module docstring): one env's state
-    for the in-process collector, ``{"workers": [...]}`` for worker processes, else (Ray) the count of the
-    steps it drops, or None if none is pending."""
+    for the in-process collector, ``{"workers": [...]}`` for worker processes or Ray actors, else (a collector
+    of another class) the count of the steps it drops, or None if none is pending."""
     if isinstance(collector, ResumableCollector):
         states = [collector.in_flight_state()]
     elif _resumable_workers(collector):
-        states = collector.map_fn("in_flight_state")  # every worker's, through the collector's pipes
+        states = collector.map_fn("in_flight_state")  # every worker's, through the collector's channels
     else:
         rows = sum(int(p.shape[0]) for pieces in pending.values() for p in pieces)
         return {"dropped_steps": rows} if rows else None
@@ -166,9 +186,9 @@ def restore(collector: Any, state: dict[str, Any] | None) -> dict[int, list[Tens
         return {}
     if "env" not in state and "workers" not in state:
         log.warning(
-            "the checkpoint's %d collected steps of unfinished episodes are not replayed (it was written with "
-            "Ray, or by an older version with collector worker processes, and holds no envs); their envs "
-            "start fresh episodes", int(state.get("dropped_steps", 0)),
+            "the checkpoint's %d collected steps of unfinished episodes are not replayed (it was written by an "
+            "older version with collector worker processes or Ray, or with another collector class, and holds "
+            "no envs); their envs start fresh episodes", int(state.get("dropped_steps", 0)),
         )  # fmt: skip
         return {}
     saved = state["workers"] if "workers" in state else [state]
@@ -180,7 +200,7 @@ def restore(collector: Any, state: dict[str, Any] | None) -> dict[int, list[Tens
     else:
         log.warning(
             "the checkpoint's episodes in flight (%d steps, of %s) are not continued: this run collects with "
-            "a %s; resume with num_workers=%d and collector='local' to continue them",
+            "a %s; resume with num_workers=%d to continue them",
             sum(_length(a) for _, a in args), _written_with(state), type(collector).__name__,
             len(saved),
         )  # fmt: skip

@@ -1,11 +1,13 @@
-"""The main job's results file: what one timed run of ``examples/bc_sorting.py`` did, from its own outputs.
+"""A pipeline run's results file: what one timed run of ``examples/bc_<task>.py`` did, from its own outputs.
 
     VIOLA_RL_CACHE=/tmp/empty_cache /usr/bin/time -v python examples/bc_sorting.py --out OUT > OUT.log 2>&1
-    python benchmarks/bc_sorting_report.py OUT/cpu --log OUT.log --wall-s SECONDS --commit SHA [--note TEXT]
+    python benchmarks/pipeline_report.py OUT/cpu --log OUT.log --wall-s SECONDS --commit SHA [--note TEXT]
 
-Reads ``OUT/results.json`` (success, stage times) and the per-episode evaluation file it names, takes the
-end-to-end wall time from ``--wall-s`` (or ``/usr/bin/time``'s "Elapsed (wall clock)" line in ``--log``) and
-writes ``results/bc_sorting_cpu.json`` and ``.md`` with the machine's CPU and the commit that ran.
+Reads ``OUT/<preset>/results.json`` (task, success, stage times) and the per-episode evaluation file it names,
+takes the end-to-end wall time from ``--wall-s`` (or ``/usr/bin/time``'s "Elapsed (wall clock)" line in
+``--log``) and writes ``results/bc_<task>_<preset>.json`` and ``.md`` (``--name`` for another stem) with the
+machine's CPU and the commit that ran. The 60-minute target is the main job's (``bc_sorting.py``); other
+tasks' files report their times without it.
 """
 
 from __future__ import annotations
@@ -49,7 +51,10 @@ def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dic
     except (OSError, KeyError):
         pass
     return {
-        "command": "python examples/bc_sorting.py",
+        "command": f"python examples/bc_{res['task']}.py",
+        "task": res["task"],
+        "variant": res["variant"],
+        "preset": out.name,
         "commit": commit,
         "note": note,
         # results.json files from before the pipeline evaluated on test recorded no split: they are run 0
@@ -66,7 +71,7 @@ def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dic
         "best_step": res["best_step"],
         "stage_times_min": {k.removesuffix("_s"): round(v / 60, 2) for k, v in res["times_s"].items()},
         "wall_time_min": None if wall_s is None else round(wall_s / 60, 2),
-        "target_min": TARGET_MIN,
+        "target_min": TARGET_MIN if res["task"] == "sorting" else None,
         "eval_env_steps_per_s": res["eval_env_steps_per_s"],
         "render_quality": (env_args or {}).get("env_kwargs", {}).get("render_quality"),
         "train_config": res["train_config"],
@@ -76,19 +81,25 @@ def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dic
     }
 
 
-def markdown(r: dict[str, Any]) -> str:
+def markdown(r: dict[str, Any], name: str) -> str:
     m, t = r["machine"], r["stage_times_min"]
     wall = "not measured" if r["wall_time_min"] is None else f"**{r['wall_time_min']:.1f} min**"
+    target = r.get("target_min")
     met = (
         ""
-        if r["wall_time_min"] is None
-        else (" (target <= 60: met)" if r["wall_time_min"] <= 60 else " (target <= 60: NOT met)")
+        if r["wall_time_min"] is None or target is None
+        else (
+            f" (target <= {target:g}: met)"
+            if r["wall_time_min"] <= target
+            else f" (target <= {target:g}: NOT met)"
+        )
     )
     lengths = r["success_lengths"]
+    task, variant = r.get("task", "sorting"), r.get("variant", "canonical")  # older files: the main job's
     lines = [
-        "# examples/bc_sorting.py, default (`cpu` preset), Sorting Canonical",
+        f"# {r['command']}, default (`{r.get('preset', 'cpu')}` preset), {task.capitalize()} {variant}",
         "",
-        f"One run from an empty mesh cache and an empty output folder, timed in one piece, at commit `{r['commit']}`. "
+        f"One run from an empty output folder, timed in one piece, at commit `{r['commit']}`. "
         f"{machine_line(m)} (CNN trunks "
         f"{'bf16' if m['cpu_has_bf16'] else 'fp32, channels-last'}). Render quality of demos and evaluation: "
         f"`{r['render_quality']}`. {r['note']}",
@@ -111,12 +122,12 @@ def markdown(r: dict[str, Any]) -> str:
         f"K {net['num_proposals']}, {net['image_size']} px, lr {c['lr']:g} {c['lr_schedule']}, seed {c['seed']}; best selection loss "
         f"{r['best_selection_loss']:.3f} at step {r['best_step']} |",
         "| stage times | " + ", ".join(f"{k} {v:.1f} min" for k, v in t.items()) + " |",
-        f"| end to end (`/usr/bin/time`) | {wall}{met} |",
+        f"| end to end | {wall}{met} |",
         f"| evaluation throughput | {r['eval_env_steps_per_s']:.1f} env steps/s, 2 workers, batched inference |"
         if r["eval_env_steps_per_s"]
         else "| evaluation throughput | - |",
         "",
-        f"Checkpoint sha256 `{(r['model_sha256'] or '')[:16]}...`; per-episode outcomes in `bc_sorting_cpu.json`.",
+        f"Checkpoint sha256 `{(r['model_sha256'] or '')[:16]}...`; per-episode outcomes in `{name}.json`.",
         "",
     ]
     return "\n".join(lines)
@@ -130,12 +141,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--commit", default=None, help="the commit that ran (a fixed worktree)")
     p.add_argument("--note", default="", help="a sentence about the conditions of the run")
     p.add_argument("--results", default="results", help="default: results")
+    p.add_argument("--name", default=None, help="file stem in --results (default: bc_<task>_<preset folder>)")
     args = p.parse_args(argv)
     wall = args.wall_s if args.wall_s is not None else (wall_seconds(Path(args.log)) if args.log else None)
-    report = build(Path(args.out), wall, args.commit, args.note)
-    atomic_write_json(Path(args.results) / "bc_sorting_cpu.json", report, indent=1)
-    atomic_write_text(Path(args.results) / "bc_sorting_cpu.md", markdown(report))
-    print(markdown(report))
+    out = Path(args.out)
+    if not (out / "results.json").is_file():
+        p.error(f"{out / 'results.json'} does not exist: pass the run's preset folder (<--out>/<preset>)")
+    report = build(out, wall, args.commit, args.note)
+    name = args.name or f"bc_{report['task']}_{out.name}"
+    atomic_write_json(Path(args.results) / f"{name}.json", report, indent=1)
+    atomic_write_text(Path(args.results) / f"{name}.md", markdown(report, name))
+    print(markdown(report, name))
     return 0
 
 
