@@ -11,7 +11,8 @@ Each actor runs a :class:`~viola_rl.agents.online.resume.ResumableCollector`, as
 local ``MultiSyncCollector`` does: RNGs seeded from ``seed`` and the actor's index, trajectory ids from an
 offset of its own (an actor's counter is not shared as the worker processes' is), and its episode in flight
 goes into a checkpoint and comes back on resume (``resume.py``). So a run on Ray collects what the same run
-with ``num_workers`` local worker processes collects, and either resumes the other's checkpoint.
+with ``num_workers`` local worker processes collects. On a real task the replay on Ray does not yet reproduce
+the stored frame, so such a resume stops with ``ResumeError`` (the known gap in ``resume.py``).
 
 Two choices, both because of what torchrl 0.15.0 does:
 
