@@ -348,15 +348,23 @@ def ray_cluster():
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     ray_cli = [python(), "-m", "ray.scripts.scripts"]
-    subprocess.run([*ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-                    "--disable-usage-stats"], check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
-    old = os.environ.get("RAY_ADDRESS")
-    os.environ["RAY_ADDRESS"] = f"127.0.0.1:{port}"
+    start = [
+        "start",
+        "--head",
+        f"--port={port}",
+        "--num-cpus=2",
+        "--include-dashboard=false",
+        "--disable-usage-stats",
+    ]
+    subprocess.run(
+        [*ray_cli, *start], check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     try:
-        yield os.environ["RAY_ADDRESS"]
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+            yield os.environ["RAY_ADDRESS"]
     finally:
         subprocess.run([*ray_cli, "stop", "--force"], capture_output=True)
-        os.environ.pop("RAY_ADDRESS") if old is None else os.environ.__setitem__("RAY_ADDRESS", old)
 
 
 @pytest.mark.slow

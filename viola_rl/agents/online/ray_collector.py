@@ -50,7 +50,7 @@ def make_ray_collector(
     :class:`~viola_rl.agents.online.resume.ResumableCollector` per env factory (``frames_per_batch`` over all
     of them, so a multiple of their number; actor ``w`` seeds its RNGs from ``seed`` and ``w``), weights
     synced through Ray's object store by ``update_policy_weights_()``."""
-    from viola_rl.agents.online.resume import TRAJ_IDS_PER_ACTOR, ResumableCollector
+    from viola_rl.agents.online.resume import MAX_RAY_ACTORS, TRAJ_IDS_PER_ACTOR, ResumableCollector
 
     n = len(env_fns)
     if frames_per_batch % n:
@@ -58,8 +58,8 @@ def make_ray_collector(
             f"collector='ray' deals frames_per_batch={frames_per_batch} over num_workers={n} remote "
             "collectors; make it a multiple of num_workers"
         )
-    if n > 2**31 // TRAJ_IDS_PER_ACTOR - 1:
-        raise ValueError(f"collector='ray' takes at most {2**31 // TRAJ_IDS_PER_ACTOR - 1} workers, got {n}")
+    if n > MAX_RAY_ACTORS:
+        raise ValueError(f"collector='ray' takes at most {MAX_RAY_ACTORS} workers, got {n}")
     connect(address)  # before TorchRL's own ray.init, which would start a cluster with its defaults
     from torchrl.collectors.distributed import RayCollector
     from torchrl.collectors.weight_update import RayWeightUpdater

@@ -76,7 +76,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from viola_rl.agents.rng import get_rng_state, seed_all, set_rng_state
 from viola_rl.distributed import rank_seed
 
-__all__ = ["TRAJ_IDS_PER_ACTOR", "ResumableCollector", "ResumeError", "restore", "snapshot"]
+__all__ = ["MAX_RAY_ACTORS", "TRAJ_IDS_PER_ACTOR", "ResumableCollector", "ResumeError", "restore", "snapshot"]
 
 log = logging.getLogger(__name__)
 
@@ -152,8 +152,9 @@ class ResumableCollector(Collector):
         return int(self._carrier.get(("collector", "traj_ids")).reshape(-1)[0])
 
 
-#: trajectory ids each Ray actor may use (the counter is int32: 127 actors of 2**24 episodes each)
+#: trajectory ids each Ray actor may use, and so the most actors (TorchRL's counter is int32)
 TRAJ_IDS_PER_ACTOR = 2**24
+MAX_RAY_ACTORS = 2**31 // TRAJ_IDS_PER_ACTOR - 1
 
 
 def _resumable_workers(collector: Any) -> bool:
