@@ -4,8 +4,8 @@ and online fine-tuning's actors collect and resume as the local worker processes
 
 The Ray tests are ``slow`` (``pytest -m slow tests/distributed``): on the project's 2-core machine, beside a
 training job, the first four took 170 s (a local cluster starts in about 7 s, each actor imports the stack and
-builds its env in 5-30 s); the two online ones 2.5-3.5 min beside an evaluation. They skip where Ray is not
-installed; the test of the missing-Ray message needs no Ray and runs by default."""
+builds its env in 5-30 s); the two online ones take minutes more. They skip where Ray is not installed; the
+test of the missing-Ray message needs no Ray and runs by default."""
 
 from __future__ import annotations
 
