@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +138,12 @@ KEYS = ["agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robo
 OBS_KEYS = [f"obs/{k}" for k in KEYS]
 REDO = "re-collect the dataset"  # what the readers say about a demo they cannot use
 IMAGE0, IMAGE1 = "data/demo_0/obs/agentview_image", "data/demo_1/obs/agentview_image"
+
+
+def cut_checkpoint(tmp: Path) -> Path:
+    """``build``: the synthetic demos and a training checkpoint ``last.pt`` cut to its first 64 bytes."""
+    demos(tmp)
+    return file_with("last.pt", random.Random(1).randbytes(64))(tmp)
 
 
 def agent(path: Path | None, **kw: Any) -> ImitationAgent:

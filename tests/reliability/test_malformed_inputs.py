@@ -9,7 +9,7 @@ cases that need more than one call are functions, with that line as their docstr
 
 from __future__ import annotations
 
-import os
+import random
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -32,6 +32,7 @@ from tests.reliability.malformed import (
     agent,
     assign,
     case,
+    cut_checkpoint,
     delete,
     demos,
     edited,
@@ -58,7 +59,7 @@ from viola_rl.data.hdf5 import DatasetError, load_demos
 from viola_rl.data.validation import validate
 from viola_rl.modules.compose import load_encoder
 from viola_rl.modules.saved import FORMAT, CheckpointError
-from viola_rl.proposals.rpn import SimRPN, pretrained_proposals
+from viola_rl.proposals.rpn import SimRPN, load_pretrained_rpn, pretrained_proposals
 
 
 @pytest.fixture(scope="module")
@@ -202,9 +203,17 @@ CASES = [
          on(lambda t: t / "absent.pt", ImitationAgent.load), FileNotFoundError, ["does not exist"], "viola-rl train"),
     case("model-not-torch",
          "VIOLA.load of random bytes -> CheckpointError: refused by weights_only, not a model file",
-         on(file_with("noise.pt", os.urandom(600)), ImitationAgent.load), CheckpointError,
+         on(file_with("noise.pt", random.Random(0).randbytes(600)), ImitationAgent.load), CheckpointError,
          ["not a viola_rl model file"],
          "VIOLA.save"),
+    case("rpn-weights-not-torch",
+         "load_pretrained_rpn of bytes that are not a torch file -> CheckpointError: not an RPN weights file",
+         on(file_with("rpn.pt", b"these are not the bytes of a torch file\n" * 16), load_pretrained_rpn),
+         CheckpointError, ["not a viola_rl RPN weights file", "IndexError"], "viola-rl rpn pretrain"),
+    case("training-checkpoint-truncated",
+         "Trainer.resume of a cut last.pt -> CheckpointError: not a training checkpoint",
+         on(cut_checkpoint, lambda p: agent(p.parent / "demos.hdf5").learn(1, resume=p, progress_bar=False)),
+         CheckpointError, ["not a viola_rl training checkpoint"], "Trainer.save"),
     case("model-newer-format",
          "a model file of format viola_rl.VIOLA/3 -> CheckpointError: upgrade viola_rl",
          on(torch_file("new.pt", lambda: {"format": "viola_rl.VIOLA/3"}), ImitationAgent.load), CheckpointError,
@@ -319,6 +328,27 @@ def _message(error: type[BaseException], call: Callable[[], Any], *names: str, f
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
+def test_any_bytes_that_are_not_a_torch_file_are_refused_as_not_a_model_file(
+    model_file: Path, tmp_path: Path
+) -> None:
+    """400 seeded random byte strings (1 B to 4 kB) and a model file cut at 40 places -> each VIOLA.load
+    raises CheckpointError naming the file, never the unpickler's own IndexError or struct.error."""
+    rng = random.Random(28)
+    whole = model_file.read_bytes()
+    blobs = [rng.randbytes(rng.choice([1, 8, 64, 600, 4000])) for _ in range(400)]
+    blobs += [whole[: len(whole) * i // 40] for i in range(1, 40)] + [b""]
+    bad = tmp_path / "bad.pt"
+    for blob in blobs:
+        bad.write_bytes(blob)
+        _message(
+            CheckpointError,
+            lambda: ImitationAgent.load(bad),
+            "bad.pt",
+            "not a viola_rl model file",
+            fix="VIOLA.save",
+        )
+
+
 def test_model_file_truncated(model_file: Path, tmp_path: Path) -> None:
     """a model file cut to half its size -> VIOLA.load raises CheckpointError: truncated or corrupt."""
     bad = tmp_path / "half.pt"

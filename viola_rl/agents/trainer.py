@@ -48,6 +48,7 @@ from viola_rl.distributed import (
     init_process_group,
     rank_seed,
 )
+from viola_rl.modules.saved import load_weights_only
 
 __all__ = ["Trainer"]
 
@@ -442,5 +443,9 @@ class Trainer:
 
     def resume(self, path: str | os.PathLike) -> None:
         """Load ``last.pt`` (or any file :meth:`save` wrote) and continue from its step."""
-        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        self.load_state_dict(
+            load_weights_only(
+                path, "training checkpoint", "pass a last.pt that Trainer.save wrote, or start afresh"
+            )
+        )
         log.info("resumed from %s at step %d", path, self.step)

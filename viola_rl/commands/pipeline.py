@@ -37,6 +37,7 @@ from viola_rl.evaluation.parallel import evaluate_parallel
 from viola_rl.evaluation.results import ResultsFile, model_record
 from viola_rl.evaluation.scenes import task_horizon
 from viola_rl.evaluation.splits import episodes_per_run, runs_of
+from viola_rl.modules.saved import load_weights_only
 from viola_rl.proposals.base import ProposalModule
 from viola_rl.proposals.dataset import propose_dataset, sim_rpn_source
 from viola_rl.proposals.rpn import DEFAULT_WEIGHTS, find_sim_rpn_weights, pretrained_proposals
@@ -182,7 +183,9 @@ def run(args: Args) -> int:
         model.save(model_path)
     model.proposal_module = ProposalModule(proposer.configure(k=k))
     times["train_s"] = time.perf_counter() - t0
-    last = torch.load(out / "runs/viola/checkpoints/last.pt", weights_only=True)
+    last = load_weights_only(
+        out / "runs/viola/checkpoints/last.pt", "training checkpoint", "re-run the pipeline"
+    )
     curve = last["curve"]
     curve_png = learning_curve_png(curve["step"], curve["loss"], curve["ckpt_step"], curve["ckpt_loss"],
                                    out / "learning_curve.png", f"VIOLA {task.capitalize()} ({'quick' if args.quick else args.preset})")  # fmt: skip

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import pickle
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -53,8 +54,8 @@ def _refusal(err: BaseException) -> str:
     return f"not a torch.save file of tensors ({reason})"
 
 
-def load_weights_only(path: str | os.PathLike, what: str, fix: str) -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU. ``what`` names the kind of file (``"model file"``)
+def load_weights_only(path: str | os.PathLike, what: str, fix: str, map_location: Any = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)`` (on the CPU unless ``map_location`` says otherwise). ``what`` names the kind of file (``"model file"``)
     and ``fix`` says what to do; both go into the errors: ``FileNotFoundError`` (no such file),
     ``IsADirectoryError`` (a folder), :class:`CheckpointError` (refused by the weights-only unpickler, so
     nothing in the file ran; or truncated / corrupt)."""
@@ -64,16 +65,25 @@ def load_weights_only(path: str | os.PathLike, what: str, fix: str) -> Any:
     if path.is_dir():
         raise IsADirectoryError(f"{path} is a folder, not a {what}; {fix}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            # bytes that are not a torch file often start with a byte that reads as a pickle protocol number;
+            # torch warns about it before failing, and the error below says more
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         raise CheckpointError(
             f"{path} is not a viola_rl {what}: torch.load(weights_only=True) refused it ({_refusal(e)}) and "
             f"nothing in it was run; {fix}"
         ) from e
-    except (RuntimeError, EOFError, KeyError, ValueError, OSError) as e:
+    except MemoryError:
+        raise
+    except Exception as e:
+        # The weights-only unpickler runs no code from the file, so whatever else it raises (EOFError,
+        # RuntimeError from the zip reader, and on random bytes IndexError or struct.error from its own
+        # stack and opcode reading) means the bytes are not a complete torch.save file.
         reason = " ".join(str(e).split())[:120] or type(e).__name__
         raise CheckpointError(
-            f"{path} cannot be read as a {what}: it is truncated or corrupt ({reason}); {fix}"
+            f"{path} is not a viola_rl {what}: it is truncated or corrupt ({type(e).__name__}: {reason}); {fix}"
         ) from e
 
 

@@ -32,6 +32,7 @@ from torchvision.transforms.v2 import functional as TF
 from viola_rl.args import add_common, command_parser
 from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.hardware import autocast_dtype
+from viola_rl.modules.saved import load_weights_only
 from viola_rl.proposals.base import NMS_IOU
 from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
 
@@ -142,7 +143,9 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
     gen = torch.Generator().manual_seed(args.seed)
     step = 0
     if ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=True)
+        ck = load_weights_only(
+            ckpt_path, "RPN pretraining checkpoint", "delete it to start the pretraining afresh"
+        )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
@@ -193,7 +196,7 @@ def build_model(args: argparse.Namespace) -> SimRPN:
 def init_from(model: SimRPN, path: Path) -> dict:
     """Copy every tensor of the state dict at ``path`` whose name and shape match ``model`` (warm start, e.g.
     the single-level weights into the two-level model); returns the init weights' card plus what was copied."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_weights_only(path, "RPN weights file", "pass a state dict saved by `viola-rl rpn pretrain`")
     own = model.state_dict()
     if model.fine is not None and not any(k.startswith("fine.") for k in state):
         # single-level weights: their one head (rpn.head.*) is the two-level model's stride-8 head (rpn.head.1.*)
@@ -267,7 +270,9 @@ def export_checkpoint(ckpt_path: Path, args: argparse.Namespace) -> int:
     if not ckpt_path.exists():
         logger.error("no checkpoint at %s: run the pretraining first", ckpt_path)
         return 1
-    ck = torch.load(ckpt_path, weights_only=True)
+    ck = load_weights_only(
+        ckpt_path, "RPN pretraining checkpoint", "delete it to start the pretraining afresh"
+    )
     model = build_model(args)
     args.init_info = init_from(model, Path(args.init)) if args.init else None
     model.load_state_dict(ck["model"])

@@ -23,6 +23,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead, concat_box_prediction_layers
 
 from viola_rl.fusion import InferenceCopy
+from viola_rl.modules.saved import load_weights_only
 from viola_rl.proposals.base import NMS_IOU, ProposalModel, ProposalModule, ResizedProposals
 
 logger = logging.getLogger(__name__)
@@ -302,7 +303,9 @@ def load_pretrained_rpn(path: str | Path | None = None, map_location: str = "cpu
             f"RPN weights not found at {path}. Train them with `viola-rl rpn pretrain` "
             f"or pass the path of a state dict saved by viola_rl.proposals.pretrain."
         )
-    state = torch.load(path, map_location=map_location, weights_only=True)
+    state = load_weights_only(
+        path, "RPN weights file", "pass a state dict saved by `viola-rl rpn pretrain`", map_location
+    )
     card = _read_card(path)
     model = SimRPN(**card.get("model_config", {}))
     model.load_state_dict(state)

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from torchvision.models import detection
 
+from viola_rl.modules.saved import load_weights_only
 from viola_rl.proposals.base import ProposalModel
 
 logger = logging.getLogger(__name__)
@@ -66,7 +67,7 @@ def load_torchvision_checkpoint(
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"detection checkpoint not found: {path}")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_weights_only(path, "detection checkpoint", "pass a torchvision detection model's state dict")
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]  # torchvision reference-scripts checkpoints
     if num_classes is None:
