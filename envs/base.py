@@ -59,6 +59,9 @@ from .meshes import DEFAULT_FACE_BUDGET, LowPolyReport, use_low_poly_visuals, va
 
 logger = logging.getLogger(__name__)
 
+# offscreen contexts left by envs that went on rendering in another thread (ViolaTableEnv._release_render_context)
+_CONTEXTS_OF_OTHER_THREADS: list[MjRenderContextOffscreen] = []
+
 TABLE_FULL_SIZE = (1.0, 0.8, 0.05)
 TABLE_OFFSET = (-0.2, 0.0, 0.90)
 TABLE_FRICTION = (0.6, 0.005, 0.0001)
@@ -398,8 +401,7 @@ class ViolaTableEnv(ManipulationEnv):
                 )
         model.vis.global_.offwidth = max(self.image_size, 64)
         model.vis.global_.offheight = max(self.image_size, 64)
-        # free the old context first: its destructor releases the current GL context
-        self.sim._render_context_offscreen = None
+        self._release_render_context()
         ctx = MjRenderContextOffscreen(self.sim, device_id=-1)
         ctx.vopt.geomgroup[0] = 0
         ctx.vopt.geomgroup[1] = 1
@@ -438,19 +440,38 @@ class ViolaTableEnv(ManipulationEnv):
         finally:
             model.geom_group[:] = self._geom_group
 
+    def _release_render_context(self) -> None:
+        """Drop the sim's offscreen context, before a new one is made.
+
+        robosuite's ``MjRenderContext.__del__`` runs ``mjr_freeContext``, which deletes the GL objects of
+        whatever context is current in the calling thread, by number, and then ``eglReleaseThread``. So a
+        context made in this thread is made current before it goes (else it would free another env's buffers,
+        or the new context's if that was made first). A context made in another thread is current there and
+        cannot be made current here (EGL_BAD_ACCESS), so it is not freed at all: it is kept in
+        ``_CONTEXTS_OF_OTHER_THREADS`` until the process ends (one per env and change of thread, as in a Ray
+        actor that builds its env in one thread and steps it in another)."""
+        old = self.sim._render_context_offscreen
+        if old is None:
+            return
+        self.sim._render_context_offscreen = None
+        if self._render_thread in (None, threading.get_ident()):
+            old.gl_ctx.make_current()
+        else:
+            _CONTEXTS_OF_OTHER_THREADS.append(old)
+        del old  # the last reference of a context of this thread: freed here, with its own GL objects current
+
     def _make_render_current(self) -> None:
         """Make this env's GL context current before rendering. robosuite's ``MjRenderContext.render`` does not,
         so with two envs in one process (or after a second env was built and closed, e.g. by a state-size check)
         the other context would be current and the frames would be garbage. A GL context is current in one
         thread at a time, so an env rendering from another thread than before gets a new context there (e.g. in
         a Ray actor with concurrency groups, as TorchRL's RayCollector makes them: built in the actor's main
-        thread, stepped in another; reusing the old context fails with EGL_BAD_ACCESS)."""
-        ctx = self.sim._render_context_offscreen
-        if ctx is None or self._render_thread != threading.get_ident():
+        thread, stepped in another; reusing the old context fails with EGL_BAD_ACCESS), and the old one is
+        left alone (:meth:`_release_render_context`)."""
+        if self.sim._render_context_offscreen is None or self._render_thread != threading.get_ident():
             self._render_sim_id = None
             self._setup_fast_render()
-            ctx = self.sim._render_context_offscreen
-        ctx.gl_ctx.make_current()
+        self.sim._render_context_offscreen.gl_ctx.make_current()
 
     def render_images(self) -> dict[str, np.ndarray]:
         """Upright (H, W, 3) uint8 images of both cameras at the current state."""
