@@ -37,16 +37,38 @@ def wall_seconds(log: Path) -> float | None:
     return sum(p * 60**i for i, p in enumerate(reversed(parts)))
 
 
+def locate(out: Path, recorded: str) -> Path:
+    """A path that ``results.json`` recorded: relative ones are relative to the folder the run was started in,
+    which is the current one or, for a run started elsewhere (the default ``--out outputs/...`` of a
+    worktree), the ancestor of ``out`` that holds it."""
+    path = Path(recorded)
+    if path.is_absolute() or path.exists():
+        return path
+    for base in out.resolve().parents:
+        if (base / path).exists():
+            return base / path
+    raise SystemExit(
+        f"{recorded} (named in {out / 'results.json'}) is neither under the current folder nor under an "
+        "ancestor of that folder; run this from the folder the pipeline ran in"
+    )
+
+
 def build(out: Path, wall_s: float | None, commit: str | None, note: str) -> dict[str, Any]:
     res = json.loads((out / "results.json").read_text())
-    episodes = [e for e in ResultsFile(res["eval_results"]).episodes if e["variant"] == res["variant"]]
+    eval_results = locate(out, res["eval_results"])
+    episodes = [e for e in ResultsFile(eval_results).episodes if e["variant"] == res["variant"]]
+    if len(episodes) != res["n_episodes"]:
+        raise SystemExit(
+            f"{eval_results} holds {len(episodes)} {res['variant']} episodes, results.json reports "
+            f"{res['n_episodes']}; is it the run's own file?"
+        )
     lengths = [e["length"] for e in episodes if e.get("success")]
-    model = Path(res["model_path"])
+    model = locate(out, res["model_path"])
     env_args = None
     try:
         import h5py
 
-        with h5py.File(res["dataset"], "r") as f:
+        with h5py.File(locate(out, res["dataset"]), "r") as f:
             env_args = json.loads(f["data"].attrs["env_args"])
     except (OSError, KeyError):
         pass

@@ -26,7 +26,7 @@ FIELD_HELP = {
     "variant": "task variant the online episodes are collected in",
     "horizon": "episode length in env steps while collecting (default: the task's evaluation horizon)",
     "num_workers": "collector processes (1: an in-process Collector; either way a resume continues the episodes "
-    "in flight exactly, with as many workers); with --collector ray, Ray actors (same checkpoint; a real task's replay on Ray is a known gap, resume.py)",
+    "in flight exactly, with as many workers); with --collector ray, Ray actors (the same checkpoint and resume)",
     "collector": "local: TorchRL's Collector / MultiSyncCollector here; ray: its RayCollector on a Ray cluster "
     '(pip install -e ".[distributed]"), weights synced each round',
     "ray_address": "with --collector ray: the cluster's address (default: a local cluster, or RAY_ADDRESS's)",

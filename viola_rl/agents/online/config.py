@@ -33,7 +33,7 @@ class OnlineConfig:
     num_workers: int = 2
     """Collector processes (1: in-process ``Collector``; more: a ``MultiSyncCollector``), or with
     ``collector="ray"`` Ray actors; a checkpoint holds every env's episode in flight and a resume with as many
-    workers continues them exactly (``resume.py``; on Ray a real task's replay is still a known gap there)."""
+    workers continues them exactly (``resume.py``), on Ray actors too."""
     collector: Literal["local", "ray"] = "local"
     """``"local"``: TorchRL's ``Collector`` / ``MultiSyncCollector`` on this machine; ``"ray"``: its
     ``RayCollector`` on a Ray cluster (``pip install -e ".[distributed]"``), weights synced each round

@@ -11,8 +11,7 @@ Each actor runs a :class:`~viola_rl.agents.online.resume.ResumableCollector`, as
 local ``MultiSyncCollector`` does: RNGs seeded from ``seed`` and the actor's index, trajectory ids from an
 offset of its own (an actor's counter is not shared as the worker processes' is), and its episode in flight
 goes into a checkpoint and comes back on resume (``resume.py``). So a run on Ray collects what the same run
-with ``num_workers`` local worker processes collects. On a real task the replay on Ray does not yet reproduce
-the stored frame, so such a resume stops with ``ResumeError`` (the known gap in ``resume.py``).
+with ``num_workers`` local worker processes collects, and a killed run resumes as they do.
 
 Two choices, both because of what torchrl 0.15.0 does:
 
@@ -22,7 +21,8 @@ Two choices, both because of what torchrl 0.15.0 does:
   of our trunks): ``RuntimeError: input tensor has to be contiguous`` on the first sync.
 - RayCollector always gives its actors a concurrency group, so Ray runs their methods in a thread other than
   the one that built the env; the env's GL context therefore moves threads, which
-  :meth:`viola_envs.base.ViolaTableEnv._make_render_current` handles (a new context in the new thread).
+  :meth:`viola_envs.base.ViolaTableEnv._make_render_current` handles (a new context in the new thread; the
+  old one is not freed from there, which would blacken the new one's frames).
 """
 
 from __future__ import annotations

@@ -56,12 +56,10 @@ they are not replayed (the frames stay counted; those envs start fresh episodes)
 another number of workers than wrote the checkpoint, or with the in-process collector from workers' (or
 back). Worker processes' and Ray actors' states are alike: either kind resumes the other's.
 
-Known gap (torchrl 0.15, Ray 2.61): on Ray actors a real task's replay does not yet reproduce the stored
-frame (``ResumeError`` on ``agentview_image`` in ``tests/reliability/test_kill.py -k ray_finetune``), while
-the deterministic stand-in task resumes exactly (``tests/distributed/test_ray.py``). The likely difference is
-rendering: an actor builds its env, and a GL context, in its main thread and steps it in another, where
-``ViolaTableEnv._make_render_current`` makes a second context. A run that hits it stops with the error; it
-does not go on with a wrong episode.
+On Ray actors the env is built (and first rendered) in the actor's main thread and stepped in a concurrency
+group's thread, so its GL context changes threads (``ViolaTableEnv._release_render_context``); where the
+replayed frames still differ from the stored ones (another rendering build, say), the resume stops with the
+``ResumeError`` above rather than go on with a wrong episode.
 """
 
 from __future__ import annotations
