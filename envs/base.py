@@ -441,7 +441,7 @@ class ViolaTableEnv(ManipulationEnv):
             model.geom_group[:] = self._geom_group
 
     def _release_render_context(self) -> None:
-        """Drop the sim's offscreen context, before a new one is made.
+        """Drop the sim's offscreen context, before a new one is made or the sim is destroyed.
 
         robosuite's ``MjRenderContext.__del__`` runs ``mjr_freeContext``, which deletes the GL objects of
         whatever context is current in the calling thread, by number, and then ``eglReleaseThread``. So a
@@ -459,6 +459,13 @@ class ViolaTableEnv(ManipulationEnv):
         else:
             _CONTEXTS_OF_OTHER_THREADS.append(old)
         del old  # the last reference of a context of this thread: freed here, with its own GL objects current
+
+    def _destroy_sim(self) -> None:
+        """robosuite's, after this env's GL context is released as it should be: freed by robosuite with
+        another env's context current, it would delete that env's buffers (its next frames black)."""
+        if self.sim is not None:
+            self._release_render_context()
+        super()._destroy_sim()
 
     def _make_render_current(self) -> None:
         """Make this env's GL context current before rendering. robosuite's ``MjRenderContext.render`` does not,

@@ -1,4 +1,4 @@
-"""An env built (and rendered) in one thread and stepped in another renders the same frames.
+"""An env's frames stay its own when it changes threads, and when another env closes beside it.
 
 That is how a Ray actor runs an env under TorchRL's ``RayCollector``: the collector, its env and a first
 rendering are made in the actor's main thread, and the batches are collected in a concurrency group's thread.
@@ -53,3 +53,13 @@ def test_frames_rendered_in_another_thread_equal_those_of_the_building_thread() 
     _in_thread(lambda: _episode(env))
     np.testing.assert_array_equal(_episode(env), reference)
     np.testing.assert_array_equal(_episode(_env()), reference)
+
+
+def test_closing_an_env_leaves_the_frames_of_another_env_intact() -> None:
+    """robosuite frees a closed env's GL context with whatever context is current: the other env's, which
+    lost its buffers (black frames) before the closing env made its own current first."""
+    closing = _env()
+    other = _env()
+    reference = _episode(other)  # the other env's context is the current one now
+    closing.close()
+    np.testing.assert_array_equal(_episode(other), reference)
