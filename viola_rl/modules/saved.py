@@ -55,10 +55,10 @@ def _refusal(err: BaseException) -> str:
 
 
 def load_weights_only(path: str | os.PathLike, what: str, fix: str, map_location: Any = "cpu") -> Any:
-    """``torch.load(path, weights_only=True)`` (on the CPU unless ``map_location`` says otherwise). ``what`` names the kind of file (``"model file"``)
-    and ``fix`` says what to do; both go into the errors: ``FileNotFoundError`` (no such file),
-    ``IsADirectoryError`` (a folder), :class:`CheckpointError` (refused by the weights-only unpickler, so
-    nothing in the file ran; or truncated / corrupt)."""
+    """``torch.load(path, weights_only=True)``, on the CPU unless ``map_location`` says otherwise. ``what``
+    names the kind of file (``"model file"``) and ``fix`` says what to do; both go into the errors:
+    ``FileNotFoundError`` (no such file), ``IsADirectoryError`` (a folder), :class:`CheckpointError` (refused
+    by the weights-only unpickler, so nothing in the file ran; or truncated / corrupt)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{what} {path} does not exist; {fix}")

@@ -34,7 +34,13 @@ from viola_rl.atomic import atomic_path, atomic_torch_save, atomic_write_json
 from viola_rl.hardware import autocast_dtype
 from viola_rl.modules.saved import load_weights_only
 from viola_rl.proposals.base import NMS_IOU
-from viola_rl.proposals.rpn import COARSE_ANCHOR_SIZES, DEFAULT_WEIGHTS, FINE_ANCHOR_SIZES, SimRPN
+from viola_rl.proposals.rpn import (
+    COARSE_ANCHOR_SIZES,
+    DEFAULT_WEIGHTS,
+    FINE_ANCHOR_SIZES,
+    SimRPN,
+    read_rpn_state,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -136,6 +142,13 @@ def augment(images: torch.Tensor, boxes: list[torch.Tensor], gen: torch.Generato
     return torch.stack(out_imgs), out_boxes
 
 
+def read_checkpoint(ckpt_path: Path) -> dict:
+    """A pretraining checkpoint (:func:`train` writes it), refused clearly when it is not one."""
+    return load_weights_only(
+        ckpt_path, "RPN pretraining checkpoint", "delete it to start the pretraining afresh"
+    )
+
+
 def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> None:
     images, boxes, counts = data
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -143,9 +156,7 @@ def train(model: SimRPN, data, args: argparse.Namespace, ckpt_path: Path) -> Non
     gen = torch.Generator().manual_seed(args.seed)
     step = 0
     if ckpt_path.exists():
-        ck = load_weights_only(
-            ckpt_path, "RPN pretraining checkpoint", "delete it to start the pretraining afresh"
-        )
+        ck = read_checkpoint(ckpt_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
@@ -196,7 +207,7 @@ def build_model(args: argparse.Namespace) -> SimRPN:
 def init_from(model: SimRPN, path: Path) -> dict:
     """Copy every tensor of the state dict at ``path`` whose name and shape match ``model`` (warm start, e.g.
     the single-level weights into the two-level model); returns the init weights' card plus what was copied."""
-    state = load_weights_only(path, "RPN weights file", "pass a state dict saved by `viola-rl rpn pretrain`")
+    state = read_rpn_state(path)
     own = model.state_dict()
     if model.fine is not None and not any(k.startswith("fine.") for k in state):
         # single-level weights: their one head (rpn.head.*) is the two-level model's stride-8 head (rpn.head.1.*)
@@ -270,9 +281,7 @@ def export_checkpoint(ckpt_path: Path, args: argparse.Namespace) -> int:
     if not ckpt_path.exists():
         logger.error("no checkpoint at %s: run the pretraining first", ckpt_path)
         return 1
-    ck = load_weights_only(
-        ckpt_path, "RPN pretraining checkpoint", "delete it to start the pretraining afresh"
-    )
+    ck = read_checkpoint(ckpt_path)
     model = build_model(args)
     args.init_info = init_from(model, Path(args.init)) if args.init else None
     model.load_state_dict(ck["model"])

@@ -291,6 +291,14 @@ def _read_card(path: Path) -> dict:
     return json.loads(card.read_text()) if card.exists() else {}
 
 
+def read_rpn_state(path: str | Path, map_location: str = "cpu") -> dict:
+    """The state dict of an RPN weights file (``torch.load(weights_only=True)``; a file that is not one is
+    refused with :class:`~viola_rl.modules.saved.CheckpointError`)."""
+    return load_weights_only(
+        path, "RPN weights file", "pass a state dict saved by `viola-rl rpn pretrain`", map_location
+    )
+
+
 def load_pretrained_rpn(path: str | Path | None = None, map_location: str = "cpu") -> SimRPN:
     """The sim-pretrained RPN in eval mode, from ``path`` or the shipped weights.
 
@@ -303,9 +311,7 @@ def load_pretrained_rpn(path: str | Path | None = None, map_location: str = "cpu
             f"RPN weights not found at {path}. Train them with `viola-rl rpn pretrain` "
             f"or pass the path of a state dict saved by viola_rl.proposals.pretrain."
         )
-    state = load_weights_only(
-        path, "RPN weights file", "pass a state dict saved by `viola-rl rpn pretrain`", map_location
-    )
+    state = read_rpn_state(path, map_location)
     card = _read_card(path)
     model = SimRPN(**card.get("model_config", {}))
     model.load_state_dict(state)
