@@ -30,9 +30,9 @@ back: a tuned method is not re-tuned, a finished cell is not re-run, and a parti
 its results file once its model is rebuilt (kept only if the rebuilt model has the same sha256).
 
 Training runs that do not depend on each other (the learning rates of one method's grid, the seeds of one
-method) run as ``--train-jobs`` parallel processes of one torch thread
-each: on the 2-core AMD EPYC of 2026-12-17 two 1-thread VIOLA runs made 1.08 steps/s together (1.73 and
-1.98 s/step) against 0.81 for one 2-thread run (1.24 s/step). Evaluation uses the whole machine; nothing else
+method) run as ``--train-jobs`` parallel processes of one torch thread each: on a 2-core CPU two 1-thread
+runs side by side make more steps per second together than one 2-thread run (measure it on yours with
+``--train-jobs 1`` against 2). Evaluation uses the whole machine; nothing else
 should run beside it. Every output records the commit of the code that made it.
 
 ``--git-commit REPO`` commits the rebuilt results files into that repository after every item (only those
