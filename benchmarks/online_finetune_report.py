@@ -99,6 +99,49 @@ def _command(folder: str, run: dict) -> str:
     )
 
 
+def _scenes(args: dict) -> str:
+    """Which stored scenes a run evaluated on: its ``split`` (runs made before the example recorded one used
+    run 0, today's ``val``)."""
+    from viola_rl.evaluation.splits import runs_of
+
+    split = args.get("split", "val")
+    runs = runs_of(split)
+    return f"split `{split}`: run{'s' if len(runs) > 1 else ''} {' and '.join(map(str, runs))}"
+
+
+def _paired_lines(runs: dict) -> list[str]:
+    """Each evaluation against the BC policy on the same scenes, and the methods against each other at equal
+    env steps (McNemar's exact test), from the runs' results.json (absent in older runs and partial ones)."""
+    rows, between = [], []
+    for folder, r in runs.items():
+        for method, v in r["methods"].items():
+            for e in v.get("evals", []):
+                vs = e.get("vs_before")
+                if vs:
+                    rows.append(
+                        f"| {method} | {e['frames']} | {100 * e['success_rate']:.0f} % ({e['n_episodes']}) "
+                        f"| {vs['gain_points']:+.0f} | {vs['only_after']} | {vs['only_before']} | {vs['p']:.3g} "
+                        f"| `{folder}` |"
+                    )
+        eq = r.get("at_equal_steps") or {}
+        for pair in eq.get("pairs", []):
+            between.append(
+                f"| {pair['a']} vs {pair['b']} | {eq['frames']} | {len(eq.get('scenes', []))} | {pair['only_a']} "
+                f"| {pair['only_b']} | {pair['mcnemar_p']:.3g} | `{folder}` |"
+            )
+    if not rows and not between:
+        return []
+    out = ["", "Paired with the BC policy's episodes on the same scenes (McNemar's exact test on the scenes only "
+           "one of the two solved):", "",
+           "| method | env steps | success | gain (points) | only after | only before | p | run |",
+           "|---|---:|---:|---:|---:|---:|---:|---|", *rows]  # fmt: skip
+    if between:
+        out += ["", "At equal env steps, on the scenes every method played:", "",
+                "| A vs B | env steps | scenes | only A | only B | p | run |",
+                "|---|---:|---:|---:|---:|---:|---|", *between]  # fmt: skip
+    return out
+
+
 def _episodes(path: Path) -> list[dict]:
     from viola_rl.evaluation.results import ResultsFile
 
@@ -175,7 +218,7 @@ def main() -> None:
         "# Online fine-tuning on Sorting Canonical: the RL paths vs filtered BC at equal env steps",
         "",
         f"From the cpu-preset VIOLA checkpoint `{a['bc_checkpoint']}` (demos `{a['dataset']}`); "
-        f"{a['eval_episodes']} fixed Canonical scenes (run 0) before and after, horizon {a['horizon']}, "
+        f"{a['eval_episodes']} fixed Canonical scenes ({_scenes(a)}) before and after, horizon {a['horizon']}, "
         f"{'greedy' if _deterministic(a) else 'sampled'} actions, {a['workers']} env workers; "
         f"{a['frames']} env steps of fine-tuning per method.",
         "",
@@ -204,6 +247,7 @@ def main() -> None:
                 f"| {v['gain_points']:+.0f} | {'-' if fps is None else f'{fps:.2f}'} | `{folder}` |"
             )
             table[label] = {k: v[k] for k in v if k != "train_curve"} | {"run": folder}
+    lines += _paired_lines(runs)
     lines += ["", "Stage times (s), per run:", ""]
     for folder, r in runs.items():
         # a stage that ran in an earlier, killed call of the example has no time here (~0 s: only resumed)

@@ -68,3 +68,22 @@ def test_runs_recorded_with_the_old_greedy_flag_rebuild_as_deterministic(load_sc
         "greedy": True,
     }
     assert report._command("outputs/z", {"args": args, "methods": {}}).endswith("--deterministic")
+
+
+def test_the_report_names_the_scenes_of_the_run_and_its_paired_tests(load_script):
+    """A test-split run is described as runs 1 and 2, an older run without a split as run 0 (val); every
+    evaluation's McNemar pairing with the BC policy and the methods' pairings at equal steps are tabled."""
+    report = load_script(SCRIPT)
+    assert report._scenes({"split": "test"}) == "split `test`: runs 1 and 2"
+    assert report._scenes({}) == "split `val`: run 0"
+    ev = {"frames": 8000, "success_rate": 0.76, "n_episodes": 50,
+          "vs_before": {"gain_points": 8.0, "only_after": 10, "only_before": 6, "p": 0.454498}}  # fmt: skip
+    run = {
+        "methods": {"awr": {"evals": [ev]}, "filtered_bc": {}},
+        "at_equal_steps": {"frames": 8000, "scenes": [[1, 0], [2, 0]],
+                           "pairs": [{"a": "awr", "b": "filtered_bc", "only_a": 5, "only_b": 8, "mcnemar_p": 0.581}]},
+    }  # fmt: skip
+    lines = report._paired_lines({"outputs/x": run})
+    assert "| awr | 8000 | 76 % (50) | +8 | 10 | 6 | 0.454 | `outputs/x` |" in lines
+    assert "| awr vs filtered_bc | 8000 | 2 | 5 | 8 | 0.581 | `outputs/x` |" in lines
+    assert report._paired_lines({"outputs/y": {"methods": {"awr": {}}}}) == []  # an old run: no table
