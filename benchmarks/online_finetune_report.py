@@ -111,7 +111,10 @@ def _scenes(args: dict) -> str:
 
 def _paired_lines(runs: dict) -> list[str]:
     """Each evaluation against the BC policy on the same scenes, and the methods against each other at equal
-    env steps (McNemar's exact test), from the runs' results.json (absent in older runs and partial ones)."""
+    env steps (McNemar's exact test), from the runs' results.json (absent in older runs and partial ones). The
+    pairs with the BC policy at equal steps are the first table's last rows, so the second leaves them out."""
+    from viola_rl.evaluation.stats import format_p
+
     rows, between = [], []
     for folder, r in runs.items():
         for method, v in r["methods"].items():
@@ -120,14 +123,16 @@ def _paired_lines(runs: dict) -> list[str]:
                 if vs:
                     rows.append(
                         f"| {method} | {e['frames']} | {100 * e['success_rate']:.0f} % ({e['n_episodes']}) "
-                        f"| {vs['gain_points']:+.0f} | {vs['only_after']} | {vs['only_before']} | {vs['p']:.3g} "
+                        f"| {vs['gain_points']:+.0f} | {vs['only_after']} | {vs['only_before']} | {format_p(vs['p'])} "
                         f"| `{folder}` |"
                     )
         eq = r.get("at_equal_steps") or {}
         for pair in eq.get("pairs", []):
+            if eq.get("baseline") in (pair["a"], pair["b"]):
+                continue
             between.append(
                 f"| {pair['a']} vs {pair['b']} | {eq['frames']} | {len(eq.get('scenes', []))} | {pair['only_a']} "
-                f"| {pair['only_b']} | {pair['mcnemar_p']:.3g} | `{folder}` |"
+                f"| {pair['only_b']} | {format_p(pair['mcnemar_p'])} | `{folder}` |"
             )
     if not rows and not between:
         return []
@@ -136,7 +141,7 @@ def _paired_lines(runs: dict) -> list[str]:
            "| method | env steps | success | gain (points) | only after | only before | p | run |",
            "|---|---:|---:|---:|---:|---:|---:|---|", *rows]  # fmt: skip
     if between:
-        out += ["", "At equal env steps, on the scenes every method played:", "",
+        out += ["", "The methods against each other at equal env steps, on the scenes every method played:", "",
                 "| A vs B | env steps | scenes | only A | only B | p | run |",
                 "|---|---:|---:|---:|---:|---:|---|", *between]  # fmt: skip
     return out

@@ -72,7 +72,8 @@ def test_runs_recorded_with_the_old_greedy_flag_rebuild_as_deterministic(load_sc
 
 def test_the_report_names_the_scenes_of_the_run_and_its_paired_tests(load_script):
     """A test-split run is described as runs 1 and 2, an older run without a split as run 0 (val); every
-    evaluation's McNemar pairing with the BC policy and the methods' pairings at equal steps are tabled."""
+    evaluation's McNemar pairing with the BC policy is tabled once, and the methods' pairings with each other
+    at equal steps."""
     report = load_script(SCRIPT)
     assert report._scenes({"split": "test"}) == "split `test`: runs 1 and 2"
     assert report._scenes({}) == "split `val`: run 0"
@@ -80,10 +81,12 @@ def test_the_report_names_the_scenes_of_the_run_and_its_paired_tests(load_script
           "vs_before": {"gain_points": 8.0, "only_after": 10, "only_before": 6, "p": 0.454498}}  # fmt: skip
     run = {
         "methods": {"awr": {"evals": [ev]}, "filtered_bc": {}},
-        "at_equal_steps": {"frames": 8000, "scenes": [[1, 0], [2, 0]],
-                           "pairs": [{"a": "awr", "b": "filtered_bc", "only_a": 5, "only_b": 8, "mcnemar_p": 0.581}]},
+        "at_equal_steps": {"frames": 8000, "scenes": [[1, 0], [2, 0]], "baseline": "before",
+                           "pairs": [{"a": "before", "b": "awr", "only_a": 6, "only_b": 10, "mcnemar_p": 0.454498},
+                                     {"a": "awr", "b": "filtered_bc", "only_a": 5, "only_b": 8, "mcnemar_p": 0.581}]},
     }  # fmt: skip
     lines = report._paired_lines({"outputs/x": run})
     assert "| awr | 8000 | 76 % (50) | +8 | 10 | 6 | 0.454 | `outputs/x` |" in lines
     assert "| awr vs filtered_bc | 8000 | 2 | 5 | 8 | 0.581 | `outputs/x` |" in lines
+    assert not any(line.startswith("| before vs awr") for line in lines)  # already the first table's row
     assert report._paired_lines({"outputs/y": {"methods": {"awr": {}}}}) == []  # an old run: no table
