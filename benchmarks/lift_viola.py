@@ -68,6 +68,15 @@ class Stages:
             atomic_write_json(self.path, self.seconds, indent=2)
 
 
+def _load_note(start: list[float], end: list[float] | None, cores: int) -> str:
+    """How far the stage times can be trusted, from the 1-minute load average at the start and the end."""
+    loads = [start[0]] + ([end[0]] if end else [])
+    said = f"load average {start[0]} at the start, {end[0] if end else '?'} at the end, {cores} cores"
+    if max(loads) > cores + 0.5:
+        return f"Times are wall-clock ({said}): other jobs shared the CPU, so they are upper bounds."
+    return f"Times are wall-clock ({said}): the CPU was not oversubscribed at either end."
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--demos", type=int, default=30)
@@ -106,6 +115,8 @@ def main() -> None:
     p.add_argument("--out", default="outputs/lift_viola")
     p.add_argument("--results", default="results/lift_viola")
     args = p.parse_args()
+    # beside the end's (in machine_info): was the CPU shared while this ran?
+    load_start = [round(x, 2) for x in os.getloadavg()]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
@@ -178,7 +189,7 @@ def main() -> None:
         evaluate()
     else:
         stages.run("evaluate", False, evaluate)
-    write_results(args, agent, summary, stages.seconds, data)
+    write_results(args, agent, summary, stages.seconds, data, load_start)
 
 
 def _demo_counts(data: Path) -> tuple[list[int], int]:
@@ -206,7 +217,9 @@ def _command(args) -> str:  # noqa: ANN001
     return cmd
 
 
-def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None:  # noqa: ANN001
+def write_results(  # noqa: ANN001
+    args, agent, summary: dict, seconds: dict, data: Path, load_start: list[float]
+) -> None:
     from viola_rl.hardware import machine_info, machine_line
 
     s = summary["variants"]["seeds"]
@@ -244,6 +257,7 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "seconds": {k: round(v, 1) for k, v in seconds.items()},
         "commit": _commit(),
         "machine": machine_info(),
+        "load_average_start": load_start,
         "command": _command(args),
     }
     atomic_write_json(f"{args.results}.json", record, indent=2, sort_keys=True)
@@ -256,7 +270,7 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
     lines = [
         "# VIOLA on robosuite's own Lift (a foreign env and layout)",
         "",
-        f"`{record['command']}` (commit {record['commit']}; {machine_line(m)}; shared with other jobs).",
+        f"`{record['command']}` (commit {record['commit']}; {machine_line(m)}).",
         "",
         f"- Data: {record['demos']} scripted demos ({record['demo_steps']} steps; {valid} of them held out for"
         f' checkpoint selection) of `robosuite.make("Lift")` with OSC_POSE (7-D actions), {args.image_size} px'
@@ -276,9 +290,8 @@ def write_results(args, agent, summary: dict, seconds: dict, data: Path) -> None
         "",
         f"Successful seeds: {won}.",
         "",
-        "Times are wall-clock on a CPU shared with other jobs (load average"
-        f" {m.get('load_average', '?')} at the end), so they are upper bounds; collect and propose include the"
-        f" robosuite env builds.{collect_note}",
+        _load_note(load_start, m.get("load_average"), m.get("cpu_count") or os.cpu_count() or 1)
+        + f" Collect and propose include the robosuite env builds.{collect_note}",
     ]
     if args.notes:
         lines += ["", Path(args.notes).read_text().strip()]
