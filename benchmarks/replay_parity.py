@@ -42,6 +42,13 @@ def _commit() -> str:
     return out.stdout.strip() or "unknown"
 
 
+def _joint_of(model, qpos_index: int) -> str:  # noqa: ANN001
+    """Name of the joint whose qpos holds ``qpos_index`` (robosuite's MjModel wrapper)."""
+    adr = list(model.jnt_qposadr)
+    joint = max(j for j, a in enumerate(adr) if a <= qpos_index)
+    return str(model.joint_id2name(joint))
+
+
 def _mad(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two uint8 frames, in pixel levels."""
     return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
@@ -65,6 +72,7 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
     n = len(actions) if max_steps is None else min(len(actions), int(max_steps))
     obs = env.reset_to(states[0])
     nq = int(env.env.sim.model.nq)
+    worst = (0.0, 0, 0)  # (drift, step, qpos index) of the largest joint-position difference
     hist_env = hist_file = None
     rows: dict[str, list[float]] = {key: [] for key in ("frame", "eye", "proprio", "state", "iou")}
     act_env, act_file = np.empty_like(actions[:n]), np.empty_like(actions[:n])
@@ -79,7 +87,10 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
         rows["proprio"].append(max(float(np.abs(env_obs[key] - file_obs[key]).max()) for key in PROPRIO_KEYS))
         # positions only ([0] is time; velocities follow qpos): robosuite's gripper command is incremental and
         # not in the flat state, so the fingers' velocities differ for a few steps after a load
-        rows["state"].append(float(np.abs(env.get_state()[1 : 1 + nq] - states[t][1 : 1 + nq]).max()))
+        drift = np.abs(env.get_state()[1 : 1 + nq] - states[t][1 : 1 + nq])
+        rows["state"].append(float(drift.max()))
+        if drift.max() > worst[0]:
+            worst = (float(drift.max()), t, int(drift.argmax()))
         rows["iou"].append(_best_iou(file_obs["proposals"][0], made))
         start = np.array([t == 0])
         a, hist_env = agent.predict(env_obs, state=hist_env, episode_start=start, deterministic=True)
@@ -95,6 +106,8 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
         "eye_in_hand_mad_mean": float(np.mean(rows["eye"])),
         "proprio_max_abs": float(np.max(rows["proprio"])),
         "state_max_abs": float(np.max(rows["state"])),
+        "state_max_joint": _joint_of(env.env.sim.model, worst[2]),
+        "state_max_step": worst[1],
         "proposal_iou_mean": float(np.nanmean(rows["iou"])),
         "proposal_iou_min": float(np.nanmin(rows["iou"])),
         "mse_env_vs_demo": ((act_env - demo_a) ** 2).mean(0).tolist(),
@@ -176,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         "mean best IoU of the stored boxes with the ones the policy's RPN makes on the env's frame. Actions: "
         "the most probable mode, mean squared error per action dimension (x / y / z / gripper).",
         "",
-        "| demo | steps | frame MAD (max) | eye-in-hand MAD | proprio max diff | qpos drift max | proposal IoU "
+        "| demo | steps | frame MAD (max) | eye-in-hand MAD | proprio max diff | qpos drift max (joint, step) | proposal IoU "
         "mean (min) | MSE env inputs vs file inputs | MSE env inputs vs demo | MSE file inputs vs demo | "
         "gripper sign agrees | replay succeeds |",
         "|---|---:|---:|---:|---:|---:|---:|---|---|---|---:|---|",
@@ -184,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, d in demos.items():
         lines.append(
             f"| {name} | {d['steps']} | {d['frame_mad_mean']:.2f} ({d['frame_mad_max']:.2f}) | "
-            f"{d['eye_in_hand_mad_mean']:.2f} | {d['proprio_max_abs']:.1e} | {d['state_max_abs']:.1e} | "
+            f"{d['eye_in_hand_mad_mean']:.2f} | {d['proprio_max_abs']:.1e} | {d['state_max_abs']:.1e} "
+            f"({d['state_max_joint']}, step {d['state_max_step']}) | "
             f"{d['proposal_iou_mean']:.3f} ({d['proposal_iou_min']:.3f}) | {_fmt(d['mse_env_vs_file'])} | "
             f"{_fmt(d['mse_env_vs_demo'])} | {_fmt(d['mse_file_vs_demo'])} | "
             f"{100 * d['gripper_sign_agree_env_file']:.1f} % | {d['replay_success']} |"
