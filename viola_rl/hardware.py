@@ -182,6 +182,26 @@ def _load_average() -> list[float] | None:
         return None
 
 
+def oversubscription_warning(threads: int | None = None, cores: int | None = None) -> str | None:
+    """A warning when this process runs several torch threads on a CPU that other work already fills, else None.
+
+    The CPU kernels' threads meet at a barrier after each operation, so one thread the scheduler parks (behind
+    another job, and more so at a lower priority) stalls them all. Here a VIOLA ``cpu`` training step took
+    17 s with 2 threads at nice 10 beside a 2-worker job on 2 cores, and 1.9 s with 1 thread: give each job
+    of a shared machine one thread (``--threads 1``, ``torch.set_num_threads(1)`` or ``OMP_NUM_THREADS=1``).
+    Judged from the 1-minute load average, which counts runnable processes, this one's included."""
+    threads = torch.get_num_threads() if threads is None else int(threads)
+    cores = (os.cpu_count() or 1) if cores is None else int(cores)
+    load = _load_average()
+    if threads <= 1 or load is None or load[0] <= cores:
+        return None
+    return (
+        f"the CPU is already busy (1-minute load average {load[0]} on {cores} cores) and this process runs "
+        f"{threads} torch threads: each step waits for the slowest thread, which other jobs delay. Beside other "
+        "jobs use one thread per process (--threads 1, torch.set_num_threads(1) or OMP_NUM_THREADS=1)"
+    )
+
+
 def _dtype_name(dtype: torch.dtype | None) -> str | None:
     return None if dtype is None else str(dtype).removeprefix("torch.")
 

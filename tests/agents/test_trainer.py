@@ -139,3 +139,56 @@ def test_cuda_amp_training(tmp_path, precision):
     assert agent.trainer.scaler.is_enabled() == (precision == "fp16")
     state = torch.load(tmp_path / "gpu/checkpoints/last.pt", weights_only=True)
     assert "cuda" in state["rng"]
+
+
+def _tiny_trainer(steps: int = 2) -> Trainer:
+    from tensordict import TensorDict
+
+    net = torch.nn.Linear(3, 1)
+
+    class Loss(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = net
+
+        def forward(self, td):
+            return TensorDict({"loss_mse": ((self.net(td["x"]) - 1.0) ** 2).mean()}, [])
+
+    cfg = TrainConfig(total_steps=steps, lr=1e-2, checkpoint_every=steps, device="cpu")
+    return Trainer(
+        net,
+        Loss(),
+        lambda: TensorDict({"x": torch.randn(4, 3)}, [4]),
+        cfg,
+        steps_per_epoch=steps,
+        channels_last=False,
+    )
+
+
+def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
+    """Several torch threads beside other jobs make each step wait for a parked thread (17 s against 1.9 s a
+    step measured here): fit() says so, and says nothing with one thread or on an idle CPU."""
+    import viola_rl.hardware as hw
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        monkeypatch.setattr(hw, "_load_average", lambda: [6.4, 6.0, 5.0])
+        monkeypatch.setattr(hw.os, "cpu_count", lambda: 2)
+        with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
+            _tiny_trainer().fit(progress_bar=False)
+        assert any("--threads 1" in r.getMessage() and "6.4" in r.getMessage() for r in caplog.records)
+
+        caplog.clear()
+        torch.set_num_threads(1)
+        with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
+            _tiny_trainer().fit(progress_bar=False)
+        assert not caplog.records
+
+        torch.set_num_threads(2)
+        monkeypatch.setattr(hw, "_load_average", lambda: [1.2, 1.0, 1.0])
+        with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
+            _tiny_trainer().fit(progress_bar=False)
+        assert not caplog.records
+    finally:
+        torch.set_num_threads(threads)

@@ -48,6 +48,7 @@ from viola_rl.distributed import (
     init_process_group,
     rank_seed,
 )
+from viola_rl.hardware import oversubscription_warning
 from viola_rl.modules.saved import load_weights_only
 
 __all__ = ["Trainer"]
@@ -346,6 +347,8 @@ class Trainer:
         from tqdm.auto import tqdm
 
         end = self.total_steps if total_steps is None else int(total_steps)
+        if self.device.type == "cpu" and self.step < end and (busy := oversubscription_warning()) is not None:
+            log.warning(busy)
         show = progress_bar and self.is_main
         bar = tqdm(total=end, initial=self.step, disable=not show, desc="train", unit="step")
         metrics: dict[str, float] = {}
