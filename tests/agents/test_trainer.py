@@ -75,19 +75,22 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert last_full["config"] == last_res["config"]
 
 
+class _MSELoss(torch.nn.Module):
+    """A loss module of the trainer's kind for a linear net: ``loss_mse`` of ``net(x)`` against ``y``."""
+
+    def __init__(self, net: torch.nn.Module, scale: float = 1.0):
+        super().__init__()
+        self.net, self.scale = net, scale
+
+    def forward(self, td):
+        from tensordict import TensorDict
+
+        return TensorDict({"loss_mse": ((self.net(td["x"]) - td["y"]) ** 2).mean() * self.scale}, [])
+
+
 def test_trainer_schedule_and_clip():
     torch.manual_seed(0)
     net = torch.nn.Linear(3, 1)
-
-    class Loss(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.net = net
-
-        def forward(self, td):
-            from tensordict import TensorDict
-
-            return TensorDict({"loss_mse": ((self.net(td["x"]) - td["y"]) ** 2).mean() * 1e3}, [])
 
     def sample():
         from tensordict import TensorDict
@@ -96,12 +99,14 @@ def test_trainer_schedule_and_clip():
         return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [4])
 
     cfg = TrainConfig(total_steps=10, lr=1e-2, lr_min=1e-4, grad_clip=0.5, checkpoint_every=5)
-    trainer = Trainer(net, Loss(), sample, cfg, steps_per_epoch=5, channels_last=False)
+    trainer = Trainer(net, _MSELoss(net, scale=1e3), sample, cfg, steps_per_epoch=5, channels_last=False)
     lrs = []
     trainer.fit(progress_bar=False, callback=lambda t, m: lrs.append(m["train/lr"]) or None)
     assert lrs[0] == pytest.approx(1e-2) and lrs[-1] < lrs[0] and min(lrs) >= 1e-4
     assert trainer.curve["ckpt_step"] == [5.0, 10.0]
-    restarts = Trainer(net, Loss(), sample, cfg.replace(lr_schedule="cosine_restarts"), steps_per_epoch=5)
+    restarts = Trainer(
+        net, _MSELoss(net, scale=1e3), sample, cfg.replace(lr_schedule="cosine_restarts"), steps_per_epoch=5
+    )
     lrs.clear()
     restarts.fit(progress_bar=False, callback=lambda t, m: lrs.append(m["train/lr"]) or None)
     assert lrs[5] == pytest.approx(1e-2)  # restarted after one epoch
@@ -145,24 +150,13 @@ def _tiny_trainer(steps: int = 2) -> Trainer:
     from tensordict import TensorDict
 
     net = torch.nn.Linear(3, 1)
-
-    class Loss(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.net = net
-
-        def forward(self, td):
-            return TensorDict({"loss_mse": ((self.net(td["x"]) - 1.0) ** 2).mean()}, [])
-
     cfg = TrainConfig(total_steps=steps, lr=1e-2, checkpoint_every=steps, device="cpu")
-    return Trainer(
-        net,
-        Loss(),
-        lambda: TensorDict({"x": torch.randn(4, 3)}, [4]),
-        cfg,
-        steps_per_epoch=steps,
-        channels_last=False,
-    )
+
+    def sample():
+        x = torch.randn(4, 3)
+        return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [4])
+
+    return Trainer(net, _MSELoss(net), sample, cfg, steps_per_epoch=steps, channels_last=False)
 
 
 def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
