@@ -157,7 +157,12 @@ def test_train_main_cli(dataset, tmp_path, capsys):
     argv = ["--dataset", str(dataset), "--preset", "quick", "--total-steps", "2", "--log-dir", str(tmp_path)]
     argv += ["--exp-name", "cli", "--logger", "none", "--no-progress", "--set", "history=2", "lr=0.001"]
     argv += ["--set", "random_erasing=false"]  # benchmarks/task_table.py's ablation switches
-    assert train_main(argv) == 0
+    threads = torch.get_num_threads()
+    try:
+        assert train_main([*argv, "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1  # what the busy-CPU warning tells a user to pass
+    finally:
+        torch.set_num_threads(threads)
     loaded = ImitationAgent.load(tmp_path / "cli/model.pt")
     assert loaded.policy_config.history == 2 and not loaded.policy_config.random_erasing
     assert loaded.config.lr == 1e-3 and loaded.config.total_steps == 2

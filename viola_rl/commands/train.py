@@ -43,7 +43,12 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-steps", type=int, default=None, help="gradient steps (default: the preset's)")
     p.add_argument("--epochs", type=float, default=None,
                    help="passes over the training windows, instead of --total-steps")  # fmt: skip
-    add_common(p, "device")
+    add_common(
+        p, "device", "threads",
+        threads={"default": None,
+                 "help": "torch threads of this process (default: torch's, OMP_NUM_THREADS or the cores); 1 "
+                         "beside other jobs (docs/scaling.md)"},
+    )  # fmt: skip
     p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
                    help="where training metrics are logged (under --log-dir)")  # fmt: skip
     p.add_argument("--log-dir", default="runs", help="folder of the run folders")
@@ -82,6 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from viola_rl.distributed import env_context
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     hp: dict[str, Any] = {}
     for item in args.set:
         if "=" not in item:
