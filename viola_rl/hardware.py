@@ -186,14 +186,14 @@ def oversubscription_warning(threads: int | None = None, cores: int | None = Non
     """A warning when this process runs several torch threads on a CPU that other work already fills, else None.
 
     The CPU kernels' threads meet at a barrier after each operation, so one thread the scheduler parks (behind
-    another job, and more so at a lower priority) stalls them all. Here a VIOLA ``cpu`` training step took
-    17 s with 2 threads at nice 10 beside a 2-worker job on 2 cores, and 1.9 s with 1 thread: give each job
+    another job, and more so at a lower priority) stalls them all, and every step waits for it: give each job
     of a shared machine one thread (``--threads 1``, ``torch.set_num_threads(1)`` or ``OMP_NUM_THREADS=1``).
-    Judged from the 1-minute load average, which counts runnable processes, this one's included."""
+    Judged from the 1-minute load average (runnable processes): busy when it is at least the cores plus this
+    process's own threads, more than this process and the stage before it (e.g. collection workers) explain."""
     threads = torch.get_num_threads() if threads is None else int(threads)
     cores = (os.cpu_count() or 1) if cores is None else int(cores)
     load = _load_average()
-    if threads <= 1 or load is None or load[0] <= cores:
+    if threads <= 1 or load is None or load[0] < cores + threads:
         return None
     return (
         f"the CPU is already busy (1-minute load average {load[0]} on {cores} cores) and this process runs "

@@ -160,8 +160,8 @@ def _tiny_trainer(steps: int = 2) -> Trainer:
 
 
 def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
-    """Several torch threads beside other jobs make each step wait for a parked thread (17 s against 1.9 s a
-    step measured here): fit() says so, and says nothing with one thread or on an idle CPU."""
+    """Several torch threads beside other jobs make each step wait for a parked thread: fit() says so, and says
+    nothing with one thread, on an idle CPU, or under a load this process's own previous stage explains."""
     import viola_rl.hardware as hw
 
     threads = torch.get_num_threads()
@@ -180,9 +180,10 @@ def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
         assert not caplog.records
 
         torch.set_num_threads(2)
-        monkeypatch.setattr(hw, "_load_average", lambda: [1.2, 1.0, 1.0])
-        with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
-            _tiny_trainer().fit(progress_bar=False)
-        assert not caplog.records
+        for load in (1.2, 3.0):  # idle; 2 collection workers and the main process just before
+            monkeypatch.setattr(hw, "_load_average", lambda load=load: [load, 1.0, 1.0])
+            with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
+                _tiny_trainer().fit(progress_bar=False)
+            assert not caplog.records
     finally:
         torch.set_num_threads(threads)
