@@ -115,8 +115,9 @@ def main() -> None:
     p.add_argument("--out", default="outputs/lift_viola")
     p.add_argument("--results", default="results/lift_viola")
     args = p.parse_args()
-    # beside the end's (in machine_info): was the CPU shared while this ran?
-    load_start = [round(x, 2) for x in os.getloadavg()]
+    from viola_rl.hardware import load_average
+
+    load_start = load_average() or [float("nan")]  # beside the end's (machine_info): was the CPU shared?
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,12 +33,6 @@ import numpy as np
 
 IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
 PROPRIO_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
-
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parents[1]
-    out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
 
 
 def _joint_of(model, qpos_index: int) -> str:  # noqa: ANN001
@@ -74,7 +67,7 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
     nq = int(env.env.sim.model.nq)
     worst = (0.0, 0, 0)  # (drift, step, qpos index) of the largest joint-position difference
     hist_env = hist_file = None
-    rows: dict[str, list[float]] = {key: [] for key in ("frame", "eye", "proprio", "state", "iou")}
+    rows: dict[str, list[float]] = {key: [] for key in ("frame", "eye", "proprio", "iou")}
     act_env, act_file = np.empty_like(actions[:n]), np.empty_like(actions[:n])
     for t in range(n):
         file_obs = {key: np.asarray(stored[key][t])[None] for key in (*IMAGE_KEYS, *PROPRIO_KEYS)}
@@ -88,7 +81,6 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
         # positions only ([0] is time; velocities follow qpos): robosuite's gripper command is incremental and
         # not in the flat state, so the fingers' velocities differ for a few steps after a load
         drift = np.abs(env.get_state()[1 : 1 + nq] - states[t][1 : 1 + nq])
-        rows["state"].append(float(drift.max()))
         if drift.max() > worst[0]:
             worst = (float(drift.max()), t, int(drift.argmax()))
         rows["iou"].append(_best_iou(file_obs["proposals"][0], made))
@@ -105,7 +97,7 @@ def replay_demo(agent, env, demo, k: int, max_steps: int | None) -> dict:  # noq
         "frame_mad_max": float(np.max(rows["frame"])),
         "eye_in_hand_mad_mean": float(np.mean(rows["eye"])),
         "proprio_max_abs": float(np.max(rows["proprio"])),
-        "state_max_abs": float(np.max(rows["state"])),
+        "state_max_abs": worst[0],
         "state_max_joint": _joint_of(env.env.sim.model, worst[2]),
         "state_max_step": worst[1],
         "proposal_iou_mean": float(np.nanmean(rows["iou"])),
@@ -162,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             demos[name] = replay_demo(agent, env, f[f"data/{name}"], k, a.max_steps)
             logging.getLogger("replay_parity").warning("%s: %s", name, demos[name])
+    machine = machine_info()
     record = {
         "model": str(a.model),
         "dataset": str(a.dataset),
@@ -170,8 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         "split": a.split,
         "demos": demos,
         "seconds": round(time.perf_counter() - t0, 1),
-        "commit": _commit(),
-        "machine": machine_info(),
+        "commit": machine["git_commit"] or "unknown",
+        "machine": machine,
         "command": "python benchmarks/replay_parity.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     out = Path(a.out)

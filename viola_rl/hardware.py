@@ -175,7 +175,8 @@ def _git_commit() -> str | None:
     return commit if out.returncode == 0 and commit else None
 
 
-def _load_average() -> list[float] | None:
+def load_average() -> list[float] | None:
+    """The 1-, 5- and 15-minute load averages, rounded to 0.01 (None where the platform has none)."""
     try:
         return [round(x, 2) for x in os.getloadavg()]
     except (OSError, AttributeError):  # not on every platform
@@ -192,7 +193,7 @@ def oversubscription_warning(threads: int | None = None, cores: int | None = Non
     process's own threads, more than this process and the stage before it (e.g. collection workers) explain."""
     threads = torch.get_num_threads() if threads is None else int(threads)
     cores = (os.cpu_count() or 1) if cores is None else int(cores)
-    load = _load_average()
+    load = load_average()
     if threads <= 1 or load is None or load[0] < cores + threads:
         return None
     return (
@@ -240,7 +241,7 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "auto") ->
         "cpu_autocast_dtype": _dtype_name(autocast_dtype("cpu", precision)),
         "bf16_autocast": chosen is torch.bfloat16,
         "torch_num_threads": torch.get_num_threads(),
-        "load_average": _load_average(),
+        "load_average": load_average(),
         "git_commit": _git_commit(),
     }
 

@@ -167,7 +167,7 @@ def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        monkeypatch.setattr(hw, "_load_average", lambda: [6.4, 6.0, 5.0])
+        monkeypatch.setattr(hw, "load_average", lambda: [6.4, 6.0, 5.0])
         monkeypatch.setattr(hw.os, "cpu_count", lambda: 2)
         with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
             _tiny_trainer().fit(progress_bar=False)
@@ -181,7 +181,7 @@ def test_training_on_a_busy_cpu_with_several_threads_warns(monkeypatch, caplog):
 
         torch.set_num_threads(2)
         for load in (1.2, 3.0):  # idle; 2 collection workers and the main process just before
-            monkeypatch.setattr(hw, "_load_average", lambda load=load: [load, 1.0, 1.0])
+            monkeypatch.setattr(hw, "load_average", lambda load=load: [load, 1.0, 1.0])
             with caplog.at_level("WARNING", logger="viola_rl.agents.trainer"):
                 _tiny_trainer().fit(progress_bar=False)
             assert not caplog.records
