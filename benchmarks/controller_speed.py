@@ -20,7 +20,6 @@ import logging
 import os
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -52,16 +51,6 @@ class _Timed:
         t0 = time.perf_counter()
         self.inner(action, policy_step)
         self.seconds += time.perf_counter() - t0
-
-
-def _git(*args: str) -> str | None:
-    try:
-        res = subprocess.run(
-            ["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10, check=False
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return res.stdout.strip() if res.returncode == 0 else None
 
 
 def _version(dist: str) -> str | None:
@@ -197,7 +186,6 @@ def main(argv: list[str] | None = None) -> int:
     machine = {
         **machine_info(),
         "numba": _version("numba"),  # robosuite's OSC math is numba-compiled where numba is installed
-        "git_dirty": bool(_git("status", "--porcelain")),
     }
     report = {
         "task": args.task,

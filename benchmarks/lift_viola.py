@@ -28,7 +28,6 @@ import json
 import logging
 import os
 import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -38,15 +37,6 @@ from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 
 log = logging.getLogger("lift_viola")
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 class Stages:
@@ -221,7 +211,7 @@ def _command(args) -> str:  # noqa: ANN001
 def write_results(  # noqa: ANN001
     args, agent, summary: dict, seconds: dict, data: Path, load_start: list[float]
 ) -> None:
-    from viola_rl.hardware import machine_info, machine_line
+    from viola_rl.hardware import git_label, machine_info, machine_line
 
     s = summary["variants"]["seeds"]
     n = sum(s["episodes_per_run"].values())
@@ -256,7 +246,7 @@ def write_results(  # noqa: ANN001
         "successful_seeds": won,
         "mean_length": s["mean_length"],
         "seconds": {k: round(v, 1) for k, v in seconds.items()},
-        "commit": _commit(),
+        "commit": git_label(),
         "machine": machine_info(),
         "load_average_start": load_start,
         "command": _command(args),

@@ -58,6 +58,7 @@ from viola_rl.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 from viola_rl.distributed_ray import add_ray_argument, check_ray  # noqa: E402
 from viola_rl.evaluation.protocol import Candidate, TuningGrid, choose, pooled_pairs, seed_cells  # noqa: E402
 from viola_rl.evaluation.splits import runs_of  # noqa: E402
+from viola_rl.hardware import git_label  # noqa: E402
 
 log = logging.getLogger("task_table")
 REPO = Path(__file__).resolve().parents[1]
@@ -151,17 +152,6 @@ def switch_overrides(method: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------- the runner
-def _git_commit_of(path: Path) -> str:
-    try:
-        sha = subprocess.run(["git", "-C", str(path), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-        return sha + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -179,7 +169,7 @@ class Table:
         self.grid = TuningGrid(lrs=tuple(args.lrs), steps=args.steps, snapshot_every=args.snapshot_every)
         self.seeds = {"viola": args.seeds, "bc_rnn": args.seeds, "bc": args.baseline_seeds,
                       "patch": args.baseline_seeds}  # fmt: skip
-        self.commit = _git_commit_of(REPO)
+        self.commit = git_label()
         self.dataset = Path(args.dataset)
         self.committed = self._committed_episodes()
         self._restore_tuning()

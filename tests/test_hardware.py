@@ -137,7 +137,7 @@ def test_machine_info_records_the_machine(monkeypatch, has_bf16):
     info = hardware.machine_info()
     keys = (
         "cpu cpu_flags cpu_flags_all cpu_flags_sha256 cpu_has_bf16 cpu_count platform python torch torchrl "
-        "tensordict robosuite mujoco autocast_dtype bf16_autocast torch_num_threads load_average git_commit"
+        "tensordict robosuite mujoco autocast_dtype bf16_autocast torch_num_threads load_average git_commit git_dirty"
     ).split()
     assert set(keys) <= set(info)
     assert isinstance(info["cpu"], str) and info["cpu"].strip()
@@ -150,6 +150,40 @@ def test_machine_info_records_the_machine(monkeypatch, has_bf16):
     json.dumps(info)  # plain values, for results files
     forced = hardware.machine_info(precision="fp32")
     assert forced["autocast_dtype"] is None and forced["bf16_autocast"] is False
+
+
+def test_git_label_names_the_commit_and_marks_modified_tracked_files(monkeypatch):
+    sha = "0123456789abcdef0123456789abcdef01234567"
+    answers = {"rev-parse": sha, "status": ""}
+    monkeypatch.setattr(hardware, "_git", lambda *args: answers[args[0]])
+    assert hardware.git_label() == sha and hardware.git_dirty() is False
+    answers["status"] = " M viola_rl/hardware.py"
+    assert hardware.git_label() == sha + "+dirty" and hardware.git_dirty() is True
+    monkeypatch.setattr(hardware, "_git", lambda *args: None)  # not a checkout, or no git
+    assert (
+        hardware.git_label() == "unknown" and hardware.git_commit() is None and hardware.git_dirty() is None
+    )
+
+
+def test_git_dirty_ignores_untracked_files(tmp_path, monkeypatch):
+    """Run outputs written into a checkout are untracked; they must not make a results file read ``+dirty``."""
+    import subprocess
+
+    if subprocess.run(["git", "--version"], capture_output=True, check=False).returncode != 0:
+        pytest.skip("no git here")
+    repo = tmp_path / "repo"
+    (repo / "pkg").mkdir(parents=True)
+    (repo / "pkg" / "hardware.py").write_text("x = 1\n")
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "."], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "init"], check=True)
+    monkeypatch.setattr(hardware, "__file__", str(repo / "pkg" / "hardware.py"))
+    assert len(hardware.git_commit()) == 40 and hardware.git_dirty() is False
+    (repo / "outputs.json").write_text("{}")
+    assert hardware.git_dirty() is False
+    (repo / "pkg" / "hardware.py").write_text("x = 2\n")
+    assert hardware.git_dirty() is True and hardware.git_label().endswith("+dirty")
 
 
 def test_machine_line_names_the_cpu_its_flags_and_the_precision():

@@ -33,6 +33,11 @@ __all__ = [
     "step_autocast_dtype",
     "machine_info",
     "machine_line",
+    "load_average",
+    "oversubscription_warning",
+    "git_commit",
+    "git_dirty",
+    "git_label",
     "PRECISIONS",
     "RELEVANT_CPU_FLAGS",
 ]
@@ -162,17 +167,38 @@ def _version(dist: str) -> str | None:
         return None
 
 
-def _git_commit() -> str | None:
-    """``git rev-parse HEAD`` of the checkout this package lives in (None when it is not one, or no git)."""
+def _git(*args: str) -> str | None:
+    """``git <args>`` in the checkout this package lives in: its stripped stdout, or None (not a checkout, no git)."""
     root = Path(__file__).resolve().parent.parent
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=False
+            ["git", *args], cwd=root, capture_output=True, text=True, timeout=10, check=False
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def git_commit() -> str | None:
+    """``git rev-parse HEAD`` of the checkout this package lives in (None when it is not one, or no git)."""
+    return _git("rev-parse", "HEAD") or None
+
+
+def git_dirty() -> bool | None:
+    """Whether tracked files of that checkout differ from its HEAD (None when it is not a checkout).
+
+    Untracked files do not count: the generated outputs a run writes into its checkout are not code."""
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return None if status is None else bool(status)
+
+
+def git_label() -> str:
+    """The commit a results file names: the full hash, with ``+dirty`` when tracked files were modified,
+    or ``unknown`` outside a checkout."""
+    commit = git_commit()
+    if commit is None:
+        return "unknown"
+    return commit + ("+dirty" if git_dirty() else "")
 
 
 def load_average() -> list[float] | None:
@@ -242,7 +268,8 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "auto") ->
         "bf16_autocast": chosen is torch.bfloat16,
         "torch_num_threads": torch.get_num_threads(),
         "load_average": load_average(),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
+        "git_dirty": git_dirty(),
     }
 
 
