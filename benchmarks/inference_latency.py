@@ -8,6 +8,11 @@ as a policy without a cache would. Both run in the same process on the same fram
     python benchmarks/inference_latency.py                  # paper (128 px, K 20, T 10) and cpu presets
     python benchmarks/inference_latency.py --steps 100 --threads 2
     python benchmarks/inference_latency.py --presets paper --device cuda --out $OUT   # on a GPU
+    python benchmarks/inference_latency.py --presets cpu --threads 1 --precision fp32 --native-conv-baseline
+
+``--precision fp32`` runs the path of a CPU without bf16 kernels on any CPU. ``--native-conv-baseline`` also
+times the cached step with the acting copies' convolutions on torch's own dispatch
+(:class:`viola_rl.fusion.OneDNNConv2d` switched off), interleaved with the default, in the same process.
 
 Writes ``results/inference_latency.json`` and ``results/inference_latency.md``. Weights are random (latency
 does not depend on them). The machine's load average is recorded: other processes inflate the numbers.
@@ -16,6 +21,7 @@ does not depend on them). The machine's load average is recorded: other processe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -29,7 +35,8 @@ from tensordict import TensorDict
 from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
 from viola_rl.atomic import atomic_write_json, atomic_write_text
-from viola_rl.hardware import machine_info, machine_line
+from viola_rl.fusion import OneDNNConv2d
+from viola_rl.hardware import PRECISIONS, machine_info, machine_line
 
 TARGET_MS = 25.0
 OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
@@ -78,8 +85,16 @@ def proposal_module(k: int, image_size: int):
     return ProposalModule(pretrained_proposals(image_size, k)), source
 
 
-def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_from: str = "sim") -> dict:
-    cfg = get_preset(preset, device=device)
+def measure(
+    preset: str,
+    steps: int,
+    warmup: int,
+    device: str = "cpu",
+    frames_from: str = "sim",
+    precision: str = "auto",
+    native_conv_baseline: bool = False,
+) -> dict:
+    cfg = dataclasses.replace(get_preset(preset, device=device), precision=precision)
     torch.manual_seed(0)
     agent = VIOLA("sorting", None, cfg, logger=None, action_dim=4)
     net = agent.policy_config
@@ -88,7 +103,7 @@ def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_fr
     make_frames = sim_frames if frames_from == "sim" else random_frames
     frames = make_frames(net.image_size, min(steps + warmup, 60))
     t = net.history
-    cached, full, prep = [], [], []
+    cached, full, prep, native = [], [], [], []
     window: list[TensorDict] = []
     with torch.no_grad():
         for i in range(steps + warmup):
@@ -97,6 +112,14 @@ def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_fr
             t0 = time.perf_counter()
             agent.predict(obs, episode_start=i == 0)  # returns numpy actions: synchronised on CUDA
             dt_cached = time.perf_counter() - t0
+            if native_conv_baseline:  # the same step with torch's own convolution dispatch
+                OneDNNConv2d.enabled = False
+                try:
+                    t0 = time.perf_counter()
+                    agent.predict(obs, episode_start=False)
+                    dt_native = time.perf_counter() - t0
+                finally:
+                    OneDNNConv2d.enabled = True
             # re-encode path: proposals on the new frame, then the full actor over the last T frames
             t0 = time.perf_counter()
             td = agent.prepare_observation(obs)  # runs the proposal module
@@ -111,8 +134,11 @@ def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_fr
                 cached.append(dt_cached * 1e3)
                 full.append(dt_full * 1e3)
                 prep.append(dt_prep * 1e3)
+                if native_conv_baseline:
+                    native.append(dt_native * 1e3)
     stats = {}
-    for name, xs in (("cached", cached), ("reencode", full), ("observation_and_proposals", prep)):
+    series = [("cached", cached), ("reencode", full), ("observation_and_proposals", prep)]
+    for name, xs in series + ([("cached_native_conv", native)] if native_conv_baseline else []):
         stats[name] = {
             "median_ms": statistics.median(xs),
             "p90_ms": float(np.percentile(xs, 90)),
@@ -121,6 +147,7 @@ def measure(preset: str, steps: int, warmup: int, device: str = "cpu", frames_fr
     return {
         "preset": preset,
         "device": str(agent.device),
+        "precision": precision,
         "frames": frames_from,
         "image_size": net.image_size,
         "num_proposals": net.num_proposals,
@@ -153,6 +180,22 @@ def write_markdown(result: dict, path: Path) -> None:
             f"{r['reencode']['median_ms']:.1f} ({r['reencode']['p90_ms']:.1f}) | {r['speedup_median']:.1f}x | "
             f"{'yes' if r['meets_target'] else 'no'} |"
         )
+    native = [r for r in result["runs"] if "cached_native_conv" in r]
+    if native:
+        lines += [
+            "",
+            "Cached step, the acting copies' convolutions on oneDNN (the default) against torch's own dispatch "
+            "(`OneDNNConv2d.enabled = False`), interleaved step by step:",
+            "",
+            "| preset | precision | oneDNN median (p90) ms | torch's dispatch median (p90) ms | ratio |",
+            "|---|---|---|---|---|",
+        ]
+        for r in native:
+            a, b = r["cached"], r["cached_native_conv"]
+            lines.append(
+                f"| {r['preset']} | {r['precision']} | {a['median_ms']:.1f} ({a['p90_ms']:.1f}) | "
+                f"{b['median_ms']:.1f} ({b['p90_ms']:.1f}) | {b['median_ms'] / a['median_ms']:.2f}x |"
+            )
     lines += [""] + [f"Proposals ({r['preset']}): {r['proposals']}." for r in result["runs"]]
     m = result.get("machine")
     if m:
@@ -177,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu", help="torch device of the policy and the proposals (cpu, cuda)")
     p.add_argument("--frames", default="sim", choices=["sim", "random"],
                    help="Sorting frames from the simulator, or random ones of the same shapes (no renderer)")  # fmt: skip
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="the presets' precision (fp32: the path of a CPU without bf16 kernels, on any CPU)")  # fmt: skip
+    p.add_argument("--native-conv-baseline", action="store_true",
+                   help="also time the cached step with the convolutions on torch's own dispatch")  # fmt: skip
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     result = {
@@ -186,9 +233,20 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "target_ms": TARGET_MS,
-        "runs": [measure(name, args.steps, args.warmup, args.device, args.frames) for name in args.presets],
+        "runs": [
+            measure(
+                name,
+                args.steps,
+                args.warmup,
+                args.device,
+                args.frames,
+                args.precision,
+                args.native_conv_baseline,
+            )
+            for name in args.presets
+        ],
     }
-    result["machine"] = machine_info(args.device)
+    result["machine"] = machine_info(args.device, args.precision)
     out = Path(args.out)
     atomic_write_json(out / "inference_latency.json", result)
     write_markdown(result, out / "inference_latency.md")

@@ -7,6 +7,12 @@ per layer. :class:`InferenceCopy` keeps such a copy next to the trained module a
 module's parameters or buffers change (an optimiser step, ``load_state_dict``, ``.to()``), detected through the
 tensors' version counters and storage addresses, so training code never sees it and never has to invalidate it.
 The trained module, its state dict and checkpoints are untouched.
+
+The copy's convolutions also always take oneDNN's kernel on the CPU in fp32 (:class:`OneDNNConv2d`). PyTorch
+sends a batch-1 fp32 convolution with a 3x3 kernel and fewer than 20,480 input elements to its native
+im2col + GEMM kernel; acting on one frame, ResNet-18's ``layer1`` and ``layer2`` at 64 px are all such
+convolutions. On the CPUs measured, oneDNN's kernel ran them 1.5-2x faster (``benchmarks/inference_latency.py``
+reports what that changes in a closed-loop step). Batched inputs and bf16 take oneDNN anyway.
 """
 
 from __future__ import annotations
@@ -19,7 +25,36 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torchvision.models.resnet import BasicBlock, Bottleneck
 
-__all__ = ["InferenceCopy", "fold_batchnorm"]
+__all__ = ["InferenceCopy", "OneDNNConv2d", "fold_batchnorm"]
+
+
+class OneDNNConv2d(nn.Conv2d):
+    """``nn.Conv2d`` whose fp32 CPU forward always runs oneDNN's convolution (``torch.mkldnn_convolution``),
+    where PyTorch's own dispatch would pick its slower native kernel for small batch-1 inputs.
+
+    Same parameters and state dict as ``nn.Conv2d``, the same function up to float rounding. Other devices and
+    dtypes, string paddings (``"same"``), non-zero padding modes and builds without oneDNN take
+    ``nn.Conv2d``'s own path, as every input does while the class attribute ``enabled`` is False (a switch for
+    comparing the two kernels, as ``benchmarks/inference_latency.py --native-conv-baseline`` does)."""
+
+    enabled: bool = True
+
+    def _conv_forward(
+        self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+    ) -> torch.Tensor:
+        if (
+            self.enabled
+            and input.device.type == "cpu"
+            and input.dtype == torch.float32
+            and weight.dtype == torch.float32
+            and self.padding_mode == "zeros"
+            and not isinstance(self.padding, str)
+            and torch.backends.mkldnn.is_available()
+        ):
+            return torch.mkldnn_convolution(
+                input, weight, bias, self.padding, self.stride, self.dilation, self.groups
+            )
+        return super()._conv_forward(input, weight, bias)
 
 
 def _fold_sequential(seq: nn.Sequential) -> None:
@@ -41,9 +76,10 @@ def _fold_block(block: nn.Module) -> None:
         setattr(block, bn_name, nn.Identity())
 
 
-def fold_batchnorm(module: nn.Module, channels_last: bool = True) -> nn.Module:
+def fold_batchnorm(module: nn.Module, channels_last: bool = True, onednn: bool = True) -> nn.Module:
     """An eval-mode deep copy of ``module`` with every BatchNorm2d that directly follows a Conv2d (in an
-    ``nn.Sequential``, or inside a torchvision ResNet block) folded into it; optionally channels-last.
+    ``nn.Sequential``, or inside a torchvision ResNet block) folded into it; optionally channels-last, and
+    (``onednn``) with every plain ``nn.Conv2d`` made an :class:`OneDNNConv2d`.
 
     The copy computes the same function as ``module.eval()`` up to float rounding. BatchNorms that follow
     anything else are kept (and keep their running statistics)."""
@@ -53,6 +89,10 @@ def fold_batchnorm(module: nn.Module, channels_last: bool = True) -> nn.Module:
             _fold_block(m)
         elif isinstance(m, nn.Sequential):
             _fold_sequential(m)
+    if onednn:
+        for m in out.modules():
+            if type(m) is nn.Conv2d:  # subclasses may override forward: left alone
+                m.__class__ = OneDNNConv2d  # the same attributes; only the forward changes
     for p in out.parameters():
         p.requires_grad_(False)
     if channels_last:

@@ -75,3 +75,40 @@ def test_rpn_proposes_the_same_boxes_through_its_acting_copy():
         assert a.shape == b.shape
         assert torch.allclose(a, b, atol=1e-3)
         assert torch.allclose(sa, sb, atol=1e-5)
+
+
+def _conv_kernels(module: nn.Module, x: torch.Tensor) -> set[str]:
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.no_grad(), profile(activities=[ProfilerActivity.CPU]) as prof:
+        module(x)
+    return {e.key for e in prof.key_averages()} & {"aten::mkldnn_convolution", "aten::_slow_conv2d_forward"}
+
+
+def test_acting_copy_runs_batch_one_convolutions_on_onednn_with_the_same_features():
+    """Acting on one frame, ResNet-18's layer1 / layer2 convolutions are small batch-1 fp32 inputs, which
+    PyTorch's dispatch sends to its slower native kernel; the acting copy's convolutions take oneDNN's."""
+    if not torch.backends.mkldnn.is_available():
+        import pytest
+
+        pytest.skip("this torch build has no oneDNN")
+    torch.manual_seed(0)
+    trunk = _with_running_stats(ResNet18Trunk("layer2"))
+    x = torch.rand(1, 3, 64, 64).contiguous(memory_format=torch.channels_last)
+    plain = fold_batchnorm(trunk, onednn=False)
+    fast = fold_batchnorm(trunk)
+    assert all(type(m) is not nn.Conv2d for m in fast.modules())
+    assert "aten::_slow_conv2d_forward" in _conv_kernels(plain, x)  # the dispatch this works around
+    assert _conv_kernels(fast, x) == {"aten::mkldnn_convolution"}
+    with torch.no_grad():
+        assert torch.allclose(fast(x), trunk(x), atol=1e-4, rtol=1e-4)
+        assert torch.allclose(fast(x), plain(x), atol=1e-4, rtol=1e-4)
+    assert fast.state_dict().keys() == plain.state_dict().keys()
+
+
+def test_onednn_conv_keeps_torch_path_where_it_does_not_apply():
+    conv = nn.Conv2d(4, 4, 3, padding="same", padding_mode="zeros")
+    fast = fold_batchnorm(nn.Sequential(conv))[0]
+    x = torch.rand(1, 4, 8, 8, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.allclose(fast.double()(x), conv.double()(x))  # float64 and a "same" padding: torch's own
