@@ -3,10 +3,12 @@ perturbed actions at the same state (what IBRL's choice between proposals needs)
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tests.online.tiny import ONLINE, tiny_bc
 from viola_rl.agents.online import OnlineFinetuner
+from viola_rl.hardware import machine_info
 from viola_rl.modules.encoder import EMBEDDING_KEY
 
 
@@ -32,3 +34,33 @@ def test_conservative_critic_ranks_demo_actions_above_perturbed_ones(demos):
     plain = _demo_action_ranked_first(demos, cql_alpha=0.0)
     assert conservative > 0.85, conservative
     assert conservative > plain + 0.1, (conservative, plain)
+
+
+def test_pretrain_probe_ranks_fresh_critics_on_train_and_heldout_demo_states(
+    load_script, viola_demos, tmp_path
+):
+    """``benchmarks/critic_ranking.py --pretrain``: one warm-started critic per CQL weight, each ranked on the
+    demos it trained on and on a demo it never saw; the conservative one puts the demo action above more BC
+    draws on its training states than the plain one."""
+    import argparse
+
+    from tests.online.tiny import tiny_viola_bc
+
+    script = load_script("benchmarks/critic_ranking.py")
+    model = tmp_path / "bc.pt"
+    tiny_viola_bc().save(model)
+    args = argparse.Namespace(pretrain=str(model), dataset=str(viola_demos), heldout_demos=1, critic_steps=300,
+                              cql_alpha=[0.0, 2.0], il_samples=4, states=64, draws=8, seed=0)  # fmt: skip
+    reports = script.pretrain_reports(args, batch_size=16, hidden=(32, 32), lr=1e-3)
+    assert [r["folder"].split(":")[1].strip() for r in reports] == ["train demos", "held-out demos"] * 2
+    assert [r["config"]["cql_alpha"] for r in reports] == [0.0, 0.0, 2.0, 2.0]
+    assert [r["states"] for r in reports] == [12, 9, 12, 9]  # every state of each split (fewer than 64)
+    assert all(r["warm_start"]["critic_steps"] == 300 for r in reports)
+    plain, conservative = reports[0], reports[2]
+    assert conservative["draws_above_demo_action_frac"] < plain["draws_above_demo_action_frac"] - 0.1
+    md = script.markdown(
+        reports, machine_info(), "python benchmarks/critic_ranking.py --pretrain", pretrain=True
+    )
+    assert md.count("held-out demos") == 2 and "Spearman" in md  # one row per CQL weight
+    with pytest.raises(SystemExit, match="--heldout-demos must be in"):
+        script.pretrain_reports(argparse.Namespace(**{**vars(args), "heldout_demos": 2}))
