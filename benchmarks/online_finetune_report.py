@@ -147,6 +147,68 @@ def _paired_lines(runs: dict) -> list[str]:
     return out
 
 
+def _after_files(folder: Path) -> dict[str, list[tuple[int, Path]]]:
+    """Each method's after-fine-tuning evaluation files in ``folder`` (``after_<method>_<N>frames_*.jsonl``),
+    in order of env steps."""
+    import re
+
+    found: dict[str, list[tuple[int, Path]]] = {}
+    for path in folder.glob("after_*frames_*.jsonl"):
+        m = re.fullmatch(r"after_(.+)_(\d+)frames_.+\.jsonl", path.name)
+        if m:
+            found.setdefault(m.group(1), []).append((int(m.group(2)), path))
+    return {k: sorted(v) for k, v in sorted(found.items())}
+
+
+def _outcomes(path: Path) -> dict[tuple, bool]:
+    return {(e["variant"], e["run"], e["episode"]): bool(e["success"]) for e in _episodes(path)}
+
+
+def scene_consistency(folder: Path) -> dict[str, dict]:
+    """Per method, over its after-fine-tuning evaluations of ``folder`` (the scenes every one of them played):
+    how many scenes succeeded in all, some and none of them, and how those split by the BC policy's outcome on
+    the same scene (``before_*.jsonl``). What a flat curve is made of: the same scenes failing at every
+    point, or chance moving between scenes."""
+    befores = sorted(folder.glob("before_*.jsonl"))
+    before = _outcomes(befores[0]) if befores else {}
+    out = {}
+    for method, files in _after_files(folder).items():
+        per_point = [_outcomes(p) for _, p in files]
+        scenes = sorted(set.intersection(*(set(o) for o in per_point)))
+        if not scenes:
+            continue
+        wins = {s: sum(o[s] for o in per_point) for s in scenes}
+        groups = {
+            "all": [s for s in scenes if wins[s] == len(files)],
+            "none": [s for s in scenes if wins[s] == 0],
+        }
+        groups["some"] = [s for s in scenes if 0 < wins[s] < len(files)]
+        out[method] = {
+            "frames": [f for f, _ in files], "scenes": len(scenes),
+            **{k: len(v) for k, v in groups.items()},
+            **{f"{k}_bc_solved": sum(before.get(s, False) for s in v) for k, v in groups.items()},
+            "never_solved": [f"run {s[1]} ep {s[2]}" for s in groups["none"]],
+        }  # fmt: skip
+    return out
+
+
+def _scene_lines(runs: dict) -> list[str]:
+    rows = []
+    for folder in runs:
+        for method, c in scene_consistency(Path(folder)).items():
+            rows.append(
+                f"| {method} | {', '.join(map(str, c['frames']))} | {c['scenes']} | {c['all']} ({c['all_bc_solved']}) "
+                f"| {c['some']} ({c['some_bc_solved']}) | {c['none']} ({c['none_bc_solved']}) "
+                f"| {'; '.join(c['never_solved']) or '-'} | `{folder}` |"
+            )
+    if not rows:
+        return []
+    return ["", "Per scene, over each method's evaluations after fine-tuning (in brackets: of those, the scenes the "
+            "BC policy solved before):", "",
+            "| method | at env steps | scenes | solved at every point | at some | at none | never solved | run |",
+            "|---|---|---:|---:|---:|---:|---|---|", *rows]  # fmt: skip
+
+
 def _episodes(path: Path) -> list[dict]:
     from viola_rl.evaluation.results import ResultsFile
 
@@ -253,6 +315,7 @@ def main() -> None:
             )
             table[label] = {k: v[k] for k in v if k != "train_curve"} | {"run": folder}
     lines += _paired_lines(runs)
+    lines += _scene_lines(runs)
     lines += ["", "Stage times (s), per run:", ""]
     for folder, r in runs.items():
         # a stage that ran in an earlier, killed call of the example has no time here (~0 s: only resumed)
@@ -271,7 +334,16 @@ def main() -> None:
     atomic_write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
     atomic_write_text(
         out.with_suffix(".json"),
-        json.dumps({"table": table, "runs": runs, "commands": cmds, "machine": machine}, indent=1),
+        json.dumps(
+            {
+                "table": table,
+                "runs": runs,
+                "commands": cmds,
+                "machine": machine,
+                "scenes": {f: scene_consistency(Path(f)) for f in runs},
+            },
+            indent=1,
+        ),  # fmt: skip
     )
     png = Path(args.runs[0]) / "success_vs_steps.png"
     if png.exists():

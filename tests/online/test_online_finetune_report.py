@@ -90,3 +90,35 @@ def test_the_report_names_the_scenes_of_the_run_and_its_paired_tests(load_script
     assert "| awr vs filtered_bc | 8000 | 2 | 5 | 8 | 0.581 | `outputs/x` |" in lines
     assert not any(line.startswith("| before vs awr") for line in lines)  # already the first table's row
     assert report._paired_lines({"outputs/y": {"methods": {"awr": {}}}}) == []  # an old run: no table
+
+
+def test_scene_consistency_separates_scenes_failed_at_every_point_from_chance(load_script, tmp_path):
+    """Which scenes a flat curve is made of: per method, the scenes solved at every evaluation point, at some
+    and at none (counted on the scenes every point played), each split by the BC policy's own outcome."""
+    import json
+
+    report = load_script(SCRIPT)
+
+    def write(
+        name: str, outcomes: dict[int, bool]
+    ) -> None:  # an evaluation's results file, one line per episode
+        rows = [{"type": "episode", "variant": "canonical", "run": 1, "episode": ep, "success": ok}
+                for ep, ok in outcomes.items()]  # fmt: skip
+        (tmp_path / name).write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    write("before_bc_test_sampled_h1000.jsonl", {0: True, 1: True, 2: False, 3: False})
+    write("after_awr_1000frames_test_sampled_h1000.jsonl", {0: True, 1: False, 2: False, 3: True})
+    write("after_awr_2000frames_test_sampled_h1000.jsonl", {0: True, 1: False, 2: False, 3: False})
+    write(
+        "after_awr_3000frames_test_sampled_h1000.jsonl", {0: True, 1: False, 2: True}
+    )  # ep 3 not played yet
+    c = report.scene_consistency(tmp_path)["awr"]
+    assert c["frames"] == [1000, 2000, 3000] and c["scenes"] == 3  # the scenes every point played
+    assert (c["all"], c["some"], c["none"]) == (1, 1, 1)
+    assert (c["all_bc_solved"], c["some_bc_solved"], c["none_bc_solved"]) == (1, 0, 1)
+    assert c["never_solved"] == ["run 1 ep 1"]
+    lines = report._scene_lines({str(tmp_path): {}})
+    assert any(
+        line.startswith("| awr | 1000, 2000, 3000 | 3 | 1 (1) | 1 (0) | 1 (1) | run 1 ep 1 |")
+        for line in lines
+    )
