@@ -283,3 +283,53 @@ def test_blocking_and_spin_waiting_parallel_envs_play_the_same_frames():
         same = diff(frames[False][ep], frames[True][ep])
         swapped = diff(frames[False][ep], frames[True][1 - ep])
         assert same < 0.25 * swapped, (ep, same, swapped)
+
+
+class _ConstantPolicy:
+    """The same small motion every step: the frames then depend on the scene only."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):  # noqa: ANN001
+        n = observation.batch_size[0]
+        return np.tile(np.array([0.3, -0.2, 0.1, -1.0], dtype=np.float32), (n, 1)), state
+
+
+def test_pipelined_and_lock_step_workers_play_the_same_episodes():
+    """``run_episodes(pipeline=True)``: two batched envs (one worker process each here), each stepping while
+    the policy acts for the other. Every scene is played once, to the horizon, and each episode's frames are its
+    own scene's (a routing mistake would show the other worker's)."""
+    from viola_rl.evaluation.parallel import (
+        deal_scenes,
+        pipeline_default,
+        run_episodes,
+        stored_scenes,
+        worker_env_fn,
+    )
+
+    assert not pipeline_default(2) and pipeline_default(4)
+    frames: dict[bool, dict] = {}
+    for piped in (False, True):
+        specs = stored_scenes("sorting", "canonical", [0], 3)
+        queues = deal_scenes(specs, 2)
+        fns = [worker_env_fn("sorting", "canonical", 32, 4 + WARMUP_STEPS, q) for q in queues]
+        got: dict = {}
+        records: dict = {}
+        timing = run_episodes(
+            _ConstantPolicy(), fns, queues, horizon=4, on_episode=lambda s, r, rec=records: rec.__setitem__(s.episode, r),
+            video_episodes=lambda s: True, on_video=lambda s, f, got=got: got.__setitem__(s.episode, np.stack(f)),
+            pipeline=piped, inference_threads=1,
+        )  # fmt: skip
+        assert sorted(records) == [0, 1, 2] and all(r["length"] == 4 for r in records.values())
+        assert timing["env_steps"] == 3 * (4 + WARMUP_STEPS)
+        frames[piped] = got
+
+    def diff(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
+
+    for ep in (0, 1, 2):
+        same = diff(frames[False][ep], frames[True][ep])
+        other = min(diff(frames[False][ep], frames[True][o]) for o in (0, 1, 2) if o != ep)
+        assert same < 0.25 * other, (ep, same, other)
+    with pytest.raises(ValueError, match="at least 2 env workers"):
+        run_episodes(
+            _ConstantPolicy(), fns[:1], queues[:1], horizon=4, on_episode=lambda s, r: None, pipeline=True
+        )

@@ -11,6 +11,12 @@ worker keeps its history slot; the first policy step of an episode restarts that
 (``episode_start``). Each worker plays the episodes of its queue; workers given the same list object share it,
 each taking the next episode as it becomes free.
 
+Given several batches (``play(policy, [batch_a, batch_b], ...)``, each with its ``n`` workers and the queues of
+``queues`` in order), the loop is pipelined: each batch steps in a thread of this process while the policy acts
+for the other, so worker processes and the policy overlap instead of waiting for each other. Each batch is
+its own lock-step group with its own policy state; the policy is called from this thread only, for the
+batches in a fixed order, so a run draws its actions in the same order however long each step takes.
+
 Where the environments live is the business of an :class:`EnvBatch`: TorchRL worker processes for
 :func:`viola_rl.evaluation.parallel.evaluate_parallel`, environments of this process for
 :func:`viola_rl.evaluation.rollout.evaluate_policy`. The loop, and so the protocol, is the same for both.
@@ -53,6 +59,7 @@ class EnvBatch(Protocol):
     """``n`` environments that :func:`play` steps together."""
 
     action_dim: int
+    n: int
 
     def reset(self, episodes: Sequence[Any | None]) -> None:
         """Reset worker ``i`` to start ``episodes[i]`` (an item of its queue) where that is not None."""
@@ -88,7 +95,7 @@ class _Worker:
 
 def play(
     policy: Any,
-    batch: EnvBatch,
+    batch: EnvBatch | Sequence[EnvBatch],
     queues: Sequence[list],
     *,
     horizon: int | Sequence[int],
@@ -113,37 +120,29 @@ def play(
     ``started`` (a ``time.perf_counter()`` taken before the batch was built; default: now) to the end of the
     first reset, which the loop seconds leave out."""
     t_build = time.perf_counter() if started is None else started
+    groups = list(batch) if isinstance(batch, (list, tuple)) else [batch]
     n = len(queues)
+    if len(groups) > 1 and sum(g.n for g in groups) != n:
+        raise ValueError(f"the batches hold {[g.n for g in groups]} workers, but {n} queues were given")
     horizons = [int(horizon)] * n if isinstance(horizon, (int, np.integer)) else [int(h) for h in horizon]
     own: dict[int, list] = {}  # one copy per distinct queue, so workers given the same list share its copy
     workers = [_Worker(own.setdefault(id(q), list(q)), h) for q, h in zip(queues, horizons)]
-    zero = np.tile(warmup_action(batch.action_dim), (n, 1))
-    state, total = None, 0
-    batch.reset([_begin(w, video_episodes, on_begin) for w in workers])
-    build_s = time.perf_counter() - t_build
-    t0 = time.perf_counter()
-    while any(w.episode is not None for w in workers):
-        active = np.array([w.episode is not None for w in workers])
-        action, state = _actions(
-            policy, batch.observation(), workers, state, zero, warmup_steps, deterministic
-        )
-        outcomes = batch.step(action, active)
-        total += int(active.sum())
-        starting: list[Any] = [None] * n
-        for i in np.flatnonzero(active).tolist():
-            w = workers[i]
-            record = _advance(w, *outcomes[i], warmup_steps)
-            if record is None:
-                continue
-            on_episode(w.episode, record)
-            if w.frames and on_video is not None:
-                on_video(w.episode, w.frames)
-            if progress is not None:
-                progress.update(1)
-            w.episode = None
-            starting[i] = _begin(w, video_episodes, on_begin)
-        if any(e is not None for e in starting):
-            batch.reset(starting)
+    zero = np.tile(warmup_action(groups[0].action_dim), (n, 1))
+    ends = dict(on_episode=on_episode, on_video=on_video, progress=progress, video_episodes=video_episodes,
+                on_begin=on_begin, warmup_steps=warmup_steps)  # fmt: skip
+    if len(groups) == 1:
+        batch.reset([_begin(w, video_episodes, on_begin) for w in workers])
+        build_s = time.perf_counter() - t_build
+        t0 = time.perf_counter()
+        total = _lock_step(policy, batch, workers, zero, deterministic, ends)
+    else:
+        bounds = np.cumsum([0, *(g.n for g in groups)]).tolist()
+        parts = [workers[a:b] for a, b in zip(bounds, bounds[1:])]
+        for g, ws in zip(groups, parts):
+            g.reset([_begin(w, video_episodes, on_begin) for w in ws])
+        build_s = time.perf_counter() - t_build
+        t0 = time.perf_counter()
+        total = _pipelined(policy, groups, parts, zero, deterministic, ends)
     seconds = time.perf_counter() - t0
     return {
         "env_steps": total,
@@ -151,6 +150,91 @@ def play(
         "steps_per_s": total / max(seconds, 1e-9),
         "build_s": build_s,
     }
+
+
+def _lock_step(policy, batch, workers, zero, deterministic, ends) -> int:  # noqa: ANN001
+    """Every worker in one batch, the policy and the step taking turns; returns the env steps taken."""
+    state, total = None, 0
+    while any(w.episode is not None for w in workers):
+        active = np.array([w.episode is not None for w in workers])
+        action, state = _actions(
+            policy, batch.observation(), workers, state, zero, ends["warmup_steps"], deterministic
+        )
+        outcomes = batch.step(action, active)
+        total += int(active.sum())
+        starting = _settle(workers, active, outcomes, **ends)
+        if any(e is not None for e in starting):
+            batch.reset(starting)
+    return total
+
+
+def _pipelined(policy, groups, parts, zero, deterministic, ends) -> int:  # noqa: ANN001
+    """Each batch steps in a thread while the policy acts for the next one; returns the env steps taken."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    states: list[Any] = [None] * len(groups)
+    total = 0
+
+    def launch(k: int):  # noqa: ANN202
+        ws = parts[k]
+        active = np.array([w.episode is not None for w in ws])
+        if not active.any():
+            return None
+        action, states[k] = _actions(
+            policy,
+            groups[k].observation(),
+            ws,
+            states[k],
+            zero[: len(ws)],
+            ends["warmup_steps"],
+            deterministic,
+        )
+        return pool.submit(groups[k].step, action, active), active
+
+    with ThreadPoolExecutor(max_workers=len(groups), thread_name_prefix="env-batch") as pool:
+        pending = [launch(k) for k in range(len(groups))]
+        while any(p is not None for p in pending):
+            for k, p in enumerate(pending):
+                if p is None:
+                    continue
+                future, active = p
+                outcomes = future.result()
+                total += int(active.sum())
+                starting = _settle(parts[k], active, outcomes, **ends)
+                if any(e is not None for e in starting):
+                    groups[k].reset(starting)
+                pending[k] = launch(k)
+    return total
+
+
+def _settle(  # noqa: ANN201
+    workers,
+    active,
+    outcomes,
+    *,
+    on_episode,
+    on_video,
+    progress,
+    video_episodes,
+    on_begin,
+    warmup_steps,  # noqa: ANN001
+):
+    """Count a step of the ``active`` workers; report the episodes that ended and take each one's next
+    episode. Returns the episodes to reset to, per worker (None: no reset)."""
+    starting: list[Any] = [None] * len(workers)
+    for i in np.flatnonzero(active).tolist():
+        w = workers[i]
+        record = _advance(w, *outcomes[i], warmup_steps)
+        if record is None:
+            continue
+        on_episode(w.episode, record)
+        if w.frames and on_video is not None:
+            on_video(w.episode, w.frames)
+        if progress is not None:
+            progress.update(1)
+        w.episode = None
+        starting[i] = _begin(w, video_episodes, on_begin)
+    return starting
 
 
 def _actions(policy, obs, workers, state, zero, warmup_steps, deterministic):  # noqa: ANN001, ANN202

@@ -81,6 +81,7 @@ __all__ = [
     "run_episodes",
     "scene_seed",
     "spin_wait_default",
+    "pipeline_default",
     "stored_scenes",
     "task_horizon",
     "worker_env_fn",
@@ -99,12 +100,23 @@ def spin_wait_default(num_workers: int) -> bool:
     return (os.cpu_count() or 1) > num_workers
 
 
-def _make_batched_env(env_fns: list[Callable], threads: int, spin_wait: bool | None = None):
+def pipeline_default(num_workers: int) -> bool:
+    """Whether :func:`run_episodes` pipelines by default: with 4 or more workers, so that each of its two
+    groups steps at least 2 envs and the policy acts on batches of 2 or more. With groups of one, the
+    policy's two batch-1 calls per round cost more than the overlap saves (``benchmarks/eval_throughput.py``)."""
+    return num_workers >= 4
+
+
+def _make_batched_env(
+    env_fns: list[Callable], threads: int, spin_wait: bool | None = None, processes: bool = False
+):
+    """A TorchRL batched env of ``env_fns``: worker processes (``ParallelEnv``), except for a single env
+    (``SerialEnv``, in this process) unless ``processes``."""
     from torchrl.envs import ParallelEnv, SerialEnv
 
     # metadata_from_workers: the workers' envs report their specs, so the main process builds no extra env
     # (each worker's create_env_fn differs by its scene list, which would otherwise mean one build per worker)
-    if len(env_fns) == 1:
+    if len(env_fns) == 1 and not processes:
         return SerialEnv(1, env_fns)  # (SerialEnv has no metadata_from_workers: one extra build)
     # use_buffers=False: results come back through the pipes and the parent blocks on them (select) instead of
     # spinning; the observations are small (two 64-128 px frames), so the copies cost little
@@ -155,6 +167,7 @@ def run_episodes(
     *,
     inference_threads: int | None = None,
     spin_wait: bool | None = None,
+    pipeline: bool | None = None,
     **play_kwargs: Any,
 ) -> dict[str, float]:
     """Play every worker's queue of scenes in worker processes with :func:`~viola_rl.evaluation.engine.play`;
@@ -166,17 +179,35 @@ def run_episodes(
     ``inference_threads``: torch threads of this process (default: its current count, i.e. every core). The
     workers wait while the policy runs, so the policy can use every core. Lower it when other jobs share the
     machine: OpenMP threads that must share a core with other busy processes slow down by an order of
-    magnitude or more. ``spin_wait``: see :func:`spin_wait_default`."""
+    magnitude or more. ``spin_wait``: see :func:`spin_wait_default`.
+
+    ``pipeline`` (default :func:`pipeline_default`): split the workers into two batched envs, the first
+    ``ceil(n / 2)`` and the rest, and let each step while the policy acts for the other (see
+    :mod:`~viola_rl.evaluation.engine`). The workers no longer wait for the policy, so the policy gets one
+    thread by default (``inference_threads`` overrides) and the parents block on pipes (no spin-wait)."""
     t_build = time.perf_counter()
+    n = len(env_fns)
+    pipeline = pipeline_default(n) if pipeline is None else bool(pipeline)
+    if pipeline and n < 2:
+        raise ValueError(f"pipeline=True needs at least 2 env workers (two groups), got {n}")
+    if pipeline and inference_threads is None:
+        inference_threads = 1
     threads = torch.get_num_threads() if inference_threads is None else int(inference_threads)
-    require_main_guard(f"evaluation with {len(env_fns)} env worker process(es)")
-    env = _make_batched_env(env_fns, threads, spin_wait)
-    torch.set_num_threads(threads)
+    require_main_guard(f"evaluation with {n} env worker process(es)")
+    cut = (n + 1) // 2
+    splits = [(0, cut), (cut, n)] if pipeline else [(0, n)]
+    envs = []
     try:
-        return play(policy, _WorkerEnvs(env, len(env_fns)), queues, started=t_build, **play_kwargs)
+        for a, b in splits:
+            spin = False if pipeline else spin_wait
+            envs.append(_make_batched_env(env_fns[a:b], threads, spin, processes=pipeline))
+        torch.set_num_threads(threads)
+        batches = [_WorkerEnvs(env, b - a) for env, (a, b) in zip(envs, splits)]
+        return play(policy, batches if pipeline else batches[0], queues, started=t_build, **play_kwargs)
     finally:
-        if not env.is_closed:
-            env.close(raise_if_closed=False)
+        for env in envs:
+            if not env.is_closed:
+                env.close(raise_if_closed=False)
 
 
 # ---------------------------------------------------------------------------- the evaluation
@@ -217,6 +248,7 @@ def evaluate_parallel(
     progress_bar: bool = False,
     proposals_in_workers: bool = False,
     inference_threads: int | None = None,
+    pipeline: bool | None = None,
     render_quality: str | None = None,
     allow_render_mismatch: bool = False,
     ray: str | bool | None = None,
@@ -235,7 +267,8 @@ def evaluate_parallel(
     rather than in this process between env steps. Off by default: it is not reliably faster when the
     workers have no core to spare (``benchmarks/eval_throughput.py`` compares both), and it moves the proposal
     network off the policy's device.
-    ``inference_threads``: see :func:`run_episodes`.
+    ``inference_threads``, ``pipeline`` (local workers only; default: on from 4 workers): see
+    :func:`run_episodes`.
 
     ``ray``: play on ``num_workers`` Ray actors instead of local env workers (True: a local Ray cluster or the
     one ``RAY_ADDRESS`` names; a string: the cluster's address), see :mod:`viola_rl.evaluation.ray_eval`;
@@ -299,7 +332,7 @@ def evaluate_parallel(
                     timing[variant] = _play_local(
                         agent, task, variant, todo, h, num_workers=num_workers, seed=seed,
                         first_seed=first_seed, props=props, quality=quality,
-                        inference_threads=inference_threads, **kw,
+                        inference_threads=inference_threads, pipeline=pipeline, **kw,
                     )  # fmt: skip
             log.info(
                 "%s/%s: %.1f env steps/s with %d %s", task, variant, timing[variant]["steps_per_s"],

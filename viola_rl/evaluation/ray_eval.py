@@ -40,7 +40,7 @@ class _SceneEnv:
     given (batch of one, as the policy reads it)."""
 
     def __init__(self, env: Any) -> None:
-        self.env = env
+        self.env, self.n = env, 1
         self.action_dim = int(env.action_spec.shape[-1])
         self.cur: TensorDictBase | None = None
 

@@ -122,6 +122,7 @@ class _LocalEnvs:
         mappers: Sequence[Callable[[dict], dict] | None] = (),
     ):
         self.envs, self.fixed, self.seed = envs, fixed, seed
+        self.n = len(envs)
         self.mappers = list(mappers) or [None] * len(envs)
         self.action_dim = int(envs[0].action_dim)
         self.obs: list[dict | None] = [None] * len(envs)
