@@ -1,10 +1,10 @@
 """Evaluation throughput, lock step against the pipelined loop, side by side in one run.
 
-Lock step (``run_episodes(pipeline=False)``): all workers step, then wait while the policy acts for all of
-them. Pipelined (``pipeline=True``, the default from 4 workers): two batched envs, each stepping in a thread
+Lock step (``run_episodes(pipeline=False)``, the default): all workers step, then wait while the policy acts
+for all of them. Pipelined (``pipeline=True``): two batched envs, each stepping in a thread
 while the policy acts for the other (:mod:`viola_rl.evaluation.engine`). Cases: env only (random actions) and
 VIOLA (the ``cpu`` preset's sizes, random weights, the shipped sim RPN on upsampled frames) with 2 and 4
-workers, each as ``evaluate_parallel`` runs it by default, plus lock step with 1 inference thread. The rounds
+workers, in lock step (as ``evaluate_parallel`` runs by default, and with 1 inference thread) and pipelined. The rounds
 alternate their order.
 
     python benchmarks/eval_pipeline.py --episodes 8 --horizon 100 --repeats 1 --out results/eval_pipeline
@@ -53,10 +53,10 @@ def main(argv: list[str] | None = None) -> None:
     cases = {  # name: (policy, workers, label, extra _case kwargs)
         "env_only_2": (rand, 2, "env only, 2 workers", {}),
         "env_only_4": (rand, 4, "env only, 4 workers", {}),
-        "viola_2": (agent, 2, "VIOLA, 2 workers, lock step (the default for 2)", {}),
+        "viola_2": (agent, 2, "VIOLA, 2 workers, lock step (evaluate_parallel's defaults)", {}),
         "viola_2_1thread": (agent, 2, "VIOLA, 2 workers, lock step, 1 inference thread", {"threads": 1}),
-        "viola_4_lock": (agent, 4, "VIOLA, 4 workers, lock step", {"pipeline": False}),
-        "viola_4_pipelined": (agent, 4, "VIOLA, 4 workers, pipelined (the default for 4)", {}),
+        "viola_4_lock": (agent, 4, "VIOLA, 4 workers, lock step", {}),
+        "viola_4_pipelined": (agent, 4, "VIOLA, 4 workers, pipelined (1 inference thread)", {"pipeline": True}),
     }  # fmt: skip
     load0 = load_average()
     threads0 = torch.get_num_threads()
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
         f"- VIOLA pipelined with 4 workers / env only with 4 workers: **{summary['ratio_pipelined_4']:.2f}** "
         f"(target >= 0.80: {'met' if summary['ratio_pipelined_4'] >= 0.8 else 'NOT met'}).",
         f"- Lock step with 2 workers / env only with 2 workers: {summary['ratio_lock_2']:.2f}.",
-        f"- Pipelined with 4 workers against lock step with 2 (the default before): "
+        f"- Pipelined with 4 workers against lock step with 2 (evaluate_parallel's defaults): "
         f"**{summary['pipelined_4_vs_lock_2']:.2f}x** the env steps/s; against the best lock-step case: "
         f"{summary['pipelined_4_vs_best_lock']:.2f}x.",
         "",

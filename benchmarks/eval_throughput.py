@@ -52,16 +52,10 @@ def _case(
     threads: int | None = None,
     spin_wait: bool | None = None,
     env: dict | None = None,
-    pipeline: bool | None = None,
+    pipeline: bool = False,
 ) -> dict:
     from viola_rl.evaluation.engine import WARMUP_STEPS
-    from viola_rl.evaluation.parallel import (
-        deal_scenes,
-        pipeline_default,
-        run_episodes,
-        stored_scenes,
-        worker_env_fn,
-    )
+    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
 
     specs = stored_scenes(task, variant, [0], episodes)
     queues = deal_scenes(specs, workers)
@@ -73,11 +67,10 @@ def _case(
     timed = _Timed(policy)
     props_timer = getattr(policy, "proposal_module", None)
     props_s0 = props_timer.seconds if isinstance(props_timer, _TimedModule) else None
-    piped = pipeline_default(workers) if pipeline is None else pipeline
-    used_threads = (1 if piped else torch.get_num_threads()) if threads is None else threads
+    used_threads = (1 if pipeline else torch.get_num_threads()) if threads is None else threads
     timing = run_episodes(timed, fns, queues, horizon=horizon, on_episode=lambda s, r: records.append(r),
                           inference_threads=threads, spin_wait=spin_wait, pipeline=pipeline)  # fmt: skip
-    timing["pipelined"] = piped
+    timing["pipelined"] = pipeline
     timing["episodes"] = len(records)
     timing["policy_ms_per_batched_step"] = 1000 * timed.seconds / max(timed.calls, 1)
     timing["inference_threads"] = used_threads

@@ -297,15 +297,8 @@ def test_pipelined_and_lock_step_workers_play_the_same_episodes():
     """``run_episodes(pipeline=True)``: two batched envs (one worker process each here), each stepping while
     the policy acts for the other. Every scene is played once, to the horizon, and each episode's frames are its
     own scene's (a routing mistake would show the other worker's)."""
-    from viola_rl.evaluation.parallel import (
-        deal_scenes,
-        pipeline_default,
-        run_episodes,
-        stored_scenes,
-        worker_env_fn,
-    )
+    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
 
-    assert not pipeline_default(2) and pipeline_default(4)
     frames: dict[bool, dict] = {}
     for piped in (False, True):
         specs = stored_scenes("sorting", "canonical", [0], 3)

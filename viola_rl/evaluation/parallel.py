@@ -81,7 +81,6 @@ __all__ = [
     "run_episodes",
     "scene_seed",
     "spin_wait_default",
-    "pipeline_default",
     "stored_scenes",
     "task_horizon",
     "worker_env_fn",
@@ -98,13 +97,6 @@ def spin_wait_default(num_workers: int) -> bool:
     of its own). With no core to spare the poll competes with the workers it waits for and slows them down.
     So: only when there are more CPUs than workers."""
     return (os.cpu_count() or 1) > num_workers
-
-
-def pipeline_default(num_workers: int) -> bool:
-    """Whether :func:`run_episodes` pipelines by default: with 4 or more workers, so that each of its two
-    groups steps at least 2 envs and the policy acts on batches of 2 or more. With groups of one, the
-    policy's two batch-1 calls per round cost more than the overlap saves (``benchmarks/eval_throughput.py``)."""
-    return num_workers >= 4
 
 
 def _make_batched_env(
@@ -167,7 +159,7 @@ def run_episodes(
     *,
     inference_threads: int | None = None,
     spin_wait: bool | None = None,
-    pipeline: bool | None = None,
+    pipeline: bool = False,
     **play_kwargs: Any,
 ) -> dict[str, float]:
     """Play every worker's queue of scenes in worker processes with :func:`~viola_rl.evaluation.engine.play`;
@@ -181,13 +173,14 @@ def run_episodes(
     machine: OpenMP threads that must share a core with other busy processes slow down by an order of
     magnitude or more. ``spin_wait``: see :func:`spin_wait_default`.
 
-    ``pipeline`` (default :func:`pipeline_default`): split the workers into two batched envs, the first
-    ``ceil(n / 2)`` and the rest, and let each step while the policy acts for the other (see
-    :mod:`~viola_rl.evaluation.engine`). The workers no longer wait for the policy, so the policy gets one
-    thread by default (``inference_threads`` overrides) and the parents block on pipes (no spin-wait)."""
+    ``pipeline``: split the workers into two batched envs, the first ``ceil(n / 2)`` and the rest, and let each
+    step while the policy acts for the other (see :mod:`~viola_rl.evaluation.engine`). The workers no longer
+    wait for the policy, so the policy gets one thread by default (``inference_threads`` overrides) and the
+    parents block on pipes (no spin-wait). For machines whose cores sit idle while a lock-step batch waits for
+    the policy; off by default because on a 2-core machine, where the policy and the workers already use every
+    core, it measured no faster than lock step (``benchmarks/eval_pipeline.py``)."""
     t_build = time.perf_counter()
     n = len(env_fns)
-    pipeline = pipeline_default(n) if pipeline is None else bool(pipeline)
     if pipeline and n < 2:
         raise ValueError(f"pipeline=True needs at least 2 env workers (two groups), got {n}")
     if pipeline and inference_threads is None:
@@ -248,7 +241,7 @@ def evaluate_parallel(
     progress_bar: bool = False,
     proposals_in_workers: bool = False,
     inference_threads: int | None = None,
-    pipeline: bool | None = None,
+    pipeline: bool = False,
     render_quality: str | None = None,
     allow_render_mismatch: bool = False,
     ray: str | bool | None = None,
@@ -267,8 +260,7 @@ def evaluate_parallel(
     rather than in this process between env steps. Off by default: it is not reliably faster when the
     workers have no core to spare (``benchmarks/eval_throughput.py`` compares both), and it moves the proposal
     network off the policy's device.
-    ``inference_threads``, ``pipeline`` (local workers only; default: on from 4 workers): see
-    :func:`run_episodes`.
+    ``inference_threads``, ``pipeline`` (local workers only): see :func:`run_episodes`.
 
     ``ray``: play on ``num_workers`` Ray actors instead of local env workers (True: a local Ray cluster or the
     one ``RAY_ADDRESS`` names; a string: the cluster's address), see :mod:`viola_rl.evaluation.ray_eval`;
