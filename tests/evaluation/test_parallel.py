@@ -326,3 +326,16 @@ def test_pipelined_and_lock_step_workers_play_the_same_episodes():
         run_episodes(
             _ConstantPolicy(), fns[:1], queues[:1], horizon=4, on_episode=lambda s, r: None, pipeline=True
         )
+
+
+def test_pipelined_evaluation_resumes_and_falls_back_to_lock_step_for_one_scene(tmp_path):
+    """``evaluate_parallel(pipeline=True)`` records every scene once, and a resumed call with a single scene
+    left (one queue: nothing to overlap) plays it in lock step instead of refusing."""
+    agent = make_agent(None, tmp_path)
+    path = tmp_path / "res.jsonl"
+    kw = dict(results_path=path, num_workers=2, horizon=HORIZON, pipeline=True)
+    first = evaluate_parallel(agent, "sorting", ["canonical"], [0], 3, **kw)
+    assert sorted(r["episode"] for r in ResultsFile(path).episodes) == [0, 1, 2]
+    assert first["timing"]["canonical"]["env_steps"] == 3 * (WARMUP_STEPS + HORIZON)
+    evaluate_parallel(agent, "sorting", ["canonical"], [0], 4, **kw)  # scene 3 only
+    assert sorted(r["episode"] for r in ResultsFile(path).episodes) == [0, 1, 2, 3]

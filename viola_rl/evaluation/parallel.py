@@ -217,7 +217,8 @@ def _play_local(
     ]  # fmt: skip
     if len(queues) == 1:  # one env: each scene's draws seeded from the scene (as on Ray)
         play_kwargs["on_begin"] = lambda s: torch.manual_seed(scene_seed(seed, variant, s.run, s.episode))
-    else:  # workers in lock step share the draws of one generator
+        play_kwargs["pipeline"] = False  # one scene left (a resumed run) or one worker: nothing to overlap
+    else:  # workers in lock step (or in two pipelined batches) share the draws of one generator
         torch.manual_seed(first_seed)
     return run_episodes(agent, fns, queues, horizon=h, **play_kwargs)
 
