@@ -254,35 +254,45 @@ def test_env_workers_propose_the_boxes_the_agent_would_and_the_policy_process_th
     assert parallel.worker_proposals(RandomPolicy(4)) is None
 
 
+def _play_frames(policy, scenes: int, **run_kwargs) -> tuple[dict, dict, dict]:  # noqa: ANN001
+    """``scenes`` stored scenes dealt to 2 worker processes, 4 policy steps each, every frame kept:
+    (frames by episode, records by episode, timing)."""
+    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
+
+    queues = deal_scenes(stored_scenes("sorting", "canonical", [0], scenes), 2)
+    fns = [worker_env_fn("sorting", "canonical", 32, 4 + WARMUP_STEPS, q) for q in queues]
+    frames: dict = {}
+    records: dict = {}
+    timing = run_episodes(
+        policy, fns, queues, horizon=4, on_episode=lambda s, r: records.__setitem__(s.episode, r),
+        video_episodes=lambda s: True, on_video=lambda s, f: frames.__setitem__(s.episode, np.stack(f)),
+        inference_threads=1, **run_kwargs,
+    )  # fmt: skip
+    return frames, records, timing
+
+
+def _assert_same_episodes(a: dict, b: dict) -> None:
+    """Each episode's frames in ``b`` are its own in ``a``. Software rendering is not bit-exact from run to run
+    (about 2% of the values of a frame differ by a few levels), so the bar is what a routing mistake would look
+    like: another worker's episode."""
+
+    def diff(x: np.ndarray, y: np.ndarray) -> float:
+        return float(np.abs(x.astype(np.float32) - y.astype(np.float32)).mean())
+
+    assert sorted(a) == sorted(b)
+    for ep in a:
+        same = diff(a[ep], b[ep])
+        other = min(diff(a[ep], b[o]) for o in b if o != ep)
+        assert same < 0.25 * other, (ep, same, other)
+
+
 def test_blocking_and_spin_waiting_parallel_envs_play_the_same_frames():
     """ParallelEnv with pipes (the default on a machine with no core to spare for TorchRL's busy-polling
     parent) and with shared-memory buffers: the same scenes and actions give the same frames, per worker."""
-    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
-
-    frames: dict[bool, dict] = {}
-    for spin in (False, True):
-        specs = stored_scenes("sorting", "canonical", [0], 2)
-        queues = deal_scenes(specs, 2)
-        fns = [worker_env_fn("sorting", "canonical", 32, 4 + WARMUP_STEPS, q) for q in queues]
-        got: dict = {}
-        run_episodes(
-            RandomPolicy(4, seed=0), fns, queues, horizon=4, on_episode=lambda s, r: None,
-            video_episodes=lambda s: True, on_video=lambda s, f, got=got: got.__setitem__(s.episode, np.stack(f)),
-            spin_wait=spin, inference_threads=1,
-        )  # fmt: skip
-        frames[spin] = got
-    assert sorted(frames[False]) == [0, 1] and frames[False][0].shape[0] == 4
-
-    def diff(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
-
-    # software rendering is not bit-exact from run to run (about 2% of the values of a frame differ by a
-    # few levels, with either wait mode), so compare against what a routing mistake would look like: the
-    # other worker's episode
-    for ep in (0, 1):
-        same = diff(frames[False][ep], frames[True][ep])
-        swapped = diff(frames[False][ep], frames[True][1 - ep])
-        assert same < 0.25 * swapped, (ep, same, swapped)
+    blocking, _, _ = _play_frames(RandomPolicy(4, seed=0), 2, spin_wait=False)
+    spinning, _, _ = _play_frames(RandomPolicy(4, seed=0), 2, spin_wait=True)
+    assert sorted(blocking) == [0, 1] and blocking[0].shape[0] == 4
+    _assert_same_episodes(blocking, spinning)
 
 
 class _ConstantPolicy:
@@ -297,34 +307,16 @@ def test_pipelined_and_lock_step_workers_play_the_same_episodes():
     """``run_episodes(pipeline=True)``: two batched envs (one worker process each here), each stepping while
     the policy acts for the other. Every scene is played once, to the horizon, and each episode's frames are its
     own scene's (a routing mistake would show the other worker's)."""
-    from viola_rl.evaluation.parallel import deal_scenes, run_episodes, stored_scenes, worker_env_fn
+    from viola_rl.evaluation.parallel import run_episodes
 
-    frames: dict[bool, dict] = {}
-    for piped in (False, True):
-        specs = stored_scenes("sorting", "canonical", [0], 3)
-        queues = deal_scenes(specs, 2)
-        fns = [worker_env_fn("sorting", "canonical", 32, 4 + WARMUP_STEPS, q) for q in queues]
-        got: dict = {}
-        records: dict = {}
-        timing = run_episodes(
-            _ConstantPolicy(), fns, queues, horizon=4, on_episode=lambda s, r, rec=records: rec.__setitem__(s.episode, r),
-            video_episodes=lambda s: True, on_video=lambda s, f, got=got: got.__setitem__(s.episode, np.stack(f)),
-            pipeline=piped, inference_threads=1,
-        )  # fmt: skip
+    runs = {piped: _play_frames(_ConstantPolicy(), 3, pipeline=piped) for piped in (False, True)}
+    for _, records, timing in runs.values():
         assert sorted(records) == [0, 1, 2] and all(r["length"] == 4 for r in records.values())
         assert timing["env_steps"] == 3 * (4 + WARMUP_STEPS)
-        frames[piped] = got
-
-    def diff(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
-
-    for ep in (0, 1, 2):
-        same = diff(frames[False][ep], frames[True][ep])
-        other = min(diff(frames[False][ep], frames[True][o]) for o in (0, 1, 2) if o != ep)
-        assert same < 0.25 * other, (ep, same, other)
+    _assert_same_episodes(runs[False][0], runs[True][0])
     with pytest.raises(ValueError, match="at least 2 env workers"):
         run_episodes(
-            _ConstantPolicy(), fns[:1], queues[:1], horizon=4, on_episode=lambda s, r: None, pipeline=True
+            _ConstantPolicy(), [lambda: None], [[]], horizon=4, on_episode=lambda s, r: None, pipeline=True
         )
 
 
