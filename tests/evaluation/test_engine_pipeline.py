@@ -67,6 +67,7 @@ def _run(batches, queues, horizon=10):  # noqa: ANN001, ANN202
 def test_pipelined_loop_plays_the_lock_step_protocol_on_every_episode():
     queues = [[0, 4, 8], [1, 5], [2, 6, 9], [3, 7]]
     lock, lock_timing, _ = _run(_FakeBatch(4), queues)
+    assert _run([_FakeBatch(4)], queues)[0] == lock  # a list of one batch is that batch, in lock step
     groups = [_FakeBatch(2, delay=0.002), _FakeBatch(2, delay=0.002)]
     piped, piped_timing, policy = _run(groups, queues)
     assert sorted(piped) == list(range(10)) == sorted(lock)

@@ -131,10 +131,10 @@ def play(
     ends = dict(on_episode=on_episode, on_video=on_video, progress=progress, video_episodes=video_episodes,
                 on_begin=on_begin, warmup_steps=warmup_steps)  # fmt: skip
     if len(groups) == 1:
-        batch.reset([_begin(w, video_episodes, on_begin) for w in workers])
+        groups[0].reset([_begin(w, video_episodes, on_begin) for w in workers])
         build_s = time.perf_counter() - t_build
         t0 = time.perf_counter()
-        total = _lock_step(policy, batch, workers, zero, deterministic, ends)
+        total = _lock_step(policy, groups[0], workers, zero, deterministic, ends)
     else:
         bounds = np.cumsum([0, *(g.n for g in groups)]).tolist()
         parts = [workers[a:b] for a, b in zip(bounds, bounds[1:])]
