@@ -133,8 +133,8 @@ def pretrain_reports(args, **settings) -> list[dict]:  # noqa: ANN001
         ft.data.reset(len(train_rows))
         ft.demo_buffer.extend(train_rows)
         metrics = ft.warm_start()
-        for name, rows in (("train demos", train_rows), ("held-out demos", heldout_rows)):
-            report = rank_states(ft, rows, args.states, args.draws, args.seed)
+        for name, split_rows in (("train demos", train_rows), ("held-out demos", heldout_rows)):
+            report = rank_states(ft, split_rows, args.states, args.draws, args.seed)
             report["folder"] = f"cql_alpha={alpha:g}, {args.critic_steps} steps: {name}"
             report["warm_start"] = {k: round(float(v), 5) for k, v in metrics.items()}
             report["demos"] = {"train": n_train, "heldout": args.heldout_demos, "dataset": str(args.dataset)}

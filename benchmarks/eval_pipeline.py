@@ -7,7 +7,7 @@ VIOLA (the ``cpu`` preset's sizes, random weights, the shipped sim RPN on upsamp
 workers, in lock step (as ``evaluate_parallel`` runs by default, and with 1 inference thread) and pipelined. The rounds
 alternate their order.
 
-    python benchmarks/eval_pipeline.py --episodes 8 --horizon 100 --repeats 1 --out results/eval_pipeline
+    python benchmarks/eval_pipeline.py --episodes 8 --horizon 100 --repeats 2 --out results/eval_pipeline
 
 Writes ``<out>.json`` and ``<out>.md``; the ratio is the pipelined VIOLA's env steps/s over env only's with
 the same workers (issue target: >= 0.8).
@@ -96,10 +96,11 @@ def main(argv: list[str] | None = None) -> None:
     md = [
         f"# Evaluation throughput: lock step vs the pipelined loop ({args.task}/{args.variant}, {size} px)",
         "",
-        "| case | env steps | seconds | env steps/s | policy ms / call | inference threads |",
-        "|---|---:|---:|---:|---:|---:|",
-        *[f"| {cases[n][2]} | {c['env_steps']} | {c['seconds']} | {c['steps_per_s']} | "
-          f"{c['policy_ms_per_call'] if cases[n][0] is agent else '-'} | {c['inference_threads']} |"
+        "| case | loop | env steps | seconds | env steps/s | policy ms / call | inference threads |",
+        "|---|---|---:|---:|---:|---:|---:|",
+        *[f"| {cases[n][2]} | {'pipelined' if c['pipelined'] else 'lock step'} | {c['env_steps']} | {c['seconds']} "
+          f"| {c['steps_per_s']} | {c['policy_ms_per_call'] if cases[n][0] is agent else '-'} "
+          f"| {c['inference_threads']} |"
           for n, c in measured.items()],
         "",
         f"- VIOLA pipelined with 4 workers / env only with 4 workers: **{summary['ratio_pipelined_4']:.2f}** "
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{summary['pipelined_4_vs_best_lock']:.2f}x.",
         "",
         f"{machine_line(machine)}; commit `{machine['git_commit']}`; load average {load0} at start, "
-        f"{load_average()} at end{f' ({args.note})' if args.note else ''}.",
+        f"{machine['load_average']} at end{f' ({args.note})' if args.note else ''}.",
         "",
         f"Each case ran {args.repeats} time(s); {args.episodes} episodes of horizon {args.horizon} per case. "
         f"Command: `{cmd}`",

@@ -67,13 +67,10 @@ def _case(
     timed = _Timed(policy)
     props_timer = getattr(policy, "proposal_module", None)
     props_s0 = props_timer.seconds if isinstance(props_timer, _TimedModule) else None
-    used_threads = (1 if pipeline else torch.get_num_threads()) if threads is None else threads
     timing = run_episodes(timed, fns, queues, horizon=horizon, on_episode=lambda s, r: records.append(r),
                           inference_threads=threads, spin_wait=spin_wait, pipeline=pipeline)  # fmt: skip
-    timing["pipelined"] = pipeline
     timing["episodes"] = len(records)
     timing["policy_ms_per_batched_step"] = 1000 * timed.seconds / max(timed.calls, 1)
-    timing["inference_threads"] = used_threads
     if props_s0 is not None:  # proposals computed in this process (not in the env workers)
         timing["proposal_ms_per_batched_step"] = 1000 * (props_timer.seconds - props_s0) / max(timed.calls, 1)
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in timing.items()}

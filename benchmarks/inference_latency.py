@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import statistics
 import sys
 import time
@@ -36,7 +35,7 @@ from viola_rl.agents.presets import get_preset
 from viola_rl.agents.viola import VIOLA
 from viola_rl.atomic import atomic_write_json, atomic_write_text
 from viola_rl.fusion import OneDNNConv2d
-from viola_rl.hardware import PRECISIONS, machine_info, machine_line
+from viola_rl.hardware import PRECISIONS, load_average, machine_info, machine_line
 
 TARGET_MS = 25.0
 OBS_KEYS = ("agentview_image", "robot0_eye_in_hand_image", "robot0_joint_pos", "robot0_gripper_qpos")
@@ -231,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             ["python benchmarks/inference_latency.py", *(sys.argv[1:] if argv is None else argv)]
         ),
         "threads": args.threads,
-        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "load_average": load_average(),
         "target_ms": TARGET_MS,
         "runs": [
             measure(

@@ -11,8 +11,8 @@ The trained module, its state dict and checkpoints are untouched.
 The copy's convolutions also always take oneDNN's kernel on the CPU in fp32 (:class:`OneDNNConv2d`). PyTorch
 sends a batch-1 fp32 convolution with a 3x3 kernel and fewer than 20,480 input elements to its native
 im2col + GEMM kernel; acting on one frame, ResNet-18's ``layer1`` and ``layer2`` at 64 px are all such
-convolutions. On the CPUs measured, oneDNN's kernel ran them 1.5-2x faster (``benchmarks/inference_latency.py``
-reports what that changes in a closed-loop step). Batched inputs and bf16 take oneDNN anyway.
+convolutions, and oneDNN's kernel runs them faster (``benchmarks/inference_latency.py --native-conv-baseline``
+measures what that changes in a closed-loop step). Batched inputs and bf16 take oneDNN anyway.
 """
 
 from __future__ import annotations

@@ -310,9 +310,10 @@ def test_pipelined_and_lock_step_workers_play_the_same_episodes():
     from viola_rl.evaluation.parallel import run_episodes
 
     runs = {piped: _play_frames(_ConstantPolicy(), 3, pipeline=piped) for piped in (False, True)}
-    for _, records, timing in runs.values():
+    for piped, (_, records, timing) in runs.items():
         assert sorted(records) == [0, 1, 2] and all(r["length"] == 4 for r in records.values())
         assert timing["env_steps"] == 3 * (4 + WARMUP_STEPS)
+        assert timing["pipelined"] is piped and timing["inference_threads"] == 1  # what it ran with
     _assert_same_episodes(runs[False][0], runs[True][0])
     with pytest.raises(ValueError, match="at least 2 env workers"):
         run_episodes(

@@ -166,7 +166,8 @@ def run_episodes(
     ``env_fns[i]`` must build an env whose successive resets walk ``queues[i]`` in order
     (:func:`worker_env_fn`). ``play_kwargs`` go to ``play``: ``horizon`` and ``on_episode(spec, record)`` (called
     as each episode ends) at least. Returns ``play``'s timing: env steps (warm-up included), loop seconds (env
-    construction excluded), steps/s and ``build_s`` (construction and first reset).
+    construction excluded), steps/s and ``build_s`` (construction and first reset), plus the
+    ``inference_threads`` and ``pipelined`` it ran with.
 
     ``inference_threads``: torch threads of this process (default: its current count, i.e. every core). The
     workers wait while the policy runs, so the policy can use every core. Lower it when other jobs share the
@@ -189,14 +190,15 @@ def run_episodes(
     require_main_guard(f"evaluation with {n} env worker process(es)")
     cut = (n + 1) // 2
     splits = [(0, cut), (cut, n)] if pipeline else [(0, n)]
+    spin = False if pipeline else spin_wait
     envs = []
     try:
         for a, b in splits:
-            spin = False if pipeline else spin_wait
             envs.append(_make_batched_env(env_fns[a:b], threads, spin, processes=pipeline))
         torch.set_num_threads(threads)
         batches = [_WorkerEnvs(env, b - a) for env, (a, b) in zip(envs, splits)]
-        return play(policy, batches if pipeline else batches[0], queues, started=t_build, **play_kwargs)
+        timing = play(policy, batches if pipeline else batches[0], queues, started=t_build, **play_kwargs)
+        return {**timing, "inference_threads": threads, "pipelined": pipeline}
     finally:
         for env in envs:
             if not env.is_closed:
