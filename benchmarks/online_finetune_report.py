@@ -44,6 +44,8 @@ def _label(method: str, args: dict) -> str:
         extra.append("self-imitation BC step")
     if args.get("residual_scale"):
         extra.append(f"residual actor, scale {args['residual_scale']}")
+    if args.get("steer_shift"):
+        extra.append(f"actor steering the BC mixture, shift {args['steer_shift']}")
     if args.get("bootstrap", "ibrl") != "ibrl":
         extra.append(f"{args['bootstrap']} selection")
     if args.get("cql_alpha"):
@@ -68,7 +70,7 @@ def _command(folder: str, run: dict) -> str:
     else:
         opts = {k: a[k] for k in ("methods", "actor_pretrain_steps", "critic_pretrain_steps") if k in a}
         opts = {k: v for k, v in opts.items() if v not in ("awr,filtered_bc", 2000, 1000)}  # the defaults
-    for k in ("actor_bc_alpha", "residual_scale", "cql_alpha"):
+    for k in ("actor_bc_alpha", "residual_scale", "steer_shift", "cql_alpha"):
         if a.get(k):
             opts[k] = a[k]
     # the example's protocol arguments, where the run did not use its default (frames, evaluation size ...)

@@ -102,6 +102,13 @@ class Args:
         "IBRL: > 0 makes the RL actor a residual correction of the BC proposal, of at most this much per action "
         "dimension (zero at the start, so fine-tuning starts from the BC policy itself); 0 keeps IBRL's own actor",
     )
+    steer_shift: float = help_field(
+        0.0,
+        "IBRL: > 0 makes the RL actor steer the BC policy's mixture from the inside: shifts of its component "
+        "weights and of each component's latent noise, by at most this many of the component's standard "
+        "deviations (zero at the start: fine-tuning starts from the BC policy, sampling included); use it with "
+        "--bootstrap td3 to act with the steered policy alone, and --actor-pretrain-steps 0",
+    )
     bootstrap: Literal["ibrl", "ibrl_soft", "td3"] = help_field(
         "ibrl",
         "IBRL: how acting and the TD target pick the action: ibrl (the critic's choice between the BC and RL "
@@ -344,6 +351,7 @@ def main(argv: list[str] | None = None) -> None:
                                     critic_pretrain_steps=args.critic_pretrain_steps,
                                     actor_bc_alpha=args.actor_bc_alpha or None,
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
+                                    steer_shift=args.steer_shift or None,
                                     cql_alpha=args.cql_alpha, il_samples=args.il_samples,
                                     rl_proposal=args.rl_proposal,
                                     self_imitation=args.self_imitation, awr_beta=args.awr_beta,

@@ -7,6 +7,8 @@ modules are small MLPs on top of the shared encoder:
 - :class:`RLActorNet`: MLP with LayerNorm + dropout (0.5, IBRL) after every hidden layer and a tanh output.
 - :class:`ResidualActorNet`: the same MLP over ``[embedding, a_IL]``, adding a bounded correction to the BC
   proposal (residual RL), zero at initialisation so the fine-tuned policy starts as the BC policy.
+- :class:`SteeredGMMActorNet`: steers the frozen BC mixture from the inside: bounded shifts of its component
+  weights and of the latent noise of each component's draw, zero at initialisation (the BC policy itself).
 - :class:`QNet`: one critic head, MLP over ``[embedding, action]`` with LayerNorm in every hidden layer.
   TD3/IBRL's two heads are two parameter sets of this one module (TorchRL's ``TD3Loss`` stacks them).
 - :class:`GMMProposal`: the BC policy's proposal from its GMM head: a sample of the mixture, or the most
@@ -41,11 +43,13 @@ __all__ = [
     "RLActorNet",
     "VNet",
     "ResidualActorNet",
+    "SteeredGMMActorNet",
     "WindowPolicy",
     "clamp_straight_through",
     "critic_heads_like",
     "ibrl_select",
     "is_residual",
+    "is_steering",
     "make_bc_proposal",
     "make_critic",
     "make_rl_actor",
@@ -138,6 +142,100 @@ class ResidualActorNet(nn.Module):
         return clamp_straight_through(base + self.scale * delta, -1.0, 1.0)
 
 
+class SteeredGMMActorNet(nn.Module):
+    """An RL actor that steers the frozen BC mixture instead of proposing an action of its own.
+
+    The idea is DSRL's (Wagenmaker et al. 2025, "Steering Your Diffusion Policy with Latent Space RL"; PLAS,
+    Zhou et al. 2020, before it): act in the latent space of the pretrained policy, so every action stays one
+    that policy could take. For the BC policy's GMM the latent of a draw is the component ``k`` and the noise
+    ``eps ~ N(0, I)`` of ``a = loc_k + scale_k * eps``. From ``(u, v) = MLP(embedding)`` (the MLP of
+    :class:`RLActorNet`) this actor draws
+
+        ``k ~ Cat(logits + logit_shift * tanh(u))``,  ``a = loc_k + scale_k * (shift * tanh(v_k) + eps)``,
+
+    clamped to [-1, 1] with the gradient passed straight through. The output layer starts at zero, so the actor
+    starts as the BC policy itself, sampling included. It can only re-weight the mixture's components by at most
+    ``logit_shift`` (in logits) and move each component's draw by at most ``shift`` of that component's own
+    standard deviation, per action dimension.
+
+    The BC head (``head``) is read without gradient and held outside this module's parameters, so the actor's
+    optimiser and TorchRL's functional copies never touch it (a filtered-BC step on it, ``self_imitation``,
+    is seen at the next call).
+
+    - ``forward(embedding (..., D), sample=True)`` -> action (..., A): a draw (``sample``) or, without, the
+      shifted mean of the most probable shifted component.
+    - :meth:`candidates`: one draw from every component and the component probabilities, for an actor loss that
+      takes the exact expectation over the component choice (so the logit shift gets a gradient).
+    """
+
+    steering = True
+
+    def __init__(
+        self,
+        in_dim: int,
+        head: GMMHead,
+        hidden: Sequence[int] = (1024, 1024),
+        dropout: float = 0.5,
+        shift: float = 1.0,
+        logit_shift: float = 2.0,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"SteeredGMMActorNet dropout must be in [0, 1), got {dropout!r}")
+        if not 0.0 < shift <= 3.0 or not 0.0 <= logit_shift <= 10.0:
+            raise ValueError(
+                "SteeredGMMActorNet needs shift in (0, 3] (component standard deviations) and logit_shift in "
+                f"[0, 10]; got shift={shift!r}, logit_shift={logit_shift!r}"
+            )
+        if not isinstance(head, GMMHead):
+            raise TypeError(f"SteeredGMMActorNet steers a GMMHead, got {type(head).__name__}")
+        self.num_modes, self.action_dim = head.num_modes, head.action_dim
+        self.shift, self.logit_shift = float(shift), float(logit_shift)
+        self.body = _mlp(in_dim, hidden, dropout)
+        self.out = nn.Linear(hidden[-1] if hidden else in_dim, self.num_modes * (self.action_dim + 1))
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        object.__setattr__(self, "_bc_head", head)  # not a submodule: no parameters, no state-dict entries
+
+    @property
+    def bc_head(self) -> GMMHead:
+        return self._bc_head
+
+    def steered_mixture(self, embedding: torch.Tensor):  # noqa: ANN201
+        """``(loc (..., M, A), scale (..., M, A), logits (..., M), latent_shift (..., M, A))``: the BC head's
+        mixture (no gradient) with this actor's logit shift added, and its latent shift per component."""
+        with torch.no_grad():
+            loc, scale, logits = self._bc_head(embedding)
+        m, a = self.num_modes, self.action_dim
+        v, u = self.out(self.body(embedding.float())).split([m * a, m], dim=-1)
+        latent = self.shift * torch.tanh(v.unflatten(-1, (m, a)))
+        return loc, scale, logits + self.logit_shift * torch.tanh(u), latent
+
+    def forward(self, embedding: torch.Tensor, sample: bool = True) -> torch.Tensor:
+        loc, scale, logits, latent = self.steered_mixture(embedding)
+        if sample:
+            k = torch.distributions.Categorical(logits=logits).sample()
+            eps = torch.randn_like(loc[..., 0, :])
+        else:
+            k, eps = logits.argmax(-1), torch.zeros_like(loc[..., 0, :])
+        index = k[..., None, None].expand(*k.shape, 1, loc.shape[-1])
+        loc, scale, latent = (t.gather(-2, index).squeeze(-2) for t in (loc, scale, latent))
+        return clamp_straight_through(loc + scale * (latent + eps), -1.0, 1.0)
+
+    def candidates(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(actions (M, ..., A), probs (..., M))``: one steered draw from each component (its own noise) and the
+        steered component probabilities."""
+        loc, scale, logits, latent = self.steered_mixture(embedding)
+        actions = clamp_straight_through(loc + scale * (latent + torch.randn_like(loc)), -1.0, 1.0)
+        return actions.movedim(-2, 0), torch.softmax(logits, dim=-1)
+
+
+def is_steering(actor: nn.Module) -> bool:
+    """Whether ``actor`` (a net or a TensorDictModule around one) steers the BC mixture
+    (:class:`SteeredGMMActorNet`)."""
+    return bool(getattr(getattr(actor, "module", actor), "steering", False))
+
+
 def is_residual(actor: nn.Module) -> bool:
     """Whether ``actor`` (a net or a TensorDictModule around one) corrects the BC proposal."""
     return bool(getattr(getattr(actor, "module", actor), "residual", False))
@@ -203,9 +301,21 @@ def make_rl_actor(
     dropout: float = 0.5,
     residual_scale: float | None = None,
     bc_action_key: str = "bc_action",
+    steer: GMMHead | None = None,
+    steer_shift: float = 1.0,
+    steer_logit_shift: float = 2.0,
 ) -> TensorDictModule:
     """The RL actor as a TensorDictModule: ``("viola", "embedding")`` -> ``action`` (as ``TD3Loss`` expects);
-    with ``residual_scale``, a :class:`ResidualActorNet` that also reads the BC proposal at ``bc_action_key``."""
+    with ``residual_scale``, a :class:`ResidualActorNet` that also reads the BC proposal at ``bc_action_key``;
+    with ``steer`` (the BC policy's GMM head), a :class:`SteeredGMMActorNet` of that head."""
+    if steer is not None:
+        if residual_scale is not None:
+            raise ValueError("an RL actor either steers the BC mixture or corrects its draw: pass steer or "
+                             f"residual_scale, not both (residual_scale={residual_scale!r})")  # fmt: skip
+        return TensorDictModule(
+            SteeredGMMActorNet(embed_dim, steer, hidden, dropout, steer_shift, steer_logit_shift),
+            in_keys=[EMBEDDING_KEY], out_keys=["action"],
+        )  # fmt: skip
     if residual_scale is None:
         return TensorDictModule(
             RLActorNet(embed_dim, action_dim, hidden, dropout), in_keys=[EMBEDDING_KEY], out_keys=["action"]
@@ -376,7 +486,11 @@ class IBRLPolicy(WindowPolicy):
       computes a_RL as a correction of this same a_IL. With ``il_samples = N > 1`` a_IL is N draws (with
       ``il_sample``; the mode is one proposal however many are asked for), and with ``rl_proposal=False``
       the selector picks among those draws only (EMaQ's policy: the best of N BC samples).
-    - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal).
+    - ``mode="rl"``: the RL actor alone (plain TD3 acting; for a residual actor, the corrected BC proposal;
+      for a steering actor, :class:`SteeredGMMActorNet`, its draw from the steered mixture).
+
+    ``rl_sample``: whether a steering actor draws (True) or takes its steered mixture's most probable mean. A
+    steering actor gets no ``sigma`` noise: its draws are its exploration.
     """
 
     def __init__(
@@ -393,6 +507,7 @@ class IBRLPolicy(WindowPolicy):
         il_sample: bool = False,
         il_samples: int = 1,
         rl_proposal: bool = True,
+        rl_sample: bool = True,
     ) -> None:
         super().__init__(encoder, history=history)
         if mode not in ("ibrl", "rl"):
@@ -405,6 +520,7 @@ class IBRLPolicy(WindowPolicy):
         self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
         self.bc_head, self.rl_actor, self.selector = bc_head, rl_actor, selector
         self.sigma, self.mode, self.explore, self.il_sample = sigma, mode, explore, il_sample
+        self.rl_sample = rl_sample
 
     @torch.no_grad()
     def act(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -418,8 +534,14 @@ class IBRLPolicy(WindowPolicy):
         if self.mode == "ibrl" and not self.rl_proposal:
             action, idx, _ = self.selector(embedding, a_il)
             return action, torch.ones_like(idx, dtype=torch.bool)
-        a_rl = self.rl_actor(embedding, a_il[0]) if residual else self.rl_actor(embedding)
-        if self.explore and self.sigma > 0:
+        if residual:
+            a_rl = self.rl_actor(embedding, a_il[0])
+        elif is_steering(self.rl_actor):
+            a_rl = self.rl_actor(embedding, sample=self.rl_sample)
+        else:
+            a_rl = self.rl_actor(embedding)
+        if self.explore and self.sigma > 0 and not is_steering(self.rl_actor):
+            # (a steering actor explores with the mixture's own sampling: noise on top would leave its support)
             a_rl = a_rl + self.sigma * torch.randn_like(a_rl)
         a_rl = a_rl.clamp(-1, 1)
         if self.mode == "rl":

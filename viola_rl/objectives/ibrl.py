@@ -15,6 +15,13 @@ A residual actor (one whose ``in_keys`` include ``bc_action``, e.g. ``make_rl_ac
 corrects the BC proposal: the loss draws a_IL(s) (actor loss) and a_IL(s') (target) from ``bc_proposal`` and
 the actor reads it, so at s' the two IBRL candidates are a_IL(s') and its correction.
 
+A steering actor (:class:`~viola_rl.modules.actor_critic.SteeredGMMActorNet`) draws from the BC mixture with
+its own shifts of the component weights and of each component's latent noise. Its actor loss is the exact
+expectation over the component choice, ``-mean sum_k p_k min_heads Q(s, a_k)`` with one reparameterised draw
+``a_k`` per component, so the weight shift gets a gradient as well as the noise shift. The TD target and the
+conservative term use its draws as they are: each already carries its component's own noise, so no smoothing
+noise is added (``policy_noise`` is not used).
+
 With ``il_samples = N > 1`` the BC proposal at s' is N draws of the BC policy, and the target critic picks
 the best of the N draws and the RL proposal: with ``rl_proposal=False`` (no RL actor candidate, no actor
 loss) this is EMaQ's backup (Ghasemipour et al. 2021, "EMaQ: Expected-Max Q-Learning Operator"): the max over
@@ -47,7 +54,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import TD3Loss
 from torchrl.objectives.utils import distance_loss
 
-from viola_rl.modules.actor_critic import clamp_straight_through, ibrl_select
+from viola_rl.modules.actor_critic import clamp_straight_through, ibrl_select, is_steering
 from viola_rl.modules.encoder import EMBEDDING_KEY
 
 __all__ = ["IBRLLoss"]
@@ -147,12 +154,15 @@ class IBRLLoss(TD3Loss):
         self.feature_network = feature_network
         self.bootstrap, self.soft_beta = bootstrap, soft_beta
         self.residual = self.tensor_keys.bc_action in actor_network.in_keys
+        self.steering = is_steering(actor_network)
         self.cql_alpha, self.cql_actions = float(cql_alpha), int(cql_actions)
         self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
         if self.residual and bc_proposal is None:
             raise ValueError("a residual actor (it reads `bc_action`) needs the bc_proposal module")
 
     def _noisy(self, action: torch.Tensor) -> torch.Tensor:
+        if self.steering:  # a steered draw carries its component's own noise: no smoothing on top
+            return action
         noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
         # straight through: the actor loss keeps its gradient where the noise pushed an action past a bound
         return clamp_straight_through(action + noise, self.min_action, self.max_action)
@@ -190,6 +200,8 @@ class IBRLLoss(TD3Loss):
             zero = torch.zeros((), device=tensordict.device)
             return zero, {"state_action_value_actor": zero}
         td = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        if self.steering:
+            return self._steering_actor_loss(tensordict, td)
         if self.residual:
             td = self._with_bc_action(td)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
@@ -199,6 +211,22 @@ class IBRLLoss(TD3Loss):
         loss = self._reduce_loss(-q.min(0).values, tensordict=tensordict, weights=None)
         self._clear_weakrefs(tensordict, *_PARAMS)
         return loss, {"state_action_value_actor": q.detach()}
+
+    def _steering_actor_loss(
+        self, tensordict: TensorDictBase, td: TensorDictBase
+    ) -> tuple[torch.Tensor, dict]:
+        """``-mean_B sum_k p_k min_heads Q(s, a_k)``: one steered draw per mixture component, weighted by the
+        steered component probabilities (the exact expectation over the discrete choice)."""
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            actions, probs = self.actor_network.module.candidates(td.get(self.actor_network.in_keys[0]))
+        m = actions.shape[0]
+        cand = td.select(*self.qvalue_network.in_keys, strict=False).expand(m, *td.batch_size).clone()
+        cand.set(self.tensor_keys.action, actions)
+        q = self._q_all(cand, self._cached_detach_qvalue_network_params).min(0).values  # (M, B)
+        value = (q * probs.movedim(-1, 0)).sum(0)
+        loss = self._reduce_loss(-value, tensordict=tensordict, weights=None)
+        self._clear_weakrefs(tensordict, *_PARAMS)
+        return loss, {"state_action_value_actor": value.detach()}
 
     @torch.no_grad()
     def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

@@ -53,6 +53,9 @@ FIELD_HELP = {
     "and RL proposals), ibrl_soft (a softmax(soft_beta * Q) draw) or td3 (the RL actor alone)",
     "residual_scale": "in (0, 2]: the RL actor is a residual correction of the BC proposal of at most this much "
     "per action dimension (default: an action of its own, IBRL)",
+    "steer_shift": "in (0, 3]: the RL actor steers the BC mixture, shifting each component's latent noise by at "
+    "most this many of its standard deviations (default: none)",
+    "steer_logit_shift": "with --steer-shift: the largest shift of each component's logit",
     "il_proposal": "IBRL's BC proposal: sample (a draw from the BC policy's GMM) or mode (its most probable "
     "component's mean)",
     "soft_beta": "inverse temperature of --bootstrap ibrl_soft",

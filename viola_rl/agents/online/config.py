@@ -83,6 +83,16 @@ class OnlineConfig:
     correction of the BC proposal, ``a_IL + residual_scale * tanh(MLP([s, a_IL]))``, zero at the start (see
     :class:`~viola_rl.modules.actor_critic.ResidualActorNet`); it keeps the BC policy's sampling, which a
     deterministic actor loses."""
+    steer_shift: float | None = None
+    """None: no steering. A number in (0, 3]: the RL actor steers the frozen BC mixture from the inside (DSRL's
+    latent-space idea for the GMM: :class:`~viola_rl.modules.actor_critic.SteeredGMMActorNet`). It shifts each
+    component's latent noise by at most this many of that component's standard deviations, and the component
+    logits by at most ``steer_logit_shift``. It starts as the BC policy itself, sampling included, and never
+    leaves the mixture's support. With ``bootstrap="td3"`` it acts alone; with ``"ibrl"`` the critic also
+    weighs the BC draws against it. Needs ``rl_proposal``, no ``residual_scale``, no actor warm start and no
+    ``actor_bc_alpha`` (it starts as the BC policy; there is nothing to fit)."""
+    steer_logit_shift: float = 2.0
+    """With ``steer_shift``: the largest change, in logits, the actor makes to each component's weight."""
     il_proposal: Literal["sample", "mode"] = "sample"
     """IBRL's BC proposal, for acting and in the TD target: a draw from the BC policy's GMM (the way the BC
     policy acts, and is evaluated in the paper) or its most probable component's mean (IBRL's deterministic
@@ -180,6 +190,15 @@ class OnlineConfig:
                 f"OnlineConfig.residual_scale must be in (0, 2] (actions lie in [-1, 1]) or None, "
                 f"got {self.residual_scale!r}"
             )
+        if self.steer_shift is not None and not 0 < self.steer_shift <= 3:
+            raise ValueError(
+                "OnlineConfig.steer_shift (component standard deviations) must be in (0, 3] or None, "
+                f"got {self.steer_shift!r}"
+            )
+        if not 0 <= self.steer_logit_shift <= 10:
+            raise ValueError(
+                f"OnlineConfig.steer_logit_shift must be in [0, 10], got {self.steer_logit_shift!r}"
+            )
         if self.cql_alpha < 0:
             raise ValueError(f"OnlineConfig.cql_alpha must be >= 0, got {self.cql_alpha!r}")
         if self.actor_bc_alpha is not None and not self.actor_bc_alpha > 0:
@@ -204,6 +223,16 @@ class OnlineConfig:
                 "OnlineConfig.rl_proposal=False (no RL actor) needs bootstrap 'ibrl' or 'ibrl_soft', no "
                 f"residual_scale and actor_pretrain_steps=0; got bootstrap={self.bootstrap!r}, "
                 f"residual_scale={self.residual_scale!r}, actor_pretrain_steps={self.actor_pretrain_steps!r}"
+            )
+        if self.steer_shift is not None and (
+            not self.rl_proposal or self.residual_scale is not None or self.actor_pretrain_steps
+            or self.actor_bc_alpha is not None
+        ):  # fmt: skip
+            raise ValueError(
+                "OnlineConfig.steer_shift (an actor steering the BC mixture, which starts as the BC policy) needs "
+                "rl_proposal=True, no residual_scale, actor_pretrain_steps=0 and actor_bc_alpha=None; got "
+                f"rl_proposal={self.rl_proposal!r}, residual_scale={self.residual_scale!r}, "
+                f"actor_pretrain_steps={self.actor_pretrain_steps!r}, actor_bc_alpha={self.actor_bc_alpha!r}"
             )
         if self.method != "ibrl" or not self.finetune_encoder:
             return

@@ -10,7 +10,8 @@ loss (its own learning rate); the CNN trunks stay frozen (their outputs are what
 Acting and the TD target take the critic's choice between the BC proposal (a GMM draw, or its mode) and the RL
 actor's (``bootstrap``). Without an RL actor (``rl_proposal=False``, ``il_samples=N``) the critic picks the best
 of N draws of the BC policy (EMaQ's operator); ``self_imitation=True`` adds filtered BC's step on the GMM head
-to every update.
+to every update. With ``steer_shift`` the RL actor steers the BC head's own mixture
+(:class:`~viola_rl.modules.actor_critic.SteeredGMMActorNet`) instead of proposing an action of its own.
 """
 
 from __future__ import annotations
@@ -45,11 +46,13 @@ class IBRLFinetuner(OnlineFinetuner):
     def _build(self) -> None:
         cfg, pc = self.config, self.policy_config
         # this order of construction draws the initial weights from cfg.seed as earlier versions did
-        self.actor = make_rl_actor(
-            pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout, residual_scale=cfg.residual_scale
-        )
-        critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
         self.bc_proposal = make_bc_proposal(self.bc.policy, sample=cfg.il_proposal == "sample")
+        steer = None if cfg.steer_shift is None else self.bc_proposal.module.head
+        self.actor = make_rl_actor(
+            pc.embed_dim, pc.action_dim, cfg.hidden, cfg.actor_dropout, residual_scale=cfg.residual_scale,
+            steer=steer, steer_shift=cfg.steer_shift or 1.0, steer_logit_shift=cfg.steer_logit_shift,
+        )  # fmt: skip
+        critic = make_critic(pc.embed_dim, pc.action_dim, cfg.hidden)
         # the mode is one proposal, however many draws are asked for
         self._il_samples = cfg.il_samples if cfg.il_proposal == "sample" else 1
         self.loss = IBRLLoss(
@@ -94,12 +97,13 @@ class IBRLFinetuner(OnlineFinetuner):
             self.encoder, self.bc_head, self.actor.module, self.selector, history=self.history,
             sigma=self.config.sigma, mode=mode, explore=explore,
             il_sample=self.config.il_proposal == "sample", il_samples=self._il_samples,
-            rl_proposal=self.config.rl_proposal or mode != "ibrl",
+            rl_proposal=self.config.rl_proposal or mode != "ibrl", rl_sample=True,
         )  # fmt: skip
 
     def _set_predict_mode(self, policy: IBRLPolicy, deterministic: bool) -> None:
         policy.explore = False  # the RL actor's mean; the BC proposal is a GMM sample unless deterministic
         policy.il_sample = self.config.il_proposal == "sample" and not deterministic
+        policy.rl_sample = not deterministic  # a steering actor draws from its mixture, as the BC policy does
 
     def _eval_mode(self, on: bool) -> None:
         self.actor.train(not on)  # dropout only in updates: IBRL acts with the actor in eval mode
