@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from tests.online.tiny import BowlCritic as _BowlCritic
 from viola_rl.modules.actor_critic import (
     IBRLSelector,
     QNet,
@@ -24,17 +25,6 @@ from viola_rl.objectives.ibrl import IBRLLoss
 
 D, A, B = 8, 3, 6
 GAMMA = 0.99
-
-
-class _BowlCritic(nn.Module):
-    """Test fixture: Q(s, a) = 5 - |a - center|^2, so the proposal nearest ``center`` wins."""
-
-    def __init__(self, center: torch.Tensor) -> None:
-        super().__init__()
-        self.center = nn.Parameter(center.clone())
-
-    def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return 5.0 - ((action - self.center) ** 2).sum(-1, keepdim=True)
 
 
 class _ConstantAction(nn.Module):

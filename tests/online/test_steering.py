@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from tests.online.tiny import ONLINE, tiny_bc
+from tests.online.tiny import BowlCritic as _BowlCritic
 from viola_rl.agents.online import OnlineFinetuner
 from viola_rl.agents.online.config import OnlineConfig
 from viola_rl.modules.actor_critic import (
@@ -37,15 +38,20 @@ def _two_mode_head(std_logit: float = -2.0) -> GMMHead:
     return head
 
 
-class _BowlCritic(nn.Module):
-    """Q(s, a) = 5 - |a - center|^2."""
-
-    def __init__(self, center: torch.Tensor) -> None:
-        super().__init__()
-        self.center = nn.Parameter(center.clone())
-
-    def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return 5.0 - ((action - self.center) ** 2).sum(-1, keepdim=True)
+def _transitions(b: int) -> TensorDict:
+    """A batch of b transitions with random embeddings and no reward (the bowl critic decides everything)."""
+    return TensorDict(
+        {
+            EMBEDDING_KEY: torch.randn(b, D),
+            "action": torch.zeros(b, A),
+            "steps_to_next_obs": torch.ones(b, 1),
+            ("next", *EMBEDDING_KEY): torch.randn(b, D),
+            ("next", "reward"): torch.zeros(b, 1),
+            ("next", "done"): torch.zeros(b, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(b, 1, dtype=torch.bool),
+        },
+        [b],
+    )
 
 
 def test_steered_actor_starts_as_the_bc_mixture_and_owns_none_of_its_weights():
@@ -111,18 +117,7 @@ def test_steering_loss_moves_weight_and_noise_toward_the_critics_peak_and_leaves
         params["module", "center"].data.copy_(center.expand(2, -1))
     opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-2)
     b = 64
-    td = TensorDict(
-        {
-            EMBEDDING_KEY: torch.randn(b, D),
-            "action": torch.zeros(b, A),
-            "steps_to_next_obs": torch.ones(b, 1),
-            ("next", *EMBEDDING_KEY): torch.randn(b, D),
-            ("next", "reward"): torch.zeros(b, 1),
-            ("next", "done"): torch.zeros(b, 1, dtype=torch.bool),
-            ("next", "terminated"): torch.zeros(b, 1, dtype=torch.bool),
-        },
-        [b],
-    )
+    td = _transitions(b)
     first = None
     for _ in range(200):
         out = loss(td)
@@ -216,18 +211,7 @@ def test_steering_targets_add_no_smoothing_noise():
     for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
         params["module", "center"].data.zero_()
     b = 32
-    td = TensorDict(
-        {
-            EMBEDDING_KEY: torch.randn(b, D),
-            "action": torch.zeros(b, A),
-            "steps_to_next_obs": torch.ones(b, 1),
-            ("next", *EMBEDDING_KEY): torch.randn(b, D),
-            ("next", "reward"): torch.zeros(b, 1),
-            ("next", "done"): torch.zeros(b, 1, dtype=torch.bool),
-            ("next", "terminated"): torch.zeros(b, 1, dtype=torch.bool),
-        },
-        [b],
-    )
+    td = _transitions(b)
     out = loss(td)
     mode = torch.tanh(torch.tensor(0.55))  # |loc| on every dim
     expected = torch.full((b,), 0.99 * (5.0 - A * float(mode) ** 2))

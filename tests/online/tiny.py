@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from viola_rl.agents.imitation import ImitationAgent
 
@@ -28,3 +29,14 @@ def tiny_viola_bc(k: int = 4) -> ImitationAgent:
     cfg.pop("patch_grid")
     rpn = ProposalModule(SimRPN(width=8, channels=16).configure(k=k))
     return ImitationAgent("sorting", None, preset="quick", logger=None, proposal_module=rpn, **cfg)
+
+
+class BowlCritic(nn.Module):
+    """A critic head with a known peak: Q(s, a) = 5 - |a - center|^2, so the proposal nearest ``center`` wins."""
+
+    def __init__(self, center: torch.Tensor) -> None:
+        super().__init__()
+        self.center = nn.Parameter(center.clone())
+
+    def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return 5.0 - ((action - self.center) ** 2).sum(-1, keepdim=True)
