@@ -72,7 +72,8 @@ def rank_states(ft, buffer, states: int, draws: int, seed: int) -> dict:  # noqa
         dist_draws = (a_bc - a_demo[None]).norm(dim=-1)  # (draws, B)
         report = {
             "config": {k: ft.config.to_dict()[k] for k in ("method", "rl_proposal", "il_samples", "self_imitation",
-                                                           "residual_scale", "actor_bc_alpha", "cql_alpha")},
+                                                           "residual_scale", "actor_bc_alpha", "cql_alpha",
+                                                           "cql_precision")},
             "frames": ft.frames, "updates": ft.updates, "states": int(emb.shape[0]), "draws": draws,
             "q_demo_mean": float(q_demo.mean()), "q_demo_std_over_states": float(q_demo.std()),
             "q_spread_over_draws_mean": float((q_bc.max(0).values - q_bc.min(0).values).mean()),
@@ -118,7 +119,8 @@ def pretrain_reports(args, **settings) -> list[dict]:  # noqa: ANN001
         )
     bc = ImitationAgent.load(args.pretrain)  # any family with an object-centric encoder
     common = dict(method="ibrl", rl_proposal=False, il_samples=args.il_samples, seed=args.seed,
-                  critic_pretrain_steps=args.critic_steps, cql_calibrated=True, **settings)  # fmt: skip
+                  critic_pretrain_steps=args.critic_steps, cql_calibrated=True,
+                  cql_precision=args.cql_precision, **settings)  # fmt: skip
     # every demo's transitions, encoded once, with the Monte-Carlo return Cal-QL's bound reads
     everything = OnlineReplay(OnlineConfig(**common, cql_alpha=1.0), bc.encoder, bc.policy_config.history)
     everything.load_demos(args.dataset, bc.policy_config.num_proposals)
@@ -135,7 +137,8 @@ def pretrain_reports(args, **settings) -> list[dict]:  # noqa: ANN001
         metrics = ft.warm_start()
         for name, split_rows in (("train demos", train_rows), ("held-out demos", heldout_rows)):
             report = rank_states(ft, split_rows, args.states, args.draws, args.seed)
-            report["folder"] = f"cql_alpha={alpha:g}, {args.critic_steps} steps: {name}"
+            prec = "" if args.cql_precision == "fp32" else f", cql_precision={args.cql_precision}"
+            report["folder"] = f"cql_alpha={alpha:g}{prec}, {args.critic_steps} steps: {name}"
             report["warm_start"] = {k: round(float(v), 5) for k, v in metrics.items()}
             report["demos"] = {"train": n_train, "heldout": args.heldout_demos, "dataset": str(args.dataset)}
             reports.append(report)
@@ -193,6 +196,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--heldout-demos", type=int, default=10, help="with --pretrain: last demos kept out")
     p.add_argument("--critic-steps", type=int, default=3000, help="with --pretrain: critic warm-start steps")
     p.add_argument("--cql-alpha", type=float, nargs="+", default=[0.0, 1.0, 5.0])
+    p.add_argument(
+        "--cql-precision", choices=("fp32", "auto"), default="fp32",
+        help="with --pretrain: precision of the conservative term's out-of-data Q values (OnlineConfig.cql_precision)",
+    )  # fmt: skip
     p.add_argument(
         "--il-samples", type=int, default=4, help="with --pretrain: BC draws the selector picks among"
     )

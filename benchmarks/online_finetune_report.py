@@ -50,6 +50,8 @@ def _label(method: str, args: dict) -> str:
         extra.append(f"{args['bootstrap']} selection")
     if args.get("cql_alpha"):
         extra.append(f"Cal-QL critic, alpha {args['cql_alpha']}")
+        if args.get("cql_precision", "fp32") != "fp32":
+            extra.append(f"its term's precision {args['cql_precision']}")
     if args.get("actor_bc_alpha"):
         extra.append(f"TD3+BC actor, alpha {args['actor_bc_alpha']}")
     if args.get("actor_pretrain_steps") or args.get("critic_pretrain_steps"):

@@ -118,6 +118,12 @@ class Args:
         0.0,
         "IBRL: > 0 adds a conservative (Cal-QL) term of this weight to the critic loss; 0 keeps IBRL's critic",
     )
+    cql_precision: Literal["fp32", "auto"] = help_field(
+        "fp32",
+        "IBRL with --cql-alpha: precision of the conservative term's out-of-data Q values, most of an update's "
+        "critic work: fp32, or auto (bf16 autocast where the hardware has bf16 kernels; the TD term and acting "
+        "stay fp32)",
+    )
     il_samples: int = help_field(1, "IBRL: BC proposals per state that the critic chooses among (IBRL: 1)")
     rl_proposal: bool = help_field(
         True,
@@ -352,7 +358,8 @@ def main(argv: list[str] | None = None) -> None:
                                     actor_bc_alpha=args.actor_bc_alpha or None,
                                     residual_scale=args.residual_scale or None, bootstrap=args.bootstrap,
                                     steer_shift=args.steer_shift or None,
-                                    cql_alpha=args.cql_alpha, il_samples=args.il_samples,
+                                    cql_alpha=args.cql_alpha, cql_precision=args.cql_precision,
+                                    il_samples=args.il_samples,
                                     rl_proposal=args.rl_proposal,
                                     self_imitation=args.self_imitation, awr_beta=args.awr_beta,
                                     seed=args.seed)  # fmt: skip

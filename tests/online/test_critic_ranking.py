@@ -49,7 +49,7 @@ def test_pretrain_probe_ranks_fresh_critics_on_train_and_heldout_demo_states(
     script = load_script("benchmarks/critic_ranking.py")
     model = tmp_path / "bc.pt"
     tiny_viola_bc().save(model)
-    args = argparse.Namespace(pretrain=str(model), dataset=str(viola_demos), heldout_demos=1, critic_steps=300,
+    args = argparse.Namespace(pretrain=str(model), dataset=str(viola_demos), heldout_demos=1, critic_steps=300, cql_precision="fp32",
                               cql_alpha=[0.0, 2.0], il_samples=4, states=64, draws=8, seed=0)  # fmt: skip
     reports = script.pretrain_reports(args, batch_size=16, hidden=(32, 32), lr=1e-3)
     assert [r["folder"].split(":")[1].strip() for r in reports] == ["train demos", "held-out demos"] * 2

@@ -8,6 +8,7 @@ import torch
 from tests.online.tiny import ONLINE, tiny_bc, tiny_viola_bc
 from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.agents.online import OnlineFinetuner
+from viola_rl.hardware import autocast_dtype
 from viola_rl.modules.encoder import ObjectCentricEncoder
 from viola_rl.modules.policies import find_module
 
@@ -325,6 +326,12 @@ def test_cql_finetuner_stores_returns_with_the_demos_and_reports_the_penalty(dem
     assert returns.max() == 1.0 and 0 < returns.min() < 1  # every demo ends in success: gamma ** steps to go
     metrics = ft.update()
     assert "cql_penalty" in metrics and metrics["cql_penalty"] != 0.0
+    assert ft.loss.cql_autocast is None  # fp32 unless asked
+    # "auto": the hardware's low precision for the term where it has bf16 kernels (None, fp32, elsewhere)
+    auto = OnlineFinetuner(tiny_bc(), dataset=demos, cql_alpha=0.5, cql_precision="auto", **ONLINE)
+    assert auto.loss.cql_autocast == autocast_dtype(auto.bc.device, "auto")
+    with pytest.raises(ValueError, match="cql_precision"):
+        OnlineFinetuner(tiny_bc(), dataset=demos, cql_precision="bf8", **ONLINE)
 
 
 def test_emaq_finetuner_trains_no_actor_and_self_imitation_steps_the_bc_head(demos):

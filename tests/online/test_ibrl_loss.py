@@ -416,3 +416,33 @@ def test_residual_actor_past_a_bound_can_be_pulled_back():
     torch.testing.assert_close(out, torch.ones(4, A))
     (out - 0.5).pow(2).sum().backward()  # minimise |a - 0.5|^2: pull the action down
     assert float(actor.out.bias.grad.abs().min()) > 0
+
+
+def test_cql_term_in_bf16_matches_fp32_and_trains_the_critic():
+    """``cql_autocast=torch.bfloat16``: the out-of-data Q values under bf16 autocast give the fp32 term to bf16
+    rounding, and its gradient reaches every critic weight; the TD term stays fp32."""
+    torch.manual_seed(0)
+    penalties, grads = {}, {}
+    for dtype in (None, torch.bfloat16):
+        torch.manual_seed(0)
+        actor, critic = make_rl_actor(D, A, (32,), dropout=0.0), make_critic(D, A, (64, 64))
+        bc = TensorDictModule(
+            _ConstantAction(torch.zeros(A)), in_keys=[EMBEDDING_KEY], out_keys=["bc_action"]
+        )
+        loss = IBRLLoss(actor, critic, bc, bounds=(-1.0, 1.0), cql_alpha=1.0, cql_autocast=dtype)
+        loss.make_value_estimator(gamma=GAMMA)
+        td = _batch()
+        torch.manual_seed(1)  # the same uniform and policy actions in both precisions
+        q_data = loss._q_all(td, loss.qvalue_network_params)
+        penalty = loss.cql_penalty(td, q_data)
+        assert penalty.dtype == torch.float32
+        penalty.sum().backward()
+        penalties[dtype] = penalty.detach()
+        grads[dtype] = torch.cat([p.grad.flatten() for p in loss.qvalue_network_params.values(True, True)])
+    torch.testing.assert_close(penalties[torch.bfloat16], penalties[None], atol=0.05, rtol=0.02)
+    assert not torch.equal(penalties[torch.bfloat16], penalties[None])  # it did run in bf16
+    cos = torch.nn.functional.cosine_similarity(grads[torch.bfloat16], grads[None], dim=0)
+    assert float(cos) > 0.98 and bool((grads[torch.bfloat16] != 0).any())
+    with pytest.raises(ValueError, match="cql_autocast"):
+        IBRLLoss(_zero_actor(), make_critic(D, A, (8,)), bounds=(-1.0, 1.0), bootstrap="td3",
+                 cql_autocast=torch.float64)  # fmt: skip

@@ -94,6 +94,10 @@ class IBRLLoss(TD3Loss):
         il_samples: BC proposals drawn per next state (IBRL: 1); the target takes the best-scored one.
         rl_proposal: whether the RL actor's proposal is a candidate (IBRL: yes). ``False`` (with
             ``bootstrap="ibrl"`` or ``"ibrl_soft"``) backs up from the BC draws only and ``loss_actor`` is 0.
+        cql_autocast: None (fp32), or the autocast dtype of the conservative term's out-of-data Q values
+            (``2 * cql_actions`` per state and head, forward and backward: most of an update's critic work).
+            The TD term, the targets, the actor loss and acting stay fp32, and the term's data-action values
+            are the TD term's fp32 ones.
 
     Input keys (flat batch [B]): ``("viola", "embedding")`` (or the feature network's inputs), ``action``,
     ``("next", "viola", "embedding")``, ``("next", "reward")`` (the n-step return), ``("next", "done")``,
@@ -133,6 +137,7 @@ class IBRLLoss(TD3Loss):
         cql_actions: int = 4,
         il_samples: int = 1,
         rl_proposal: bool = True,
+        cql_autocast: torch.dtype | None = None,
     ) -> None:
         if cql_alpha < 0 or cql_actions < 1:
             raise ValueError(f"need cql_alpha >= 0 and cql_actions >= 1, got {cql_alpha!r}, {cql_actions!r}")
@@ -156,6 +161,11 @@ class IBRLLoss(TD3Loss):
         self.residual = self.tensor_keys.bc_action in actor_network.in_keys
         self.steering = is_steering(actor_network)
         self.cql_alpha, self.cql_actions = float(cql_alpha), int(cql_actions)
+        if cql_autocast not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(
+                f"cql_autocast must be None, torch.bfloat16 or torch.float16, got {cql_autocast!r}"
+            )
+        self.cql_autocast = cql_autocast
         self.il_samples, self.rl_proposal = int(il_samples), bool(rl_proposal)
         if self.residual and bc_proposal is None:
             raise ValueError("a residual actor (it reads `bc_action`) needs the bc_proposal module")
@@ -278,7 +288,11 @@ class IBRLLoss(TD3Loss):
         actions = torch.cat([a_rand + self.min_action, a_pol])  # (2n, B, A)
         ood = td.select(*self.qvalue_network.in_keys, strict=False).expand(2 * n, *batch).clone()
         ood.set(self.tensor_keys.action, actions)
-        q_ood = self._q_all(ood, self.qvalue_network_params)  # (heads, 2n, B)
+        if self.cql_autocast is None:
+            q_ood = self._q_all(ood, self.qvalue_network_params)  # (heads, 2n, B)
+        else:  # the bulk of an update's critic work, in the hardware's low precision (see the class doc)
+            with torch.autocast(device_type=a_data.device.type, dtype=self.cql_autocast):
+                q_ood = self._q_all(ood, self.qvalue_network_params).float()
         mc = td.get(self.tensor_keys.mc_return, None)
         if mc is not None:  # Cal-QL: never push a value below the return that was achieved from the state
             q_ood = torch.maximum(q_ood, mc.reshape(1, 1, -1).to(q_ood.dtype))

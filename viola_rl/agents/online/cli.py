@@ -70,6 +70,8 @@ FIELD_HELP = {
     "cql_alpha": "weight of a conservative (CQL-style) critic term (0: IBRL as published)",
     "cql_actions": "uniform actions (and as many RL-actor actions) in the conservative term",
     "cql_calibrated": "with --cql-alpha: Cal-QL's bound, out-of-data values raised to the Monte-Carlo return",
+    "cql_precision": "with --cql-alpha: fp32, or auto (bf16 autocast for the conservative term's out-of-data Q "
+    "values where the hardware has bf16 kernels; the TD term and acting stay fp32)",
     "offline_fraction": "share of each batch drawn from the demonstrations, in (0, 1)",
     "online_capacity": "transitions the online replay buffer holds",
     "num_demos": "demonstrations loaded into the offline buffer (default: all)",

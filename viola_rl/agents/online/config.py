@@ -126,6 +126,13 @@ class OnlineConfig:
     Sorting: the critic scored actions the data never took (the actor's drift to the action bounds) above the
     demos' own."""
     cql_actions: int = 4
+    cql_precision: Literal["fp32", "auto"] = "fp32"
+    """With ``cql_alpha``: the precision of the conservative term's out-of-data Q values, most of an update's
+    critic work (8 actions per state with ``cql_actions=4``, each head, forward and backward). ``"fp32"``: full
+    precision. ``"auto"``: bf16 autocast where the hardware has bf16 kernels (a CPU with AMX or AVX-512-bf16,
+    or CUDA: :func:`viola_rl.hardware.autocast_dtype`), fp32 elsewhere. The TD term, the targets and acting
+    stay fp32 either way. ``"fp32"`` stays the default until ``"auto"`` is shown to rank actions as well
+    (``benchmarks/critic_ranking.py --pretrain ... --cql-precision auto``)."""
     cql_calibrated: bool = True
     """With ``cql_alpha``: Cal-QL's lower bound, the out-of-data values in that term are raised to at least the
     state's Monte-Carlo return (stored with every transition as ``mc_return``)."""
@@ -148,6 +155,7 @@ class OnlineConfig:
             ("awr_target", ("mc", "td")),
             ("bootstrap", ("ibrl", "ibrl_soft", "td3")),
             ("il_proposal", ("sample", "mode")),
+            ("cql_precision", ("fp32", "auto")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(

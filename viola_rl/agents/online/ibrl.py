@@ -22,6 +22,7 @@ from torchrl.objectives import SoftUpdate
 
 from viola_rl.agents.online.base import OnlineFinetuner
 from viola_rl.agents.online.common import _head_actor
+from viola_rl.hardware import autocast_dtype
 from viola_rl.modules.actor_critic import (
     IBRLPolicy,
     IBRLSelector,
@@ -60,6 +61,7 @@ class IBRLFinetuner(OnlineFinetuner):
             noise_clip=cfg.noise_clip, bootstrap=cfg.bootstrap, soft_beta=cfg.soft_beta,
             feature_network=self.feature, cql_alpha=cfg.cql_alpha, cql_actions=cfg.cql_actions,
             il_samples=self._il_samples, rl_proposal=cfg.rl_proposal,
+            cql_autocast=autocast_dtype(self.bc.device, cfg.cql_precision),
         )  # fmt: skip
         self.loss.make_value_estimator(gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
