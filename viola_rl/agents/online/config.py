@@ -131,8 +131,9 @@ class OnlineConfig:
     critic work (8 actions per state with ``cql_actions=4``, each head, forward and backward). ``"fp32"``: full
     precision. ``"auto"``: bf16 autocast where the hardware has bf16 kernels (a CPU with AMX or AVX-512-bf16,
     or CUDA: :func:`viola_rl.hardware.autocast_dtype`), fp32 elsewhere. The TD term, the targets and acting
-    stay fp32 either way. ``"fp32"`` stays the default until ``"auto"`` is shown to rank actions as well
-    (``benchmarks/critic_ranking.py --pretrain ... --cql-precision auto``)."""
+    stay fp32 either way. On Sorting's demos a critic warm-started with ``"auto"`` ranked BC draws as the
+    fp32 one did (``results/critic_pretrain_sorting_bf16.md``). ``"fp32"`` stays the default while the online
+    runs that started with it are compared."""
     cql_calibrated: bool = True
     """With ``cql_alpha``: Cal-QL's lower bound, the out-of-data values in that term are raised to at least the
     state's Monte-Carlo return (stored with every transition as ``mc_return``)."""
