@@ -130,6 +130,7 @@ def pretrain_reports(args, **settings) -> list[dict]:  # noqa: ANN001
     cut = sum(lengths[:n_train])
     train_rows, heldout_rows = rows[:cut], rows[cut:]
     reports = []
+    prec = "" if args.cql_precision == "fp32" else f", cql_precision={args.cql_precision}"
     for alpha in args.cql_alpha:
         ft = OnlineFinetuner(bc, dataset=args.dataset, **common, cql_alpha=alpha)
         ft.data.reset(len(train_rows))
@@ -137,7 +138,6 @@ def pretrain_reports(args, **settings) -> list[dict]:  # noqa: ANN001
         metrics = ft.warm_start()
         for name, split_rows in (("train demos", train_rows), ("held-out demos", heldout_rows)):
             report = rank_states(ft, split_rows, args.states, args.draws, args.seed)
-            prec = "" if args.cql_precision == "fp32" else f", cql_precision={args.cql_precision}"
             report["folder"] = f"cql_alpha={alpha:g}{prec}, {args.critic_steps} steps: {name}"
             report["warm_start"] = {k: round(float(v), 5) for k, v in metrics.items()}
             report["demos"] = {"train": n_train, "heldout": args.heldout_demos, "dataset": str(args.dataset)}

@@ -89,8 +89,9 @@ def main(argv: list[str] | None = None) -> None:
         f"{machine_line(machine)}; commit `{commit}`; load average {load0} at start, {machine['load_average']} at "
         f"end{f' ({args.note})' if args.note else ''}.",
         "",
-        f"Each worker count ran {args.repeats} round(s) of {args.episodes} episodes of horizon {args.horizon}, "
-        f"the rounds in alternating order. Command: `{cmd}`",
+        f"Each worker count ran {args.repeats} round(s) of {args.episodes} episodes of horizon {args.horizon} "
+        f"(the first {args.episodes} stored scenes of run 0, the `val` split), the rounds in alternating order. "
+        f"Command: `{cmd}`",
     ]  # fmt: skip
     atomic_write_text(out.with_suffix(".md"), "\n".join(md) + "\n")
     print("\n".join(md))

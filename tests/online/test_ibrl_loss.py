@@ -421,7 +421,6 @@ def test_residual_actor_past_a_bound_can_be_pulled_back():
 def test_cql_term_in_bf16_matches_fp32_and_trains_the_critic():
     """``cql_autocast=torch.bfloat16``: the out-of-data Q values under bf16 autocast give the fp32 term to bf16
     rounding, and its gradient reaches every critic weight; the TD term stays fp32."""
-    torch.manual_seed(0)
     penalties, grads = {}, {}
     for dtype in (None, torch.bfloat16):
         torch.manual_seed(0)
