@@ -19,10 +19,10 @@ from .quiet import quiet_robosuite_import  # noqa: E402
 quiet_robosuite_import()
 
 from . import experts, initial_states  # noqa: E402, F401  (documented as viola_envs.<module>)
-from .core import TASKS, VARIANTS, TaskEnv, make_task  # noqa: E402
+from .core import TASKS, VARIANTS, TaskEnv, make_task, subgoal_names  # noqa: E402
 from .meshes import RENDER_QUALITIES  # noqa: E402
 
-__all__ = ["RENDER_QUALITIES", "TASKS", "VARIANTS", "TaskEnv", "make_task"]
+__all__ = ["RENDER_QUALITIES", "TASKS", "VARIANTS", "TaskEnv", "make_task", "subgoal_names"]
 
 # The Gymnasium registration lives in envs/gym_env.py; only skip it while that module does not exist,
 # so that real import errors inside it are not hidden.

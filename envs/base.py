@@ -27,6 +27,10 @@ Subclass hooks (override in a task class; see `viola_envs.sorting.SortingEnv` fo
   ground-truth box (default: every object created with ``obj_type="visual"``).
 - ``_extra_object_state(self) -> np.ndarray``: optional, extra entries appended to the privileged
   ``object`` observation vector (e.g. stove state).
+- ``SUBGOALS`` (class attribute, tuple of names) and ``subgoal_states(self) -> np.ndarray``: optional, the
+  task's stages in the order a solution passes them, and which of them hold now (bool, one per name).
+  `TaskEnv` keeps which were ever reached in an episode, and evaluation records them, so a failed episode
+  says how far it got. ``held(name)`` and ``lifted(name)`` are the usual first stages.
 - class attributes: ``AGENTVIEW_POSE = (pos(3), quat_wxyz(4))`` (default: the Sorting/Stacking pose of
   docs/tasks.md),
   ``HORIZONS = {"canonical": ..., "placement": ..., "distractor": ..., "camera_jitter": ...}``,
@@ -76,6 +80,8 @@ CULL_GROUP = 5
 FAST_PRIMITIVE_QUALITY = {"numquads": 1, "numslices": 16, "numstacks": 8}
 
 Region = tuple[float, float, float, float]  # (x_lo, x_hi, y_lo, y_hi) in the table frame
+#: how far (m) above its pose at the episode's start a held object must be to count as lifted (`lifted`)
+LIFT_HEIGHT = 0.03
 
 
 @dataclass
@@ -245,6 +251,29 @@ class ViolaTableEnv(ManipulationEnv):
 
     def _extra_object_state(self) -> np.ndarray:
         return np.zeros(0)
+
+    #: the task's sub-goals, in the order a solution reaches them (see `subgoal_states`)
+    SUBGOALS: tuple[str, ...] = ()
+
+    def subgoal_states(self) -> np.ndarray:
+        """Which of ``SUBGOALS`` hold at the current state, bool ``(len(SUBGOALS),)``. Default: none."""
+        return np.zeros(0, dtype=bool)
+
+    def mark_episode_start(self) -> None:
+        """Remember every object's position as the episode's start (`lifted` measures from it); `TaskEnv`
+        calls it after each reset and each loaded state."""
+        self._start_pos = {name: pos for name, (pos, _) in self.object_poses().items()}
+
+    def held(self, name: str) -> bool:
+        """robosuite's grasp check: both finger pads touch object ``name``."""
+        return bool(self._check_grasp(gripper=self.robots[0].gripper, object_geoms=self.objects[name]))
+
+    def lifted(self, name: str) -> bool:
+        """Object ``name`` is held and at least `LIFT_HEIGHT` above where it was at the episode's start."""
+        start = getattr(self, "_start_pos", {}).get(name)
+        if start is None or self.body_pos(name)[2] - start[2] < LIFT_HEIGHT:
+            return False
+        return self.held(name)
 
     # ------------------------------------------------------------------ model
     @property

@@ -63,6 +63,13 @@ def _task_class(task: str) -> type[ViolaTableEnv]:
     return getattr(importlib.import_module(module), name)
 
 
+def subgoal_names(task: str) -> tuple[str, ...]:
+    """The sub-goals of ``task`` in its order (``SUBGOALS`` of its env class; docs/tasks.md)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
+    return tuple(_task_class(task).SUBGOALS)
+
+
 def controller_config(controller: str) -> dict:
     """robosuite composite controller config for the Panda: OSC_POSE (7-D) or OSC_POSITION (4-D)."""
     if controller not in CONTROLLERS:
@@ -170,6 +177,9 @@ class TaskEnv:
         self._done = False
         self._raw_obs: dict = {}
         self._ever_reset = False
+        #: the task's sub-goals (`ViolaTableEnv.SUBGOALS`); ``info["subgoals"]`` says which the episode reached
+        self.subgoal_names: tuple[str, ...] = tuple(cls.SUBGOALS)
+        self._reached = np.zeros(len(self.subgoal_names), dtype=bool)
 
     # ------------------------------------------------------------------ spec
     def obs_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -238,7 +248,13 @@ class TaskEnv:
         self._step = 0
         self._done = False
         self._raw_obs = self.env._get_observations(force_update=True)
+        self.env.mark_episode_start()
+        self._reached = np.asarray(self.env.subgoal_states(), dtype=bool).copy()
         return self._get_obs()
+
+    def subgoals_reached(self) -> dict[str, bool]:
+        """{sub-goal: reached at some step of this episode} (`ViolaTableEnv.SUBGOALS`, in the task's order)."""
+        return dict(zip(self.subgoal_names, self._reached.tolist()))
 
     def _check_action(self, action) -> np.ndarray:
         return check_action(action, self.action_dim, self.controller)
@@ -267,13 +283,18 @@ class TaskEnv:
                 logger.warning("%s: simulation became unstable at step %d", self.task, self._step)
             failure = True
         self._step += 1
+        if not failure:
+            self._reached |= np.asarray(self.env.subgoal_states(), dtype=bool)
         success = (not failure) and bool(self.env._check_success())
         reward = 1.0 if success else 0.0
         terminated = success
         truncated = failure or (self._step >= self.horizon and not terminated)
         self._done = terminated or truncated
         obs = self._safe_obs() if failure else self._get_obs()
-        info = {"success": bool(success), "sim_failure": bool(failure), "step": self._step}
+        info = {
+            "success": bool(success), "sim_failure": bool(failure), "step": self._step,
+            "subgoals": self._reached.copy(),
+        }  # fmt: skip
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def _warning_count(self) -> int:

@@ -13,7 +13,8 @@
 Observations are a ``Dict`` of the camera images (``(H, W, 3)`` uint8, upright), the proprioceptive
 vectors (float32) and, when requested, ``gt_boxes`` (``(N, 4)`` float32 XYXY pixels of the agentview image)
 with ``gt_boxes_valid`` (``(N,)`` int8 0/1). ``terminated`` means success, ``truncated`` the task's horizon
-(or a simulation failure); ``info`` carries ``success``, ``sim_failure`` and ``step``.
+(or a simulation failure); ``info`` carries ``success``, ``sim_failure``, ``step`` and ``subgoals``
+({sub-goal: reached so far in the episode}, the task's ``SUBGOALS``).
 
 The horizon depends on the variant (see ``TaskEnv.horizon``), so the ids are registered without
 ``max_episode_steps`` (no ``TimeLimit`` wrapper that would count steps a second time); the env truncates
@@ -156,7 +157,9 @@ class ViolaGymEnv(gymnasium.Env):
             obs = self._task.reset(initial_state=np.asarray(state, dtype=np.float64), **kwargs)
         else:
             obs = self._task.reset(seed=int(self.np_random.integers(2**31 - 1)), **kwargs)
-        return self._read_obs(obs), {"success": False, "sim_failure": False, "step": 0}
+        return self._read_obs(obs), {
+            "success": False, "sim_failure": False, "step": 0, "subgoals": self._task.subgoals_reached(),
+        }  # fmt: skip
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self._task.step(action)  # checked and cast there
@@ -164,6 +167,7 @@ class ViolaGymEnv(gymnasium.Env):
             "success": bool(info.get("success", terminated)),
             "sim_failure": bool(info.get("sim_failure", False)),
             "step": int(info.get("step", 0)),
+            "subgoals": self._task.subgoals_reached(),
         }
         return self._read_obs(obs), float(reward), bool(terminated), bool(truncated), info
 

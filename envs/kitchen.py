@@ -281,6 +281,18 @@ class KitchenEnv(ViolaTableEnv):
             and self.stove_ever_on
         )
 
+    #: the task's stages in its order: the bread lifted and in the pot, the pot lifted and on the stove, the
+    #: stove on, cooked (all three at once), served hot, then success (served, stove off)
+    SUBGOALS = (
+        "bread_lifted", "bread_in_pot", "pot_lifted", "pot_on_stove", "stove_on", "cooked", "served_hot", "success",
+    )  # fmt: skip
+
+    def subgoal_states(self) -> np.ndarray:
+        return np.array(
+            [self.lifted("bread"), self.bread_in_pot(), self.lifted("pot"), self.pot_on_stove(), self.stove_on,
+             self.cooked, self.served_hot, self._check_success()], dtype=bool,
+        )  # fmt: skip
+
     def _check_success(self) -> bool:
         """Strict: served hot (see `_update_served_hot`, which needs `_update_cooked` first), and now the pot
         served with the bread inside and the stove off."""

@@ -80,3 +80,11 @@ class SortingEnv(ViolaTableEnv):
 
     def _check_success(self) -> bool:
         return self.box_in_bin("cream_cheese") and self.box_in_bin("butter")
+
+    #: per box: lifted, then inside the bin
+    SUBGOALS = ("cream_cheese_lifted", "cream_cheese_in_bin", "butter_lifted", "butter_in_bin")
+
+    def subgoal_states(self) -> np.ndarray:
+        return np.array(
+            [f(box) for box in ("cream_cheese", "butter") for f in (self.lifted, self.box_in_bin)], dtype=bool
+        )

@@ -65,19 +65,33 @@ class StackingEnv(ViolaTableEnv):
 
     def top_held(self, top: str) -> bool:
         """robosuite's grasp check: both finger pads touch ``top``."""
-        return bool(self._check_grasp(gripper=self.robots[0].gripper, object_geoms=self.objects[top]))
+        return self.held(top)
 
-    def pair_stacked(self, top: str, base: str) -> bool:
-        """``top`` rests on ``base`` and has been let go, inside the target region: its centre is within
-        0.03 m (xy) of the base's and inside the region, its lowest point within 0.01 m of the base's
-        highest point, the two boxes touch, and the gripper does not grasp ``top``. Cheap tests first."""
+    def on_base(self, top: str, base: str) -> bool:
+        """``top`` rests on ``base``, held or not, anywhere: its centre within 0.03 m (xy) of the base's, its
+        lowest point within 0.01 m of the base's highest point, and the two boxes touch. Cheap tests first."""
         top_pos, base_pos = self.body_pos(top), self.body_pos(base)
-        if np.linalg.norm(top_pos[:2] - base_pos[:2]) >= STACK_XY_TOL or not self.in_target_region(top):
+        if np.linalg.norm(top_pos[:2] - base_pos[:2]) >= STACK_XY_TOL:
             return False
         gap = (top_pos[2] - self._half_height(top)) - (base_pos[2] + self._half_height(base))
         if abs(gap) > REST_Z_TOL:
             return False
-        return bool(self.check_contact(self.objects[top], self.objects[base]) and not self.top_held(top))
+        return bool(self.check_contact(self.objects[top], self.objects[base]))
+
+    def pair_stacked(self, top: str, base: str) -> bool:
+        """``top`` rests on ``base`` (`on_base`) and has been let go, inside the target region: its centre inside
+        the region and the gripper not grasping it."""
+        return self.in_target_region(top) and self.on_base(top, base) and not self.top_held(top)
+
+    #: per pair: its top box lifted, resting on its base (held or not), stacked (released, in the region)
+    SUBGOALS = tuple(f"{top}_{stage}" for top, _ in PAIRS for stage in ("lifted", "on_base", "stacked"))
+
+    def subgoal_states(self) -> np.ndarray:
+        states = []
+        for top, base in PAIRS:
+            stacked = self.pair_stacked(top, base)
+            states += [self.lifted(top), stacked or self.on_base(top, base), stacked]
+        return np.array(states, dtype=bool)
 
     def _check_success(self) -> bool:
         return all(self.pair_stacked(top, base) for top, base in PAIRS)

@@ -145,3 +145,28 @@ def test_warmup_steps_run_after_every_reset_and_keep_the_policy_horizon():
         make_env("sorting", image_size=SIZE, camera_obs=False, warmup_steps=-1)
     env.close()
     cold.close()
+
+
+def test_subgoals_key_is_opt_in_and_reports_what_the_episode_reached():
+    from tests.envs.scene_edit import teleport
+
+    plain = make_env("stacking", image_size=SIZE, camera_obs=False, seed=0, horizon=5)
+    try:
+        assert "subgoals" not in plain.observation_spec.keys()  # stored roll-outs keep their keys
+    finally:
+        plain.close()
+    env = make_env("stacking", image_size=SIZE, camera_obs=False, seed=0, horizon=5, subgoals=True)
+    try:
+        check_env_specs(env)
+        names = env.subgoal_names
+        assert env.observation_spec["subgoals"].shape == (len(names),) and len(names) == 6
+        assert not env.reset()["subgoals"].any()
+        task = env.task_env
+        pos, quat = task.object_poses()["base_butter"]
+        lift = task.env.objects["base_butter"].size[2] + task.env.objects["top_butter"].size[2] - 0.0005
+        teleport(task, "top_butter", pos + np.array([0.0, 0.0, lift]), quat)
+        td = env.step(env.reset().set("action", torch.tensor([0.0, 0.0, 0.0, -1.0])))
+        reached = dict(zip(names, td["next", "subgoals"].tolist()))
+        assert reached["top_butter_on_base"] and not reached["top_cream_cheese_on_base"]
+    finally:
+        env.close()

@@ -14,6 +14,8 @@ Keys (all with the env's empty batch size):
 - ``gt_boxes`` ``(N, 4)`` float32 XYXY pixels and ``gt_boxes_valid`` ``(N,)`` bool (only when ``gt_boxes``);
 - ``object`` float32 privileged object state (only when ``object_obs``);
 - ``success`` and ``sim_failure`` ``(1,)`` bool (observations, not done keys);
+- ``subgoals`` ``(len(task_env.subgoal_names),)`` bool, only with ``subgoals=True``: which of the task's
+  sub-goals the episode has reached so far (``viola_envs`` ``SUBGOALS``; evaluation records them);
 - ``action`` float32 bounded in ``[-1, 1]``; ``reward`` ``(1,)`` float32;
 - ``done`` / ``terminated`` (success) / ``truncated`` (horizon or simulation failure) ``(1,)`` bool.
 
@@ -96,6 +98,8 @@ class ViolaEnv(EnvBase):
             open before returning the first observation (the paper's evaluation protocol: the scene settles
             and the gripper opens). They count toward the task's horizon (:func:`make_env` adds them to
             ``horizon``), never reach the policy and give no reward.
+        subgoals: also deliver the ``subgoals`` key (see the module docstring). Off by default, so stored
+            roll-outs and replay buffers keep their keys.
     """
 
     batch_locked = True
@@ -115,6 +119,7 @@ class ViolaEnv(EnvBase):
         image_size: int | None = None,
         proposal_module: torch.nn.Module | None = None,
         proposal_image_size: int | None = None,
+        subgoals: bool = False,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
         if obs_keys is not None and image_size is None:
@@ -131,6 +136,13 @@ class ViolaEnv(EnvBase):
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps!r}")
         self.warmup_steps = int(warmup_steps)
         self._task = task_env
+        names = tuple(getattr(task_env, "subgoal_names", ()))
+        if subgoals and not names:
+            raise ValueError(
+                f"ViolaEnv(subgoals=True): {type(task_env).__name__} names no sub-goals (subgoal_names); "
+                "leave subgoals off for it"
+            )
+        self.subgoal_names: tuple[str, ...] = names if subgoals else ()
         self.proprio_keys = tuple(proprio_keys)
         self.object_obs = bool(object_obs)
         self._fixed = as_initial_states(initial_states)
@@ -216,6 +228,10 @@ class ViolaEnv(EnvBase):
     def _finish_specs(self, spec: dict[str, Any]) -> None:
         for key in ("success", "sim_failure"):
             spec[key] = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+        if self.subgoal_names:
+            spec["subgoals"] = Categorical(
+                2, shape=(len(self.subgoal_names),), dtype=torch.bool, device=self.device
+            )
         self.observation_spec = Composite(spec, shape=())
         self.action_spec = Bounded(
             -1.0, 1.0, shape=(self._task.action_dim,), dtype=torch.float32, device=self.device
@@ -314,6 +330,8 @@ class ViolaEnv(EnvBase):
         false = self._flag(False)
         for key in ("success", "sim_failure", "done", "terminated", "truncated"):
             out[key] = false.clone()
+        if self.subgoal_names:
+            out["subgoals"] = torch.tensor(list(self._task.subgoals_reached().values()), dtype=torch.bool)
         return TensorDict(out, batch_size=(), device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -332,6 +350,8 @@ class ViolaEnv(EnvBase):
         out["done"] = self._flag(terminated or truncated)
         out["success"] = self._flag(info.get("success", terminated))
         out["sim_failure"] = self._flag(info.get("sim_failure", False))
+        if self.subgoal_names:
+            out["subgoals"] = torch.as_tensor(np.asarray(info["subgoals"], dtype=bool))
         return TensorDict(out, batch_size=(), device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -358,6 +378,7 @@ def make_env(
     seed: int | None = None,
     initial_states: Any = None,
     warmup_steps: int = 0,
+    subgoals: bool = False,
     **task_kwargs: Any,
 ) -> ViolaEnv:
     """Builds a :class:`ViolaEnv` for ``task`` (one of ``viola_envs.TASKS``) and ``variant``.
@@ -367,6 +388,7 @@ def make_env(
     ``functools.partial(make_env, "sorting", image_size=84)`` is a valid ``create_env_fn`` for
     :class:`~torchrl.envs.ParallelEnv` and the multi-process collectors. ``warmup_steps`` (see
     :class:`ViolaEnv`) are added to the horizon, so an episode still has ``horizon`` policy steps.
+    ``subgoals``: deliver the ``subgoals`` key (see :class:`ViolaEnv`).
     """
     if warmup_steps:
         from viola_envs.core import _task_class
@@ -390,6 +412,7 @@ def make_env(
         seed=seed,
         initial_states=initial_states,
         warmup_steps=warmup_steps,
+        subgoals=subgoals,
     )
 
 

@@ -75,6 +75,7 @@ def _rollout(task: str, variant: str, seed: int, controller: str = "OSC_POSITION
 def test_stacking_expert_episode():
     info, actions = _rollout("stacking", "canonical", seed=0)
     assert info["success"] and not info["sim_failure"]
+    assert info["subgoals"].all(), "a solved episode passed every sub-goal, the lifts included"
     assert actions.shape[1] == 4 and np.all(np.abs(actions) <= 1.0)
     assert info["step"] < 500
 
@@ -93,6 +94,7 @@ def test_sorting_expert_lifts_box_osc_pose():
             obs, *_ = env.step(action)
             lifted |= env.object_poses()["cream_cheese"][0][2] > start_z + 0.05
         assert lifted
+        assert env.subgoals_reached()["cream_cheese_lifted"]
     finally:
         env.close()
 

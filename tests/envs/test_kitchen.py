@@ -179,6 +179,9 @@ def test_success_rule_accepts_the_full_sequence(env):
     task.set_hinge_angle(-0.1)
     info = _tick(env, 1)
     assert info["success"] and task._check_success()
+    # every stage was reached but the two lifts (pot and bread were teleported, never held)
+    reached = env.subgoals_reached()
+    assert [n for n, hit in reached.items() if not hit] == ["bread_lifted", "pot_lifted"]
 
 
 def test_success_rule_refuses_stove_off_before_serving(env):
@@ -352,6 +355,8 @@ def test_expert_puts_bread_in_pot(env):
             break
     assert env.env.bread_in_pot()
     assert expert._phase >= 1, "the expert did not finish its first sub-goal (bread in the pot)"
+    reached = env.subgoals_reached()
+    assert reached["bread_lifted"] and reached["bread_in_pot"] and not reached["pot_on_stove"]
 
 
 @pytest.mark.slow

@@ -154,6 +154,8 @@ def test_held_top_fails_until_released(env):
         obs = raw_step(env, np.concatenate([dxyz, [grip]]))
     gripper, top = env.env.robots[0].gripper, env.env.objects["top_butter"]
     assert env.env._check_grasp(gripper=gripper, object_geoms=top)  # robosuite's grasp check sees the grasp
+    assert env.env.on_base("top_butter", "base_butter")  # the sub-goal "on its base" holds, held or not
+    assert not env.env.pair_stacked("top_butter", "base_butter")
     assert other_pair_ok(env)
     base = env.object_poses()["base_butter"][0]
     assert np.linalg.norm(env.object_poses()["top_butter"][0][:2] - base[:2]) < 0.03
@@ -184,3 +186,34 @@ def test_only_one_type_stacked_fails(env):
         stack(env, f"top_{kind}", f"base_{kind}")
         assert env.env.pair_stacked(f"top_{kind}", f"base_{kind}")
         assert not env.is_success()
+
+
+def test_subgoals_are_remembered_for_the_episode_and_cleared_by_reset(env):
+    """``info["subgoals"]``: on its base and stacked once reached stay reached after the top box is taken away;
+    a teleported (never held) box is not "lifted"; the next reset starts with none."""
+    env.reset(seed=0)
+    assert env.subgoal_names == tuple(f"top_{k}_{s}" for k in KINDS for s in ("lifted", "on_base", "stacked"))
+    assert not any(env.subgoals_reached().values())
+    stack(env, "top_butter", "base_butter", dxy=(0.01, 0.0))
+    _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 0.0, OPEN]))
+    assert not terminated  # one pair only
+    reached = dict(zip(env.subgoal_names, info["subgoals"].tolist()))
+    assert reached["top_butter_on_base"] and reached["top_butter_stacked"]
+    assert not reached["top_butter_lifted"], "teleported, never held: not lifted"
+    assert not any(reached[f"top_cream_cheese_{s}"] for s in ("lifted", "on_base", "stacked"))
+    # taken off its base again: it no longer holds now, but the episode did reach it
+    pos, quat = env.object_poses()["top_butter"]
+    teleport(env, "top_butter", pos + np.array([-0.1, 0.0, -half_z(env, "base_butter") * 2]), quat)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, 0.0, OPEN]))
+    assert not env.env.subgoal_states()[env.subgoal_names.index("top_butter_on_base")]
+    assert env.subgoals_reached()["top_butter_on_base"] and env.subgoals_reached()["top_butter_stacked"]
+    env.reset(seed=1)
+    assert not any(env.subgoals_reached().values())
+
+
+def test_top_on_base_outside_the_region_is_on_base_but_not_stacked(env):
+    env.reset(seed=0)
+    move_base(env, "base_butter", (TARGET_REGION_CENTER[0] - TARGET_REGION_SIZE[0] / 2 - 0.04, 0.075))
+    stack(env, "top_butter", "base_butter")
+    states = dict(zip(env.subgoal_names, env.env.subgoal_states().tolist()))
+    assert states["top_butter_on_base"] and not states["top_butter_stacked"]

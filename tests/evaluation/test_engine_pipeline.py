@@ -92,3 +92,25 @@ def test_pipelined_loop_honours_the_horizon_and_uneven_batches():
     assert records[1] == {"success": False, "length": 2, "sim_failure": False}  # needs 3: cut at the horizon
     with pytest.raises(ValueError, match="workers, but 4 queues"):
         _run([_FakeBatch(2), _FakeBatch(1)], [[0], [1], [2], [3]])
+
+
+class _SubgoalBatch(_FakeBatch):
+    """A :class:`_FakeBatch` that also reports two sub-goals: "acted" once a policy step came, "half" once half
+    of the good steps to success were taken."""
+
+    def step(self, action, active) -> dict:  # noqa: ANN001
+        out = super().step(action, active)
+        return {
+            i: (*o, [self.good_steps[i] > 0, 2 * self.good_steps[i] >= self.episode[i] % 4 + 2])
+            for i, o in out.items()
+        }
+
+
+def test_episode_records_carry_the_subgoals_the_batch_reports():
+    records, _, _ = _run(_SubgoalBatch(2), [[0, 3], [1]], horizon=1)
+    # episode 0 needs 2 good steps: cut after 1, with "acted" reached and "half" (1 of 2) reached too
+    assert records[0] == {"success": False, "length": 1, "sim_failure": False, "subgoals": [True, True]}
+    # episode 1 needs 3: after 1 only "acted"
+    assert records[1]["subgoals"] == [True, False]
+    plain, _, _ = _run(_FakeBatch(1), [[0]], horizon=1)
+    assert "subgoals" not in plain[0]  # a batch that reports none adds none

@@ -21,7 +21,9 @@ from viola_rl.evaluation.results import (
     ResultsFile,
     method_label,
     model_record,
+    name_subgoals,
     restore_results,
+    subgoal_line,
     summarize,
     summary_line,
 )
@@ -91,6 +93,19 @@ def test_summary_is_mean_and_std_over_runs():
     assert summary_line(s["placement"]) == "success 100.0 % (1 run, 1 episode)"
 
 
+def test_summary_counts_subgoals_over_the_episodes_that_record_them():
+    names = ("a_lifted", "a_in_bin")
+    eps = [name_subgoals({**_episode("canonical", 0, e, e == 0), "subgoals": [e < 3, e < 1]}, names)
+           for e in range(4)]  # fmt: skip
+    eps.append(_episode("canonical", 0, 4, False))  # evaluated before sub-goals were recorded
+    s = summarize(eps)["variants"]["canonical"]
+    assert s["subgoals"] == {"a_lifted": 0.75, "a_in_bin": 0.25} and s["subgoal_episodes"] == 4
+    assert subgoal_line(s) == "reached (4 episodes): a_lifted 75 %, a_in_bin 25 %"
+    assert "subgoals" not in summarize([_episode("canonical", 0, 0, True)])["variants"]["canonical"]
+    with pytest.raises(ValueError, match="reports 1 sub-goals, but the task names 2"):
+        name_subgoals({"subgoals": [True]}, names)
+
+
 def test_method_labels_and_record(tmp_path):
     assert method_label("bc_rnn", {}) == "BC-RNN"
     assert method_label("viola", {"temporal_code": False, "random_erasing": False}) == (
@@ -138,6 +153,14 @@ def test_interrupted_evaluation_resumes_without_loss_or_duplicates(tmp_path, mon
     # the second call played only the two missing episodes: warm-up + horizon steps each (no success)
     assert summary["timing"]["canonical"]["env_steps"] == 2 * (WARMUP_STEPS + HORIZON)
     assert all(r["length"] == HORIZON and r["horizon"] == HORIZON for r in rf.episodes)
+    # each record names the task's sub-goals; three random steps reach none of them
+    from viola_envs import subgoal_names
+
+    assert all(set(r["subgoals"]) == set(subgoal_names("sorting")) for r in rf.episodes)
+    rates = summary["variants"]["canonical"]["subgoals"]
+    assert rates == dict.fromkeys(subgoal_names("sorting"), 0.0) and list(rates) == list(
+        subgoal_names("sorting")
+    )
     assert summary["variants"]["canonical"]["episodes_per_run"] == {"0": 2, "1": 2}
     assert json.loads(path.with_suffix(".summary.json").read_text())["method"] == "VIOLA"
     # nothing left: a third call plays nothing

@@ -13,7 +13,7 @@ from viola_rl.agents.imitation import ImitationAgent
 from viola_rl.args import add_common, command_parser
 from viola_rl.distributed_ray import add_ray_argument, check_ray
 from viola_rl.evaluation.parallel import evaluate_parallel
-from viola_rl.evaluation.results import summary_line
+from viola_rl.evaluation.results import subgoal_line, summary_line
 from viola_rl.evaluation.splits import SPLITS, runs_for
 
 __all__ = ["main", "load_agent_for_eval", "parse_ints"]
@@ -146,6 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{summary.get('method', '?')} on {task} ({results}):")
     for variant, s in summary["variants"].items():
         print(f"  {variant:<14} {summary_line(s)}")
+        if subgoal_line(s):
+            print(f"  {'':<14} {subgoal_line(s)}")
     return 0
 
 

@@ -67,9 +67,10 @@ class EnvBatch(Protocol):
     def observation(self) -> Any:
         """Every worker's current observation, batched as the policy's ``predict`` reads it."""
 
-    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple]:
         """Step the workers where ``active`` with their rows of ``action`` (n, action_dim); returns
-        ``(success, sim_failure, truncated)`` per stepped worker."""
+        ``(success, sim_failure, truncated)`` per stepped worker, optionally followed by the sub-goals its
+        episode has reached so far (a list of bools in the task's ``SUBGOALS`` order, or None)."""
 
 
 class RandomPolicy:
@@ -111,7 +112,8 @@ def play(
     """Play every worker's queue of episodes on ``batch`` with ``policy``.
 
     ``on_episode(episode, record)`` is called as each episode ends, with ``record`` = ``success``, ``length``
-    (policy steps) and ``sim_failure``. ``horizon``: policy steps, one for all workers or one per worker.
+    (policy steps), ``sim_failure`` and, where the batch reports them, ``subgoals`` (list of bools, the
+    task's order). ``horizon``: policy steps, one for all workers or one per worker.
     ``video_episodes(episode)`` says which episodes keep the agentview frames the policy saw; they go to
     ``on_video(episode, frames)``. ``progress``: anything with ``update(1)`` (a tqdm bar). ``on_begin(episode)``
     is called as each episode is taken from its queue, before its first step (e.g. to seed its action draws).
@@ -224,7 +226,7 @@ def _settle(  # noqa: ANN201
     starting: list[Any] = [None] * len(workers)
     for i in np.flatnonzero(active).tolist():
         w = workers[i]
-        record = _advance(w, *outcomes[i], warmup_steps)
+        record = _advance(w, outcomes[i], warmup_steps)
         if record is None:
             continue
         on_episode(w.episode, record)
@@ -269,12 +271,16 @@ def _begin(
     return w.episode
 
 
-def _advance(w: _Worker, success: bool, failure: bool, truncated: bool, warmup_steps: int) -> dict | None:
+def _advance(w: _Worker, outcome: tuple, warmup_steps: int) -> dict | None:
     """Count the step; the episode's record when it ended, else None."""
+    success, failure, truncated = outcome[:3]
     if w.warm < warmup_steps:
         w.warm += 1
     else:
         w.steps += 1
     if success or failure or truncated or w.steps >= w.horizon:
-        return {"success": bool(success), "length": w.steps, "sim_failure": bool(failure)}
+        record = {"success": bool(success), "length": w.steps, "sim_failure": bool(failure)}
+        if len(outcome) > 3 and outcome[3] is not None:
+            record["subgoals"] = [bool(v) for v in outcome[3]]
+        return record
     return None

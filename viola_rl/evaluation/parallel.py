@@ -56,10 +56,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from viola_envs.core import subgoal_names
 from viola_rl.atomic import atomic_write_json
 from viola_rl.envs import check_render_quality
 from viola_rl.evaluation.engine import WARMUP_STEPS, play
-from viola_rl.evaluation.results import ResultsFile, results_header, summarize
+from viola_rl.evaluation.results import ResultsFile, name_subgoals, results_header, summarize
 from viola_rl.evaluation.rollout import write_video
 from viola_rl.evaluation.scenes import (
     EpisodeSpec,
@@ -139,17 +140,19 @@ class _WorkerEnvs:
     def observation(self) -> TensorDictBase:
         return self.cur
 
-    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple]:
         mask = torch.as_tensor(active)
         td = self.cur.clone().set("action", torch.as_tensor(action, dtype=torch.float32)).set("_step", mask)
         nxt = self.env.step(td).get("next")
         success = (nxt["success"] | nxt["terminated"]).reshape(self.n)
         failure, truncated = nxt["sim_failure"].reshape(self.n), nxt["truncated"].reshape(self.n)
+        subgoals = nxt.get("subgoals", None)
         self.cur[mask] = observation(nxt[mask])
         return {
-            i: (bool(success[i]), bool(failure[i]), bool(truncated[i]))
+            i: (bool(success[i]), bool(failure[i]), bool(truncated[i]),
+                None if subgoals is None else subgoals[i].tolist())
             for i in mask.nonzero().flatten().tolist()
-        }
+        }  # fmt: skip
 
 
 def run_episodes(
@@ -285,6 +288,7 @@ def evaluate_parallel(
     quality = render_quality or trained_quality or "fast"
     check_render_quality(trained_quality, quality, allow=allow_render_mismatch)
     pool = None  # the Ray actors, started with the first variant that has scenes left
+    names = subgoal_names(task)
     try:
         for variant in variants:
             todo = [
@@ -298,6 +302,7 @@ def evaluate_parallel(
             h = task_horizon(task, variant) if horizon is None else int(horizon)
 
             def on_episode(spec: EpisodeSpec, rec: dict, variant: str = variant, h: int = h) -> None:
+                rec = name_subgoals(rec, names)
                 results.add(
                     {"task": task, "variant": variant, "run": spec.run, "split": split_of(spec.run),
                      "episode": spec.episode,

@@ -57,12 +57,16 @@ class _SceneEnv:
     def observation(self) -> TensorDictBase:
         return self.cur
 
-    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple]:
         td = self.cur[0].clone().set("action", torch.as_tensor(action[0], dtype=torch.float32))
         nxt = self.env.step(td).get("next")
         self.cur = observation(nxt).unsqueeze(0)
         success = bool(nxt["success"].any() | nxt["terminated"].any())
-        return {0: (success, bool(nxt["sim_failure"].any()), bool(nxt["truncated"].any()))}
+        subgoals = nxt.get("subgoals", None)
+        return {
+            0: (success, bool(nxt["sim_failure"].any()), bool(nxt["truncated"].any()),
+                None if subgoals is None else subgoals.reshape(-1).tolist())
+        }  # fmt: skip
 
 
 class SceneActor:

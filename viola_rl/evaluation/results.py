@@ -22,7 +22,7 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +35,11 @@ __all__ = [
     "ResultsFile",
     "method_label",
     "model_record",
+    "name_subgoals",
     "restore_results",
     "results_header",
+    "subgoal_line",
+    "subgoal_rates",
     "summarize",
     "summary_line",
 ]
@@ -280,13 +283,55 @@ def restore_results(
     return len(added)
 
 
+def name_subgoals(record: dict, names: Sequence[str]) -> dict:
+    """``record`` with its ``subgoals`` list (the engine's, in the task's order) as {name: reached}; a record
+    without them is returned as it is."""
+    values = record.get("subgoals")
+    if values is None or isinstance(values, dict):
+        return record
+    if len(values) != len(names):
+        raise ValueError(
+            f"the episode reports {len(values)} sub-goals, but the task names {len(names)}: {names}"
+        )
+    return {**record, "subgoals": dict(zip(names, (bool(v) for v in values)))}
+
+
+def subgoal_rates(episodes: Iterable[dict]) -> dict[str, float]:
+    """{sub-goal: fraction of the episodes that reached it}, over the episodes that record sub-goals (those
+    evaluated before they were recorded have none), in the task's order."""
+    counts: dict[str, int] = {}
+    n = 0
+    for r in episodes:
+        reached = r.get("subgoals")
+        if not isinstance(reached, dict):
+            continue
+        n += 1
+        for name, hit in reached.items():
+            counts[name] = counts.get(name, 0) + bool(hit)
+    return {name: c / n for name, c in counts.items()} if n else {}
+
+
+def _task_order(rates: dict[str, float], header: dict | None) -> dict[str, float]:
+    """``rates`` in the order of the header's task's sub-goals (the results file stores them sorted by name)."""
+    task = (header or {}).get("task")
+    if not rates or task is None:
+        return rates
+    from viola_envs.core import TASKS, subgoal_names
+
+    names = subgoal_names(task) if task in TASKS else ()
+    return {n: rates[n] for n in names} if set(names) == set(rates) else rates
+
+
 def summarize(episodes: Iterable[dict], header: dict | None = None) -> dict[str, Any]:
-    """Per variant: success rate per run, then mean +- std (population std, ``ddof=0``) over runs."""
+    """Per variant: success rate per run, then mean +- std (population std, ``ddof=0``) over runs; where the
+    episodes record them, the fraction that reached each sub-goal (``subgoals``, over ``subgoal_episodes``)."""
     by_variant: dict[str, dict[int, list[bool]]] = {}
     lengths: dict[str, list[int]] = {}
+    records: dict[str, list[dict]] = {}
     for r in episodes:
         by_variant.setdefault(r["variant"], {}).setdefault(int(r["run"]), []).append(bool(r["success"]))
         lengths.setdefault(r["variant"], []).append(int(r["length"]))
+        records.setdefault(r["variant"], []).append(r)
     variants = {}
     for variant, runs in sorted(by_variant.items()):
         rates = {run: float(np.mean(s)) for run, s in sorted(runs.items())}
@@ -298,8 +343,24 @@ def summarize(episodes: Iterable[dict], header: dict | None = None) -> dict[str,
             "episodes_per_run": {str(k): len(s) for k, s in sorted(runs.items())},
             "mean_length": float(np.mean(lengths[variant])),
         }
+        rates = _task_order(subgoal_rates(records[variant]), header)
+        if rates:
+            variants[variant]["subgoals"] = rates
+            variants[variant]["subgoal_episodes"] = sum(
+                isinstance(r.get("subgoals"), dict) for r in records[variant]
+            )
     head = {k: header[k] for k in ("task", "method", "policy", "ablation", "model") if header and k in header}
     return {**head, "variants": variants}
+
+
+def subgoal_line(s: dict) -> str:
+    """A variant's sub-goal rates (:func:`summarize`) in words, in the task's order ('' when none were
+    recorded): ``reached: cream_cheese_lifted 80 %, ...``."""
+    rates = s.get("subgoals")
+    if not rates:
+        return ""
+    parts = ", ".join(f"{name} {100 * rate:.0f} %" for name, rate in rates.items())
+    return f"reached ({s['subgoal_episodes']} episodes): {parts}"
 
 
 def summary_line(s: dict) -> str:

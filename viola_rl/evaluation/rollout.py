@@ -47,6 +47,8 @@ class EvalResult:
     episode_lengths: list[int]
     """Policy steps per episode (the 5 warm-up steps not counted)."""
     initial_state_indices: list[int | None] = field(default_factory=list)
+    subgoals: list[dict[str, bool]] = field(default_factory=list)
+    """Per episode, {sub-goal: reached} of the task's ``SUBGOALS`` (empty for an env that names none)."""
 
     @property
     def n_episodes(self) -> int:
@@ -60,6 +62,7 @@ class EvalResult:
             "episode_lengths": [int(n) for n in self.episode_lengths],
             "mean_episode_length": float(np.mean(self.episode_lengths)) if self.episode_lengths else 0.0,
             "initial_state_indices": self.initial_state_indices,
+            "subgoals": self.subgoals,
         }
 
 
@@ -142,13 +145,17 @@ class _LocalEnvs:
         first = next(o for o in self.obs if o is not None)
         return _stack([first if o is None else o for o in self.obs])
 
-    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple[bool, bool, bool]]:
+    def step(self, action: np.ndarray, active: np.ndarray) -> dict[int, tuple]:
         out = {}
         for i in np.flatnonzero(active).tolist():
             obs, _, terminated, truncated, info = self.envs[i].step(action[i])
             self.obs[i] = self._map(i, obs)
             success = bool(terminated or info.get("success", False))
-            out[i] = (success, bool(info.get("sim_failure", False)), bool(truncated))
+            subgoals = info.get("subgoals")  # a TaskEnv's array or a Gymnasium env's {name: reached}
+            if isinstance(subgoals, dict):
+                subgoals = list(subgoals.values())
+            out[i] = (success, bool(info.get("sim_failure", False)), bool(truncated),
+                      None if subgoals is None else [bool(v) for v in subgoals])  # fmt: skip
         return out
 
 
@@ -200,11 +207,15 @@ def evaluate_policy(
     batch = _LocalEnvs(envs, as_initial_states(initial_states), seed, mappers)
     successes: dict[int, bool] = {}
     lengths: dict[int, int] = {}
+    reached: dict[int, dict[str, bool]] = {}
+    names = tuple(getattr(envs[0], "subgoal_names", ()))
     videos: dict[int, list[np.ndarray]] = {}
     bar = tqdm(total=n_eval_episodes, disable=not progress_bar, desc="eval", unit="ep")
 
     def on_episode(ep: int, record: dict) -> None:
         successes[ep], lengths[ep] = record["success"], record["length"]
+        if names and "subgoals" in record:
+            reached[ep] = dict(zip(names, record["subgoals"]))
         bar.set_postfix(success=f"{np.mean(list(successes.values())):.2f}")
         if callback is not None:
             callback(ep, record["success"], record["length"])
@@ -227,6 +238,7 @@ def evaluate_policy(
         successes=[successes[e] for e in order],
         episode_lengths=[lengths[e] for e in order],
         initial_state_indices=[batch.scene_of.get(e) for e in order],
+        subgoals=[reached[e] for e in order if e in reached],
     )
     log.info("evaluation: success %.3f over %d episodes", result.success_rate, result.n_episodes)
     return result

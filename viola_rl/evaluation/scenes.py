@@ -84,7 +84,7 @@ def worker_env_fn(
     each reset must name its scene, ``initial_state`` and ``episode_index``). With
     ``proposal_module`` the worker also proposes the boxes of every frame (so the proposal network runs in the
     env workers, one frame each, instead of in the policy's process). ``env_kwargs`` go to
-    :func:`viola_rl.envs.make_env` (e.g. ``fast_controller``)."""
+    :func:`viola_rl.envs.make_env` (e.g. ``fast_controller``); ``subgoals`` is on unless they say otherwise."""
     from viola_envs.initial_states import InitialStates
     from viola_rl.envs import make_env
 
@@ -97,6 +97,7 @@ def worker_env_fn(
             np.array([[s.episode_index for s in queue]], dtype=np.int64),
             np.zeros((1, len(queue)), dtype=np.int64),
         )
+    env_kwargs.setdefault("subgoals", True)  # the episode records say how far each episode got
     make = functools.partial(
         make_env, task, variant, image_size=image_size, proprio_keys=OBS_KEYS[2:], initial_states=scenes,
         horizon=horizon, render_quality=render_quality, **env_kwargs,
