@@ -298,7 +298,7 @@ def name_subgoals(record: dict, names: Sequence[str]) -> dict:
 
 def subgoal_rates(episodes: Iterable[dict]) -> dict[str, float]:
     """{sub-goal: fraction of the episodes that reached it}, over the episodes that record sub-goals (those
-    evaluated before they were recorded have none), in the task's order."""
+    evaluated before they were recorded have none), in the order the names first appear."""
     counts: dict[str, int] = {}
     n = 0
     for r in episodes:
@@ -316,7 +316,7 @@ def _task_order(rates: dict[str, float], header: dict | None) -> dict[str, float
     task = (header or {}).get("task")
     if not rates or task is None:
         return rates
-    from viola_envs.core import TASKS, subgoal_names
+    from viola_envs.core import TASKS, subgoal_names  # here: it imports robosuite, which tables do not need
 
     names = subgoal_names(task) if task in TASKS else ()
     return {n: rates[n] for n in names} if set(names) == set(rates) else rates
@@ -343,9 +343,9 @@ def summarize(episodes: Iterable[dict], header: dict | None = None) -> dict[str,
             "episodes_per_run": {str(k): len(s) for k, s in sorted(runs.items())},
             "mean_length": float(np.mean(lengths[variant])),
         }
-        rates = _task_order(subgoal_rates(records[variant]), header)
-        if rates:
-            variants[variant]["subgoals"] = rates
+        reached = _task_order(subgoal_rates(records[variant]), header)
+        if reached:
+            variants[variant]["subgoals"] = reached
             variants[variant]["subgoal_episodes"] = sum(
                 isinstance(r.get("subgoals"), dict) for r in records[variant]
             )
