@@ -55,7 +55,9 @@ def test_reset_step_keys_shapes_dtypes(env):
     for key, (shape, dtype) in spec.items():
         assert obs[key].shape == shape and obs[key].dtype == dtype, key
     assert reward == 0.0 and not terminated and not truncated
+    reached = info.pop("subgoals")
     assert info == {"success": False, "sim_failure": False, "step": 1}
+    assert reached.dtype == bool and reached.shape == (len(env.subgoal_names),) and not reached.any()
     assert env.action_dim == 4 and env.horizon == 1000
 
 

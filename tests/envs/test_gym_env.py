@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import viola_envs  # noqa: F401  (registers the ids)
+import viola_envs  # registers the ids
 from viola_envs.gym_env import ENV_IDS, ViolaGymEnv, register_envs
 
 SIZE = 48
@@ -54,7 +54,9 @@ def test_spaces_and_step(env):
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert obs in space
     assert (reward, terminated, truncated) == (0.0, False, False)
+    reached = info.pop("subgoals")
     assert info == {"success": False, "sim_failure": False, "step": 1}
+    assert list(reached) == list(viola_envs.subgoal_names("sorting")) and not any(reached.values())
     np.testing.assert_array_equal(env.render(), obs["agentview_image"])
 
 
