@@ -160,12 +160,13 @@ def test_subgoals_key_is_opt_in_and_reports_what_the_episode_reached():
         check_env_specs(env)
         names = env.subgoal_names
         assert env.observation_spec["subgoals"].shape == (len(names),) and len(names) == 6
-        assert not env.reset()["subgoals"].any()
+        td = env.reset()
+        assert not td["subgoals"].any()
         task = env.task_env
         pos, quat = task.object_poses()["base_butter"]
         lift = task.env.objects["base_butter"].size[2] + task.env.objects["top_butter"].size[2] - 0.0005
         teleport(task, "top_butter", pos + np.array([0.0, 0.0, lift]), quat)
-        td = env.step(env.reset().set("action", torch.tensor([0.0, 0.0, 0.0, -1.0])))
+        td = env.step(td.set("action", torch.tensor([0.0, 0.0, 0.0, -1.0])))
         reached = dict(zip(names, td["next", "subgoals"].tolist()))
         assert reached["top_butter_on_base"] and not reached["top_cream_cheese_on_base"]
     finally:
