@@ -63,10 +63,6 @@ class StackingEnv(ViolaTableEnv):
         rot = self.sim.data.body_xmat[self._body_ids[name]].reshape(3, 3)
         return float(np.abs(rot[2]) @ np.asarray(self.objects[name].size))
 
-    def top_held(self, top: str) -> bool:
-        """robosuite's grasp check: both finger pads touch ``top``."""
-        return self.held(top)
-
     def on_base(self, top: str, base: str) -> bool:
         """``top`` rests on ``base``, held or not, anywhere: its centre within 0.03 m (xy) of the base's, its
         lowest point within 0.01 m of the base's highest point, and the two boxes touch. Cheap tests first."""
@@ -81,7 +77,7 @@ class StackingEnv(ViolaTableEnv):
     def pair_stacked(self, top: str, base: str) -> bool:
         """``top`` rests on ``base`` (`on_base`) and has been let go, inside the target region: its centre inside
         the region and the gripper not grasping it."""
-        return self.in_target_region(top) and self.on_base(top, base) and not self.top_held(top)
+        return self.in_target_region(top) and self.on_base(top, base) and not self.held(top)
 
     #: per pair: its top box lifted, resting on its base (held or not), stacked (released, in the region)
     SUBGOALS = tuple(f"{top}_{stage}" for top, _ in PAIRS for stage in ("lifted", "on_base", "stacked"))

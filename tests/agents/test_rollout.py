@@ -105,5 +105,7 @@ def test_viola_in_the_real_sorting_env(tmp_path):
         env.close()
     # the env's horizon counts every env step, the 5 warm-up steps included: 8 - 5 policy steps
     assert result.n_episodes == 2 and result.episode_lengths == [3, 3]
+    # each episode's sub-goals by the task's names; 3 random-weight steps lift nothing
+    assert result.subgoals == [dict.fromkeys(viola_envs.subgoal_names("sorting"), False)] * 2
     lengths = [state.length.item() for _, state in seen]
     assert lengths == [1, 2, 3, 1, 2, 3]  # a fresh history per episode, capped at T = 3

@@ -26,6 +26,7 @@ import numpy as np
 from viola_rl.atomic import atomic_path
 from viola_rl.envs import as_initial_states
 from viola_rl.evaluation.engine import WARMUP_STEPS, play
+from viola_rl.evaluation.results import name_subgoals
 
 __all__ = ["EvalResult", "as_initial_states", "evaluate_policy", "write_video"]
 
@@ -215,7 +216,7 @@ def evaluate_policy(
     def on_episode(ep: int, record: dict) -> None:
         successes[ep], lengths[ep] = record["success"], record["length"]
         if names and "subgoals" in record:
-            reached[ep] = dict(zip(names, record["subgoals"]))
+            reached[ep] = name_subgoals(record, names)["subgoals"]
         bar.set_postfix(success=f"{np.mean(list(successes.values())):.2f}")
         if callback is not None:
             callback(ep, record["success"], record["length"])
